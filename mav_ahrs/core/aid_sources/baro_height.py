@@ -1,0 +1,36 @@
+"""Barometric height aid (the paper's eq. 3, pressure in Pa): the baro-inertial vertical channel.
+
+Fusion: residual = h_baro - h_nominal; the height error is -dD in the NED position error, so
+H has -1 there. Through the covariance it corrects vertical velocity (climb rate) and the
+vertical accelerometer bias: the classic third-order baro-inertial loop, with its gains set by
+the Kalman filter instead of by hand.
+
+Control: starts on the first valid sample (resetting height to it if the vertical channel has
+never been aided), gates outliers, reopens the gate after ``recovery_s`` of rejections (a baro
+step after a reboot, say), and flags the altitude invalid after ``baro_timeout_s`` without data.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mav_ahrs.core.kalman import GateRecovery, Observation
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.state import ERROR_STATE_SIZE, POS_D
+
+
+def observe(height_nominal_m: float, baro_height_m: float, noise_var: float) -> Observation:
+    h = np.zeros((1, ERROR_STATE_SIZE))
+    h[0, POS_D] = -1.0
+    return Observation(
+        residual=np.array([baro_height_m - height_nominal_m]),
+        jacobian=h,
+        noise_variance=np.array([noise_var]),
+    )
+
+
+class BaroHeightControl:
+    def __init__(self, params: EstimatorParams) -> None:
+        self.gate = GateRecovery(params.baro_gate_sigma, recovery_s=2.0)
+        self.noise_var = params.baro_noise_m**2
+        self.timeout_s = params.baro_timeout_s

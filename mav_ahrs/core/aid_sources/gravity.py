@@ -1,0 +1,52 @@
+"""Gravity / level aid: the accelerometer's specific force against gravity gives roll and pitch.
+
+Fusion: unaccelerated, the accelerometer reads f = -C^T g^n + b_a. With C = Exp(phi) C_nom,
+    residual = f_meas + C_nom^T g^n - b_a_nom ~ -C_nom^T [g^n x] phi + db_a
+so yaw (the component of phi along gravity) is untouched, as it must be.
+
+Control (acceleration rejection): the sample is used only if | |f| - g | is within
+``gravity_norm_tolerance_m_s2`` *and* the innovation passes the gate. A multirotor accelerating,
+or a fixed wing in a sustained coordinated turn (|f| = g / cos(bank): 1.15 g at 30 deg), fails
+the norm test: the filter then holds roll and pitch on the bias-corrected gyro alone, with the
+covariance growing honestly, and flags ACCEL_DYNAMIC until the vehicle flies straight again.
+A turn shallow enough to pass the norm test (< ~20 deg) pulls the tilt toward the apparent
+vertical; the gate bounds how far. After ``gravity_recovery_s`` of gate rejections with |f| ~ g
+(the tilt itself is wrong, not the vehicle accelerating) the gate is opened once to recover.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mav_ahrs.core.kalman import GateRecovery, Observation
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
+from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE
+
+
+def observe(
+    quat_wxyz: Quat, accel_bias_m_s2: Vec3, mean_accel_m_s2: Vec3, gravity_m_s2: float, noise_var: float
+) -> Observation:
+    c_bn = quat_to_dcm(quat_wxyz)
+    g_n = np.array([0.0, 0.0, gravity_m_s2])
+    residual = np.asarray(mean_accel_m_s2) - np.asarray(accel_bias_m_s2) + c_bn.T @ g_n
+    h = np.zeros((3, ERROR_STATE_SIZE))
+    h[:, ATT] = -c_bn.T @ skew(g_n)
+    h[:, ACCEL_BIAS] = np.eye(3)
+    return Observation(residual=residual, jacobian=h, noise_variance=np.full(3, noise_var))
+
+
+class GravityControl:
+    """Decides whether a gravity observation is used."""
+
+    def __init__(self, params: EstimatorParams) -> None:
+        self.norm_tolerance = params.gravity_norm_tolerance_m_s2
+        self.gate = GateRecovery(params.gravity_gate_sigma, recovery_s=params.gravity_recovery_s)
+        self.noise_var = params.gravity_noise_m_s2**2
+
+    def precheck(self, corrected_accel: Vec3, gravity_m_s2: float) -> str:
+        """Empty string if usable, else the reason it is not."""
+        norm = float(np.sqrt(corrected_accel[0] ** 2 + corrected_accel[1] ** 2 + corrected_accel[2] ** 2))
+        if abs(norm - gravity_m_s2) > self.norm_tolerance:
+            return "accelerating"
+        return ""

@@ -1,0 +1,728 @@
+"""The estimator: an error-state (indirect) Kalman filter over a strapdown INS, multi-rate.
+
+* Every IMU sample propagates the nominal state (quaternion attitude, NED velocity, lat/lon/h).
+* At ``filter_rate_hz`` the covariance is propagated and the aid sources run: gravity/level from
+  the accelerometer mean over the interval, magnetic heading and baro height from the newest
+  samples of their own streams (each at its own sensor's rate), and the horizontal constraint.
+* Corrections are injected into the nominal state and the error state is reset to zero.
+
+Pure: no I/O, no clock. Time is the samples' own timestamps.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mav_ahrs.core import baro as baro_model
+from mav_ahrs.core import earth as earth_model
+from mav_ahrs.core.aid_sources import baro_height, gravity, horizontal_constraint, mag_heading
+from mav_ahrs.core.alignment import Aligner, AlignmentResult
+from mav_ahrs.core.error_model import error_dynamics, process_noise_diagonal, transition_matrix
+from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.core.kalman import (
+    AidStatus,
+    GateRecovery,
+    Observation,
+    accept,
+    gate,
+    joseph_update,
+    record,
+    reject,
+)
+from mav_ahrs.core.params import Coefficients, EstimatorParams
+from mav_ahrs.core.rotation import (
+    FloatArray,
+    Quat,
+    Vec3,
+    euler_to_quat,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_normalize,
+    quat_rotate,
+    quat_to_euler,
+    skew,
+)
+from mav_ahrs.core.state import (
+    ACCEL_BIAS,
+    ATT,
+    ERROR_STATE_SIZE,
+    GYRO_BIAS,
+    MAG_BIAS,
+    POS,
+    POS_D,
+    VEL,
+    VEL_D,
+    FilterState,
+    NominalState,
+)
+from mav_ahrs.core.strapdown import propagate_nominal
+from mav_ahrs.core.wmm import geomagnetic_field
+
+AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint")
+RECENT_EVENT_S = 1.0
+TIME_RESET_S = 1.0  # a step back in time larger than this is an autopilot reboot, not a glitch
+MAG_ABSURD_GAUSS = 20.0
+BARO_MIN_PA, BARO_MAX_PA = 1000.0, 120000.0
+_COUNTER_NAMES = (
+    "imu_accepted",
+    "imu_rejected_nonfinite",
+    "imu_rejected_range",
+    "imu_rejected_time",
+    "imu_time_jumps",
+    "imu_time_resets",
+    "imu_clipped",
+    "mag_accepted",
+    "mag_rejected_nonfinite",
+    "mag_rejected_range",
+    "mag_rejected_time",
+    "mag_overwritten",
+    "baro_accepted",
+    "baro_rejected_nonfinite",
+    "baro_rejected_range",
+    "baro_rejected_time",
+    "baro_overwritten",
+    "filter_steps",
+    "covariance_resets",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorOutput:
+    """One solution. Angles in rad, quaternion (w, x, y, z) body FRD -> NED."""
+
+    time_s: float
+    quaternion_wxyz: Quat
+    euler_rad: Vec3  # roll, pitch, yaw (true north if declination known, else magnetic)
+    angular_rate_rad_s: Vec3  # bias-corrected body rate of the last IMU sample
+    altitude_amsl_m: float
+    altitude_relative_m: float  # relative to the power-on height
+    climb_rate_m_s: float  # positive up
+    velocity_ned_m_s: Vec3
+    gyro_bias_rad_s: Vec3
+    accel_bias_m_s2: Vec3
+    mag_bias_gauss: Vec3
+    sigma_roll_rad: float
+    sigma_pitch_rad: float
+    sigma_yaw_rad: float
+    sigma_altitude_m: float
+    sigma_climb_rate_m_s: float
+    flags: HealthFlags
+    aid_status: dict[str, AidStatus]
+
+    @property
+    def attitude_valid(self) -> bool:
+        return bool(self.flags & HealthFlags.ATTITUDE_VALID)
+
+    @property
+    def heading_valid(self) -> bool:
+        return bool(self.flags & HealthFlags.HEADING_VALID)
+
+    @property
+    def altitude_valid(self) -> bool:
+        return bool(self.flags & HealthFlags.ALTITUDE_VALID)
+
+
+@dataclass
+class EstimatorState:
+    """Everything mutable. ``Estimator.get_state`` / ``set_state`` copy it whole."""
+
+    nominal: NominalState = field(default_factory=NominalState)
+    filt: FilterState = field(default_factory=FilterState)
+    aligned: bool = False
+    aligner: Aligner = field(default_factory=Aligner)
+    alignment: AlignmentResult | None = None
+    imu_time_s: float | None = None
+    prev_dtheta: Vec3 = (0.0, 0.0, 0.0)
+    prev_dvel: Vec3 = (0.0, 0.0, 0.0)
+    last_rate_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    # Accumulated over the current filter interval.
+    interval_s: float = 0.0
+    interval_accel_sum: Vec3 = (0.0, 0.0, 0.0)
+    interval_fned_sum: Vec3 = (0.0, 0.0, 0.0)
+    interval_n: int = 0
+    interval_yaw_rate_sum: float = 0.0
+    pending_mag: tuple[float, Vec3] | None = None
+    pending_baro: tuple[float, float] | None = None
+    last_mag_s: float | None = None
+    last_baro_s: float | None = None
+    earth: earth_model.LocalEarth | None = None
+    origin_lat_rad: float = 0.0
+    origin_lon_rad: float = 0.0
+    power_on_height_m: float = 0.0
+    baro_started: bool = False
+    declination_rad: float = 0.0
+    declination_known: bool = False
+    gravity: gravity.GravityControl | None = None
+    mag: mag_heading.MagHeadingControl | None = None
+    baro: baro_height.BaroHeightControl | None = None
+    status: dict[str, AidStatus] = field(default_factory=lambda: {n: AidStatus(n) for n in AID_NAMES})
+    counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNTER_NAMES, 0))
+    last_bad_input_s: float = -math.inf
+    last_time_jump_s: float = -math.inf
+    last_clip_s: float = -math.inf
+    covariance_reset_s: float = -math.inf
+
+
+class Estimator:
+    """Error-state Kalman AHRS. See the module docstring and README "Public API"."""
+
+    def __init__(self, params: EstimatorParams | None = None) -> None:
+        self.params = params if params is not None else EstimatorParams()
+        self.coeffs = Coefficients.from_params(self.params)
+        self._s = self._fresh_state()
+
+    # ------------------------------------------------------------------ state handling
+    def _fresh_state(self) -> EstimatorState:
+        p = self.params
+        s = EstimatorState()
+        s.gravity = gravity.GravityControl(p)
+        s.mag = mag_heading.MagHeadingControl(p)
+        s.baro = baro_height.BaroHeightControl(p)
+        s.nominal.latitude_rad = self.coeffs.latitude_rad
+        s.nominal.longitude_rad = math.radians(p.longitude_deg) if p.longitude_deg is not None else 0.0
+        s.nominal.height_m = p.altitude_m if p.altitude_m is not None else 0.0
+        s.nominal.mag_bias_gauss = p.mag_bias_initial_gauss
+        if p.declination_deg is not None:
+            s.declination_rad, s.declination_known = math.radians(p.declination_deg), True
+        field_model = None
+        if p.latitude_deg is not None and p.longitude_deg is not None:
+            field_model = geomagnetic_field(
+                p.latitude_deg, p.longitude_deg, p.altitude_m or 0.0, p.decimal_year
+            )
+            if not s.declination_known:
+                s.declination_rad, s.declination_known = math.radians(field_model.declination_deg), True
+        norm = p.mag_field_gauss
+        incl = math.radians(p.mag_inclination_deg) if p.mag_inclination_deg is not None else None
+        if field_model is not None:
+            norm = norm if norm is not None else field_model.total_nt * 1e-5
+            incl = incl if incl is not None else math.radians(field_model.inclination_deg)
+        s.mag.reference_norm_gauss = norm
+        s.mag.reference_inclination_rad = incl
+        return s
+
+    def get_state(self) -> EstimatorState:
+        """A deep copy of the whole mutable state (save)."""
+        return copy.deepcopy(self._s)
+
+    def set_state(self, state: EstimatorState) -> None:
+        """Restore a state from :meth:`get_state`; the output continues exactly."""
+        self._s = copy.deepcopy(state)
+
+    def reset(self) -> None:
+        self._s = self._fresh_state()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self._s.counters)
+
+    @property
+    def aligned(self) -> bool:
+        return self._s.aligned
+
+    @property
+    def covariance(self) -> FloatArray:
+        return self._s.filt.covariance.copy()
+
+    # ------------------------------------------------------------------ inputs
+    def push_imu(
+        self, t_s: float, gyro_rad_s: Vec3, accel_m_s2: Vec3, temperature_c: float | None = None
+    ) -> bool:
+        """Body-FRD rate (rad/s) and specific force (m/s^2), each the mean over the interval ending at t_s.
+
+        Returns False if the sample was rejected (the reason is counted and flagged).
+        """
+        s = self._s
+        c = s.counters
+        p = self.params
+        try:
+            gx, gy, gz = float(gyro_rad_s[0]), float(gyro_rad_s[1]), float(gyro_rad_s[2])
+            fx, fy, fz = float(accel_m_s2[0]), float(accel_m_s2[1]), float(accel_m_s2[2])
+            t = float(t_s)
+        except (TypeError, ValueError, IndexError):
+            return self._bad(c, "imu_rejected_nonfinite", t_s)
+        if not all(map(math.isfinite, (t, gx, gy, gz, fx, fy, fz))):
+            return self._bad(c, "imu_rejected_nonfinite", t)
+        g_max = max(abs(gx), abs(gy), abs(gz))
+        f_max = max(abs(fx), abs(fy), abs(fz))
+        if g_max > 2.0 * p.gyro_range_rad_s or f_max > 2.0 * p.accel_range_m_s2:
+            return self._bad(c, "imu_rejected_range", t)
+        if g_max >= 0.999 * p.gyro_range_rad_s or f_max >= 0.999 * p.accel_range_m_s2:
+            c["imu_clipped"] += 1
+            s.last_clip_s = t
+        prev = s.imu_time_s
+        if prev is not None:
+            dt = t - prev
+            if dt <= 0.0:
+                if dt < -TIME_RESET_S:
+                    # Autopilot reboot: restart the time base, keep the solution.
+                    c["imu_time_resets"] += 1
+                    s.imu_time_s = t
+                    s.last_time_jump_s = t
+                    s.last_mag_s = s.last_baro_s = None
+                    s.pending_mag = s.pending_baro = None
+                    return False
+                return self._bad(c, "imu_rejected_time", t)
+        c["imu_accepted"] += 1
+        s.imu_time_s = t
+        gyro = (gx, gy, gz)
+        accel = (fx, fy, fz)
+        if not s.aligned:
+            result = s.aligner.add_imu(t, gyro, accel, p)
+            if result is not None:
+                self._initialise(t, result)
+            return True
+        assert prev is not None
+        dt = t - prev
+        if dt > p.imu_max_dt_s:
+            c["imu_time_jumps"] += 1
+            s.last_time_jump_s = t
+            # Not integrated: the attitude change over the gap is unknown. Grow P for the gap.
+            self._propagate_covariance(min(dt, 5.0))
+            s.prev_dtheta = s.prev_dvel = (0.0, 0.0, 0.0)
+            return True
+        self._propagate_nominal(gyro, accel, dt)
+        if s.interval_s >= self.coeffs.filter_period_s - 1e-6:
+            self._filter_step()
+        return True
+
+    def push_mag(self, t_s: float, mag: Vec3) -> bool:
+        """Body-FRD magnetic field in ``params.mag_unit``; the newest is fused at the next filter step."""
+        s = self._s
+        c = s.counters
+        try:
+            t = float(t_s)
+            scale = self.coeffs.mag_scale_to_gauss
+            m = (float(mag[0]) * scale, float(mag[1]) * scale, float(mag[2]) * scale)
+        except (TypeError, ValueError, IndexError):
+            return self._bad(c, "mag_rejected_nonfinite", t_s)
+        if not all(map(math.isfinite, (t, *m))):
+            return self._bad(c, "mag_rejected_nonfinite", t)
+        norm = math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2)
+        if norm > MAG_ABSURD_GAUSS or norm < 1e-4:
+            return self._bad(c, "mag_rejected_range", t)
+        if s.last_mag_s is not None and t <= s.last_mag_s:
+            if t < s.last_mag_s - TIME_RESET_S:
+                s.last_mag_s = None
+            else:
+                return self._bad(c, "mag_rejected_time", t)
+        s.last_mag_s = t
+        c["mag_accepted"] += 1
+        if not s.aligned:
+            s.aligner.add_mag(m)
+            return True
+        if s.pending_mag is not None:
+            c["mag_overwritten"] += 1
+        s.pending_mag = (t, m)
+        return True
+
+    def push_baro(self, t_s: float, pressure_pa: float, temperature_c: float | None = None) -> bool:
+        """Static pressure in Pa (temperature is accepted for the record; eq. 3 uses ISA)."""
+        s = self._s
+        c = s.counters
+        try:
+            t = float(t_s)
+            pressure = float(pressure_pa)
+        except (TypeError, ValueError):
+            return self._bad(c, "baro_rejected_nonfinite", t_s)
+        if not (math.isfinite(t) and math.isfinite(pressure)):
+            return self._bad(c, "baro_rejected_nonfinite", t)
+        if not BARO_MIN_PA < pressure < BARO_MAX_PA:
+            return self._bad(c, "baro_rejected_range", t)
+        if s.last_baro_s is not None and t <= s.last_baro_s:
+            if t < s.last_baro_s - TIME_RESET_S:
+                s.last_baro_s = None
+            else:
+                return self._bad(c, "baro_rejected_time", t)
+        s.last_baro_s = t
+        c["baro_accepted"] += 1
+        height = baro_model.altitude_from_pressure(pressure)
+        if not s.aligned:
+            s.aligner.add_baro(height)
+            return True
+        if s.pending_baro is not None:
+            c["baro_overwritten"] += 1
+        s.pending_baro = (t, height)
+        return True
+
+    def _bad(self, counters: dict[str, int], name: str, t: object) -> bool:
+        counters[name] += 1
+        if isinstance(t, int | float) and math.isfinite(t):
+            self._s.last_bad_input_s = float(t)
+        elif self._s.imu_time_s is not None:
+            self._s.last_bad_input_s = self._s.imu_time_s
+        return False
+
+    # ------------------------------------------------------------------ alignment
+    def _initialise(self, t: float, a: AlignmentResult) -> None:
+        s = self._s
+        p = self.params
+        x = s.nominal
+        yaw = 0.0
+        if a.mean_baro_height_m is not None:
+            x.height_m = a.mean_baro_height_m
+            s.baro_started = True
+        s.power_on_height_m = x.height_m
+        s.origin_lat_rad, s.origin_lon_rad = x.latitude_rad, x.longitude_rad
+        s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
+        q_level = euler_to_quat(a.roll_rad, a.pitch_rad, 0.0)
+        if a.mean_mag is not None:
+            corrected = _sub(a.mean_mag, x.mag_bias_gauss)
+            yaw = mag_heading.tilt_compensated_heading(corrected, a.roll_rad, a.pitch_rad) + s.declination_rad
+            assert s.mag is not None
+            if s.mag.reference_norm_gauss is None or s.mag.reference_inclination_rad is None:
+                norm, incl = mag_heading.field_norm_and_inclination(q_level, corrected)
+                if s.mag.reference_norm_gauss is None:
+                    s.mag.reference_norm_gauss = norm
+                if s.mag.reference_inclination_rad is None:
+                    s.mag.reference_inclination_rad = incl
+        x.quat_wxyz = euler_to_quat(a.roll_rad, a.pitch_rad, yaw)
+        if a.stationary:
+            earth_body = quat_rotate(_conj(x.quat_wxyz), s.earth.earth_rate_ned)
+            x.gyro_bias_rad_s = _sub(a.mean_gyro_rad_s, earth_body)
+        x.velocity_ned_m_s = (0.0, 0.0, 0.0)
+
+        cov = s.filt.covariance
+        cov[:, :] = 0.0
+        _set_diag(cov, POS, [1.0, 1.0, p.baro_noise_m**2 if s.baro_started else 100.0])
+        _set_diag(cov, VEL, [0.1**2 if a.stationary else 5.0**2] * 3)
+        _set_diag(cov, ATT, [math.radians(20.0) ** 2, math.radians(20.0) ** 2, math.pi**2])
+        bg_sigma = (
+            math.hypot(p.gyro_noise_rad_s_sqrt_hz / math.sqrt(max(a.window_s, 1e-3)), 1e-4)
+            if a.stationary
+            else p.gyro_bias_initial_sigma_rad_s
+        )
+        _set_diag(cov, GYRO_BIAS, [bg_sigma**2] * 3)
+        _set_diag(cov, ACCEL_BIAS, [p.accel_bias_initial_sigma_m_s2**2] * 3)
+        _set_diag(cov, MAG_BIAS, [p.mag_bias_initial_sigma_gauss**2] * 3)
+        s.filt.time_s = t
+        s.aligned = True
+        s.alignment = a
+        # The levelling and the heading are measurements: fusing them (residual 0 by construction)
+        # gives P the right tilt/accel-bias and heading/hard-iron correlations.
+        obs = gravity.observe(
+            x.quat_wxyz, x.accel_bias_m_s2, a.mean_accel_m_s2, s.earth.gravity_m_s2, 0.05**2
+        )
+        self._fuse_unconditionally(obs)
+        if a.mean_mag is not None:
+            obs = mag_heading.observe(
+                x.quat_wxyz, a.mean_mag, x.mag_bias_gauss, s.declination_rad, p.mag_heading_noise_rad**2
+            )
+            self._fuse_unconditionally(obs)
+
+    def _fuse_unconditionally(self, obs: Observation) -> None:
+        s, _, _ = gate(obs, self._s.filt.covariance, 1.0)
+        dx = joseph_update(self._s.filt.covariance, obs, s)
+        self._inject(dx)
+
+    # ------------------------------------------------------------------ propagation
+    def _propagate_nominal(self, gyro: Vec3, accel: Vec3, dt: float) -> None:
+        s = self._s
+        x = s.nominal
+        bg, ba = x.gyro_bias_rad_s, x.accel_bias_m_s2
+        rate = (gyro[0] - bg[0], gyro[1] - bg[1], gyro[2] - bg[2])
+        force = (accel[0] - ba[0], accel[1] - ba[1], accel[2] - ba[2])
+        assert s.earth is not None
+        s.prev_dtheta, s.prev_dvel, f_ned = propagate_nominal(
+            x, s.earth, rate, force, dt, s.prev_dtheta, s.prev_dvel
+        )
+        s.last_rate_rad_s = rate
+        s.interval_s += dt
+        s.interval_n += 1
+        a = s.interval_accel_sum
+        s.interval_accel_sum = (a[0] + accel[0], a[1] + accel[1], a[2] + accel[2])
+        fs = s.interval_fned_sum
+        s.interval_fned_sum = (fs[0] + f_ned[0] * dt, fs[1] + f_ned[1] * dt, fs[2] + f_ned[2] * dt)
+        # Yaw rate in NED for the hard-iron observability test.
+        w, qx, qy, qz = x.quat_wxyz
+        s.interval_yaw_rate_sum += (
+            2.0 * (qx * qz - w * qy) * rate[0]
+            + 2.0 * (qy * qz + w * qx) * rate[1]
+            + (1.0 - 2.0 * (qx * qx + qy * qy)) * rate[2]
+        ) * dt
+
+    def _propagate_covariance(self, dt: float, f_ned: Vec3 | None = None) -> None:
+        s = self._s
+        assert s.earth is not None
+        if f_ned is None:
+            f_ned = (0.0, 0.0, -s.earth.gravity_m_s2)
+        f = error_dynamics(s.nominal, s.earth, f_ned, self.coeffs)
+        phi = transition_matrix(f, dt, self.coeffs)
+        cov = phi @ s.filt.covariance @ phi.T
+        cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(self.params, dt)
+        s.filt.covariance = 0.5 * (cov + cov.T)
+
+    def _filter_step(self) -> None:
+        s = self._s
+        p = self.params
+        x = s.nominal
+        t = s.imu_time_s
+        assert t is not None and s.gravity is not None and s.mag is not None and s.baro is not None
+        dt = s.interval_s
+        n = s.interval_n
+        fs = s.interval_fned_sum
+        self._propagate_covariance(dt, (fs[0] / dt, fs[1] / dt, fs[2] / dt))
+        mean_accel = (s.interval_accel_sum[0] / n, s.interval_accel_sum[1] / n, s.interval_accel_sum[2] / n)
+        s.mag.update_rotation_rate(s.interval_yaw_rate_sum / dt, dt)
+        s.interval_s = 0.0
+        s.interval_n = 0
+        s.interval_accel_sum = (0.0, 0.0, 0.0)
+        s.interval_fned_sum = (0.0, 0.0, 0.0)
+        s.interval_yaw_rate_sum = 0.0
+        s.counters["filter_steps"] += 1
+        s.filt.time_s = t
+        s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
+
+        # Gravity / level.
+        status = s.status["gravity"]
+        status.active = True
+        corrected = _sub(mean_accel, x.accel_bias_m_s2)
+        reason = s.gravity.precheck(corrected, s.earth.gravity_m_s2)
+        if reason:
+            reject(status, reason)
+        else:
+            obs = gravity.observe(
+                x.quat_wxyz, x.accel_bias_m_s2, mean_accel, s.earth.gravity_m_s2, s.gravity.noise_var
+            )
+            self._gate_and_fuse(status, obs, s.gravity.gate, t)
+
+        # Magnetic heading, at the magnetometer's own rate.
+        if s.pending_mag is not None:
+            _, m = s.pending_mag
+            s.pending_mag = None
+            status = s.status["mag_heading"]
+            status.active = True
+            corrected_m = _sub(m, x.mag_bias_gauss)
+            roll, pitch, _ = quat_to_euler(x.quat_wxyz)
+            reason = s.mag.precheck(x.quat_wxyz, corrected_m, pitch)
+            if reason:
+                reject(status, reason)
+            else:
+                obs = mag_heading.observe(
+                    x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, s.mag.noise_var
+                )
+                mask = None if s.mag.bias_observable else _MASK_NO_MAG_BIAS
+                self._gate_and_fuse(status, obs, s.mag.gate, t, mask)
+
+        # Barometric height, at the baro's own rate.
+        if s.pending_baro is not None:
+            _, height = s.pending_baro
+            s.pending_baro = None
+            status = s.status["baro_height"]
+            status.active = True
+            if not s.baro_started:
+                # First baro after an unaided start: take its height rather than fuse a huge step.
+                x.height_m = height
+                s.power_on_height_m = height
+                cov = s.filt.covariance
+                cov[POS_D, :] = 0.0
+                cov[:, POS_D] = 0.0
+                cov[POS_D, POS_D] = s.baro.noise_var
+                s.baro_started = True
+                accept(status, t)
+            else:
+                obs = baro_height.observe(x.height_m, height, s.baro.noise_var)
+                self._gate_and_fuse(status, obs, s.baro.gate, t)
+
+        # Horizontal constraint: bounds P; corrects only position and velocity.
+        status = s.status["horizontal_constraint"]
+        status.active = True
+        earth = s.earth
+        offset_n = (x.latitude_rad - s.origin_lat_rad) * (earth.meridian_radius_m + x.height_m)
+        offset_e = (
+            (x.longitude_rad - s.origin_lon_rad)
+            * (earth.transverse_radius_m + x.height_m)
+            * earth.cos_latitude
+        )
+        obs = horizontal_constraint.observe(
+            x.velocity_ned_m_s[0],
+            x.velocity_ned_m_s[1],
+            offset_n,
+            offset_e,
+            p.horizontal_velocity_sigma_m_s**2,
+            p.horizontal_position_sigma_m**2,
+        )
+        sm, _, ratio = gate(obs, s.filt.covariance, 1.0)
+        record(status, obs, sm, ratio)
+        self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_HORIZONTAL))
+        accept(status, t)
+        self._check_covariance(t)
+
+    def _gate_and_fuse(
+        self,
+        status: AidStatus,
+        obs: Observation,
+        gate_rec: GateRecovery,
+        t: float,
+        mask: FloatArray | None = None,
+    ) -> bool:
+        sm, _, ratio = gate(obs, self._s.filt.covariance, gate_rec.gate_for(t))
+        record(status, obs, sm, ratio)
+        passed = ratio <= 1.0
+        gate_rec.after_gate(passed, t)
+        if not passed:
+            reject(status, "innovation gate")
+            return False
+        self._inject(joseph_update(self._s.filt.covariance, obs, sm, mask))
+        accept(status, t)
+        return True
+
+    def _inject(self, dx: FloatArray) -> None:
+        """x_nominal <- x_nominal (+) dx, then reset the error state (and rotate P for the attitude reset)."""
+        s = self._s
+        x = s.nominal
+        assert s.earth is not None
+        rm_h = s.earth.meridian_radius_m + x.height_m
+        rn_h = s.earth.transverse_radius_m + x.height_m
+        dn, de, dd = float(dx[POS.start]), float(dx[POS.start + 1]), float(dx[POS.start + 2])
+        x.latitude_rad += dn / rm_h
+        x.longitude_rad += de / (rn_h * s.earth.cos_latitude)
+        x.height_m -= dd
+        v = x.velocity_ned_m_s
+        x.velocity_ned_m_s = (
+            v[0] + float(dx[VEL.start]),
+            v[1] + float(dx[VEL.start + 1]),
+            v[2] + float(dx[VEL_D]),
+        )
+        phi = (float(dx[ATT.start]), float(dx[ATT.start + 1]), float(dx[ATT.start + 2]))
+        x.quat_wxyz = quat_normalize(quat_multiply(quat_from_rotvec(*phi), x.quat_wxyz))
+        x.gyro_bias_rad_s = _add(x.gyro_bias_rad_s, dx[GYRO_BIAS])
+        x.accel_bias_m_s2 = _add(x.accel_bias_m_s2, dx[ACCEL_BIAS])
+        x.mag_bias_gauss = _add(x.mag_bias_gauss, dx[MAG_BIAS])
+        # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).
+        if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
+            g_att = np.eye(3) + 0.5 * skew(phi)
+            cov = s.filt.covariance
+            cov[ATT, :] = g_att @ cov[ATT, :]
+            cov[:, ATT] = cov[:, ATT] @ g_att.T
+
+    def _check_covariance(self, t: float) -> None:
+        """Keep P symmetric positive definite; rebuild the diagonal if it is not (flagged)."""
+        cov = self._s.filt.covariance
+        diag = np.diag(cov)
+        if np.all(np.isfinite(cov)) and np.all(diag > 0.0):
+            return
+        self._s.counters["covariance_resets"] += 1
+        self._s.covariance_reset_s = t
+        safe = np.where(np.isfinite(diag) & (diag > 0.0), diag, 1.0)
+        self._s.filt.covariance = np.diag(safe)
+
+    # ------------------------------------------------------------------ outputs
+    def flags(self) -> HealthFlags:
+        s = self._s
+        p = self.params
+        f = HealthFlags.NONE
+        t = s.imu_time_s if s.imu_time_s is not None else 0.0
+        if not p.site_known:
+            f |= HealthFlags.SITE_UNKNOWN
+        if not s.declination_known:
+            f |= HealthFlags.HEADING_MAGNETIC
+        if t - s.last_bad_input_s < RECENT_EVENT_S:
+            f |= HealthFlags.BAD_INPUT
+        if t - s.last_time_jump_s < RECENT_EVENT_S:
+            f |= HealthFlags.TIME_JUMP
+        if t - s.last_clip_s < RECENT_EVENT_S:
+            f |= HealthFlags.IMU_CLIPPING
+        if t - s.covariance_reset_s < RECENT_EVENT_S:
+            f |= HealthFlags.COVARIANCE_RESET
+        mag_status = s.status["mag_heading"]
+        if s.last_mag_s is None or t - s.last_mag_s > 2.0:
+            f |= HealthFlags.NO_MAG
+        if s.last_baro_s is None or t - s.last_baro_s > p.baro_timeout_s:
+            f |= HealthFlags.NO_BARO
+        if not s.aligned:
+            return f | HealthFlags.ALIGNING
+        if s.alignment is not None and not s.alignment.stationary:
+            f |= HealthFlags.ALIGNED_IN_MOTION
+        sig_roll, sig_pitch, sig_yaw = self._attitude_sigmas()
+        if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad:
+            f |= HealthFlags.ATTITUDE_VALID
+        if sig_yaw < p.heading_valid_sigma_rad and mag_status.time_last_fused_s is not None:
+            f |= HealthFlags.HEADING_VALID
+        if mag_status.time_last_fused_s is None or t - mag_status.time_last_fused_s > 5.0:
+            f |= HealthFlags.HEADING_GYRO_ONLY
+        if mag_status.rejected and mag_status.reject_reason != "pitch too steep for heading":
+            f |= HealthFlags.MAG_DISTURBED
+        if s.status["gravity"].rejected:
+            f |= HealthFlags.ACCEL_DYNAMIC
+        if s.mag is not None and s.mag.bias_observable and mag_status.fused:
+            f |= HealthFlags.MAG_BIAS_LEARNING
+        baro_status = s.status["baro_height"]
+        if (
+            baro_status.time_last_fused_s is not None
+            and t - baro_status.time_last_fused_s <= p.baro_timeout_s
+        ):
+            f |= HealthFlags.ALTITUDE_VALID
+        return f
+
+    def _attitude_sigmas(self) -> tuple[float, float, float]:
+        cov = self._s.filt.covariance[ATT, ATT]
+        _, pitch, yaw = quat_to_euler(self._s.nominal.quat_wxyz)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        fwd = np.array([cy, sy, 0.0])
+        right = np.array([-sy, cy, 0.0])
+        tp = math.tan(max(-1.4, min(1.4, pitch)))
+        yaw_row = np.array([tp * cy, tp * sy, 1.0])
+        return (
+            math.sqrt(max(float(fwd @ cov @ fwd), 0.0)),
+            math.sqrt(max(float(right @ cov @ right), 0.0)),
+            math.sqrt(max(float(yaw_row @ cov @ yaw_row), 0.0)),
+        )
+
+    def output(self, with_aid_status: bool = True) -> EstimatorOutput:
+        """The current solution. ``with_aid_status=False`` skips copying the per-aid records (faster)."""
+        s = self._s
+        x = s.nominal
+        cov = s.filt.covariance
+        sig_roll, sig_pitch, sig_yaw = self._attitude_sigmas() if s.aligned else (math.pi,) * 3
+        return EstimatorOutput(
+            time_s=s.imu_time_s if s.imu_time_s is not None else 0.0,
+            quaternion_wxyz=x.quat_wxyz,
+            euler_rad=quat_to_euler(x.quat_wxyz),
+            angular_rate_rad_s=s.last_rate_rad_s,
+            altitude_amsl_m=x.height_m,
+            altitude_relative_m=x.height_m - s.power_on_height_m,
+            climb_rate_m_s=-x.velocity_ned_m_s[2],
+            velocity_ned_m_s=x.velocity_ned_m_s,
+            gyro_bias_rad_s=x.gyro_bias_rad_s,
+            accel_bias_m_s2=x.accel_bias_m_s2,
+            mag_bias_gauss=x.mag_bias_gauss,
+            sigma_roll_rad=sig_roll,
+            sigma_pitch_rad=sig_pitch,
+            sigma_yaw_rad=sig_yaw,
+            sigma_altitude_m=math.sqrt(max(float(cov[POS_D, POS_D]), 0.0)) if s.aligned else math.inf,
+            sigma_climb_rate_m_s=math.sqrt(max(float(cov[VEL_D, VEL_D]), 0.0)) if s.aligned else math.inf,
+            flags=self.flags(),
+            aid_status={k: copy.copy(v) for k, v in s.status.items()} if with_aid_status else {},
+        )
+
+
+def _mask(keep: list[slice]) -> FloatArray:
+    m = np.zeros(ERROR_STATE_SIZE)
+    for sl in keep:
+        m[sl] = 1.0
+    return m
+
+
+_MASK_NO_MAG_BIAS = _mask([slice(0, MAG_BIAS.start)])
+_MASK_HORIZONTAL = _mask([horizontal_constraint.CORRECTABLE])
+
+
+def _sub(a: Vec3, b: Vec3) -> Vec3:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _add(a: Vec3, d: FloatArray) -> Vec3:
+    return (a[0] + float(d[0]), a[1] + float(d[1]), a[2] + float(d[2]))
+
+
+def _conj(q: Quat) -> Quat:
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def _set_diag(cov: FloatArray, block: slice, values: list[float]) -> None:
+    for i, v in enumerate(values):
+        cov[block.start + i, block.start + i] = v

@@ -1,0 +1,114 @@
+"""One gate and one status record for every measurement, and the Joseph-form update.
+
+Test ratio (per component) = innovation^2 / (gate^2 * S): above 1 the sample is rejected
+(PX4 EKF2's EstimatorAidSource convention), so the same number reads the same for every aid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mav_ahrs.core.rotation import FloatArray
+from mav_ahrs.core.state import ERROR_STATE_SIZE
+
+
+@dataclass(slots=True)
+class AidStatus:
+    """Status of one aid source after its latest observation."""
+
+    name: str
+    innovation: tuple[float, ...] = ()
+    innovation_variance: tuple[float, ...] = ()
+    test_ratio: float = 0.0
+    fused: bool = False
+    rejected: bool = False
+    reject_reason: str = ""
+    time_last_fused_s: float | None = None
+    fused_count: int = 0
+    rejected_count: int = 0
+    active: bool = False
+    """Control has started this source (data present and usable)."""
+
+
+@dataclass(slots=True)
+class Observation:
+    """A linearised measurement: residual = z - h(x_nominal) ~ H dx + noise(R)."""
+
+    residual: FloatArray
+    jacobian: FloatArray  # (m, ERROR_STATE_SIZE)
+    noise_variance: FloatArray  # (m,) diagonal R
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def gate(obs: Observation, covariance: FloatArray, gate_sigma: float) -> tuple[FloatArray, FloatArray, float]:
+    """Innovation covariance S, per-component test ratios and their max."""
+    h = obs.jacobian
+    s = h @ covariance @ h.T + np.diag(obs.noise_variance)
+    ratios = obs.residual**2 / (gate_sigma * gate_sigma * np.diag(s))
+    return s, ratios, float(np.max(ratios))
+
+
+def record(status: AidStatus, obs: Observation, s: FloatArray, test_ratio: float) -> None:
+    status.innovation = tuple(float(v) for v in obs.residual)
+    status.innovation_variance = tuple(float(v) for v in np.diag(s))
+    status.test_ratio = test_ratio
+
+
+def reject(status: AidStatus, reason: str) -> None:
+    status.fused = False
+    status.rejected = True
+    status.reject_reason = reason
+    status.rejected_count += 1
+
+
+def joseph_update(
+    covariance: FloatArray,
+    obs: Observation,
+    s: FloatArray,
+    gain_mask: FloatArray | None = None,
+) -> FloatArray:
+    """Kalman update of ``covariance`` in place (Joseph form); returns the error-state estimate dx.
+
+    ``gain_mask`` (0/1 per state) zeroes the gain rows of states that must not learn from this
+    measurement (unobservable now). The Joseph form keeps P correct for such a suboptimal gain.
+    """
+    h = obs.jacobian
+    ph_t = covariance @ h.T
+    gain = np.linalg.solve(s, ph_t.T).T  # K = P H^T S^-1 (S symmetric)
+    if gain_mask is not None:
+        gain *= gain_mask[:, None]
+    i_kh = np.eye(ERROR_STATE_SIZE) - gain @ h
+    new_p = i_kh @ covariance @ i_kh.T + (gain * obs.noise_variance) @ gain.T
+    covariance[:, :] = 0.5 * (new_p + new_p.T)
+    dx: FloatArray = gain @ obs.residual
+    return dx
+
+
+def accept(status: AidStatus, time_s: float) -> None:
+    status.fused = True
+    status.rejected = False
+    status.reject_reason = ""
+    status.time_last_fused_s = time_s
+    status.fused_count += 1
+
+
+class GateRecovery:
+    """Opens a gate once rejections have lasted ``recovery_s``: the state, not the sensor, is wrong."""
+
+    def __init__(self, gate_sigma: float, recovery_s: float) -> None:
+        self.gate_sigma = gate_sigma
+        self.recovery_s = recovery_s
+        self.first_reject_s: float | None = None
+
+    def gate_for(self, time_s: float) -> float:
+        if self.first_reject_s is not None and time_s - self.first_reject_s > self.recovery_s:
+            return float("inf")
+        return self.gate_sigma
+
+    def after_gate(self, passed: bool, time_s: float) -> None:
+        if passed:
+            self.first_reject_s = None
+        elif self.first_reject_s is None:
+            self.first_reject_s = time_s

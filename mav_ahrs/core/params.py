@@ -1,0 +1,245 @@
+"""Estimator parameters: every tunable, its unit, default and effect, documented where it is defined.
+
+Params are what a user sets; :class:`Coefficients` are derived from them once; the mutable
+filter state lives in :mod:`mav_ahrs.core.state`. Defaults suit a typical low-cost MEMS IMU
+(MPU-6000 / ICM-20602 class), a consumer magnetometer and an MS5611-class barometer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Literal
+
+MagUnit = Literal["gauss", "milligauss", "tesla", "microtesla", "nanotesla"]
+MAG_UNIT_TO_GAUSS: dict[str, float] = {
+    "gauss": 1.0,
+    "milligauss": 1e-3,
+    "tesla": 1e4,
+    "microtesla": 1e-2,
+    "nanotesla": 1e-5,
+}
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Tunables of the estimator. All are SI unless the name says otherwise."""
+
+    # --- Site (gravity, earth rate, declination). None = unknown. --------------------------
+    latitude_deg: float | None = None
+    """Geodetic latitude. Unknown: earth rate is not modelled (the gyro-bias states absorb it),
+    normal gravity is taken at 45 deg (within 0.03 m/s^2 anywhere) and SITE_UNKNOWN is set."""
+    longitude_deg: float | None = None
+    """Longitude, used with latitude for the WMM declination and field reference."""
+    altitude_m: float | None = None
+    """Site height above mean sea level. Used until the barometer gives height."""
+    declination_deg: float | None = None
+    """Magnetic declination, east positive. Overrides the WMM value. Unknown and no site:
+    heading is magnetic and the HEADING_MAGNETIC flag is set."""
+    decimal_year: float = 2027.0
+    """Date for the World Magnetic Model (the core has no clock)."""
+
+    # --- Inertial sensor noise and bias models (eqs. 1-2: first-order Gauss-Markov) ---------
+    gyro_noise_rad_s_sqrt_hz: float = 1.5e-4
+    """Gyro white-noise density (angle random walk). 1.5e-4 rad/s/sqrt(Hz) = 0.0086 deg/s/sqrt(Hz)."""
+    accel_noise_m_s2_sqrt_hz: float = 2.5e-3
+    """Accelerometer white-noise density (velocity random walk), about 250 ug/sqrt(Hz)."""
+    gyro_bias_tau_s: Vec3 = (200.0, 200.0, 200.0)
+    """Gauss-Markov correlation time of the gyro bias, per axis."""
+    gyro_bias_sigma_rad_s: Vec3 = (3.5e-4, 3.5e-4, 3.5e-4)
+    """Steady-state sigma of the Gauss-Markov gyro bias, per axis (0.02 deg/s)."""
+    accel_bias_tau_s: Vec3 = (300.0, 300.0, 300.0)
+    """Gauss-Markov correlation time of the accelerometer bias, per axis."""
+    accel_bias_sigma_m_s2: Vec3 = (0.05, 0.05, 0.05)
+    """Steady-state sigma of the Gauss-Markov accelerometer bias, per axis (5 mg)."""
+    gyro_bias_initial_sigma_rad_s: float = 0.01
+    """Initial gyro-bias uncertainty when alignment could not average a stationary gyro."""
+    accel_bias_initial_sigma_m_s2: float = 0.4
+    """Initial accelerometer-bias uncertainty (turn-on bias of an uncalibrated part, ~40 mg)."""
+
+    # --- Multi-rate -------------------------------------------------------------------------
+    filter_rate_hz: float = 50.0
+    """Covariance propagation and measurement-update rate. The nominal state propagates on
+    every IMU sample; a lower rate costs less CPU and loses little on a MEMS IMU."""
+
+    # --- Power-on alignment -----------------------------------------------------------------
+    alignment_duration_s: float = 2.0
+    """Stationary window averaged for coarse levelling, heading and the initial gyro bias."""
+    alignment_timeout_s: float = 15.0
+    """If the vehicle never stays still this long, align in motion (flag ALIGNED_IN_MOTION)."""
+    alignment_gyro_std_max_rad_s: float = 0.02
+    """Max gyro standard deviation in the window for it to count as stationary."""
+    alignment_accel_std_max_m_s2: float = 0.3
+    """Max accelerometer standard deviation in the window for it to count as stationary."""
+
+    # --- Gravity / level aid ----------------------------------------------------------------
+    gravity_noise_m_s2: float = 0.6
+    """1-sigma noise of the gravity observation: sensor noise plus unmodelled vehicle acceleration."""
+    gravity_norm_tolerance_m_s2: float = 0.8
+    """Reject the observation when | |f| - g | exceeds this: the vehicle is accelerating."""
+    gravity_gate_sigma: float = 3.0
+    """Innovation gate in sigmas."""
+    gravity_recovery_s: float = 10.0
+    """After this long gate-rejected while |f| is near g, trust gravity again (recovers a bad tilt)."""
+
+    # --- Magnetic heading aid (eq. 4) -------------------------------------------------------
+    mag_unit: MagUnit = "gauss"
+    """Unit of the values given to push_mag."""
+    mag_heading_noise_rad: float = 0.05
+    """1-sigma noise of the tilt-compensated magnetic heading (about 3 deg)."""
+    mag_gate_sigma: float = 3.0
+    """Innovation gate for the magnetic heading, in sigmas."""
+    mag_norm_tolerance: float = 0.15
+    """Reject the magnetometer when its field norm differs from the reference by more than this fraction."""
+    mag_inclination_tolerance_deg: float = 8.0
+    """Reject the magnetometer when its inclination differs from the reference by more than this."""
+    mag_bias_initial_gauss: Vec3 = (0.0, 0.0, 0.0)
+    """Hard-iron offset seed (from a factory calibration), body frame, gauss."""
+    mag_bias_initial_sigma_gauss: float = 0.1
+    """Uncertainty of that seed. 0.1 G covers an uncalibrated small airframe."""
+    mag_bias_noise_gauss_sqrt_s: float = 1.0e-5
+    """Random-walk noise of the hard-iron states (slow drift from current and temperature)."""
+    mag_bias_learn_min_rate_rad_s: float = 0.1
+    """Hard-iron states learn only while the low-passed rotation rate exceeds this (observability)."""
+    mag_field_gauss: float | None = None
+    """Reference field strength. None: WMM from the site, else measured at alignment."""
+    mag_inclination_deg: float | None = None
+    """Reference inclination (dip), down positive. None: WMM from the site, else measured at alignment."""
+
+    # --- Barometric height aid (eq. 3) ------------------------------------------------------
+    baro_noise_m: float = 0.4
+    """1-sigma noise of barometric height."""
+    baro_gate_sigma: float = 5.0
+    """Innovation gate for barometric height, in sigmas."""
+    baro_timeout_s: float = 1.0
+    """Altitude is flagged invalid when no baro sample was fused for this long."""
+
+    # --- Horizontal channel constraint (no GNSS) --------------------------------------------
+    horizontal_velocity_sigma_m_s: float = 5.0
+    """Weak zero-horizontal-velocity pseudo-measurement: bounds the velocity covariance."""
+    horizontal_position_sigma_m: float = 500.0
+    """Weak position-hold pseudo-measurement: bounds the horizontal position covariance."""
+
+    # --- Input checks -----------------------------------------------------------------------
+    imu_max_dt_s: float = 0.1
+    """A gap between IMU samples longer than this is a time jump: not integrated, flagged."""
+    gyro_range_rad_s: float = math.radians(2000.0)
+    """Gyro full scale; samples at or beyond it are flagged as clipped."""
+    accel_range_m_s2: float = 16.0 * 9.80665
+    """Accelerometer full scale; samples at or beyond it are flagged as clipped."""
+
+    # --- Validity thresholds ----------------------------------------------------------------
+    attitude_valid_sigma_rad: float = math.radians(5.0)
+    """Roll/pitch are valid only while their 1-sigma is below this."""
+    heading_valid_sigma_rad: float = math.radians(15.0)
+    """Heading is valid only while its 1-sigma is below this."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "mag_unit":
+                if value not in MAG_UNIT_TO_GAUSS:
+                    raise ValueError(f"mag_unit: {value!r} is not one of {sorted(MAG_UNIT_TO_GAUSS)}")
+                continue
+            values = value if isinstance(value, tuple) else (value,)
+            if isinstance(value, tuple) and len(value) != 3:
+                raise ValueError(f"{f.name}: expected 3 values (x, y, z), got {len(value)}")
+            for v in values:
+                if v is None:
+                    continue
+                if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+                    raise ValueError(f"{f.name}: {value!r} is not a finite number")
+        _require_positive(
+            self,
+            [
+                "gyro_noise_rad_s_sqrt_hz",
+                "accel_noise_m_s2_sqrt_hz",
+                "gyro_bias_tau_s",
+                "gyro_bias_sigma_rad_s",
+                "accel_bias_tau_s",
+                "accel_bias_sigma_m_s2",
+                "gyro_bias_initial_sigma_rad_s",
+                "accel_bias_initial_sigma_m_s2",
+                "filter_rate_hz",
+                "alignment_duration_s",
+                "alignment_timeout_s",
+                "alignment_gyro_std_max_rad_s",
+                "alignment_accel_std_max_m_s2",
+                "gravity_noise_m_s2",
+                "gravity_norm_tolerance_m_s2",
+                "gravity_gate_sigma",
+                "gravity_recovery_s",
+                "mag_heading_noise_rad",
+                "mag_gate_sigma",
+                "mag_norm_tolerance",
+                "mag_inclination_tolerance_deg",
+                "mag_bias_initial_sigma_gauss",
+                "mag_bias_noise_gauss_sqrt_s",
+                "baro_noise_m",
+                "baro_gate_sigma",
+                "baro_timeout_s",
+                "horizontal_velocity_sigma_m_s",
+                "horizontal_position_sigma_m",
+                "imu_max_dt_s",
+                "gyro_range_rad_s",
+                "accel_range_m_s2",
+                "attitude_valid_sigma_rad",
+                "heading_valid_sigma_rad",
+            ],
+        )
+        if self.mag_bias_learn_min_rate_rad_s < 0:
+            raise ValueError("mag_bias_learn_min_rate_rad_s: must be >= 0")
+        if self.latitude_deg is not None and not -90.0 <= self.latitude_deg <= 90.0:
+            raise ValueError(f"latitude_deg: {self.latitude_deg} is outside [-90, 90]")
+        if self.longitude_deg is not None and not -180.0 <= self.longitude_deg <= 360.0:
+            raise ValueError(f"longitude_deg: {self.longitude_deg} is outside [-180, 360]")
+        if self.mag_field_gauss is not None and self.mag_field_gauss <= 0:
+            raise ValueError("mag_field_gauss: must be > 0")
+        if self.mag_inclination_deg is not None and not -90.0 <= self.mag_inclination_deg <= 90.0:
+            raise ValueError("mag_inclination_deg: must be within [-90, 90]")
+        if self.alignment_timeout_s < self.alignment_duration_s:
+            raise ValueError("alignment_timeout_s: must be >= alignment_duration_s")
+
+    @property
+    def mag_scale_to_gauss(self) -> float:
+        return MAG_UNIT_TO_GAUSS[self.mag_unit]
+
+    @property
+    def site_known(self) -> bool:
+        return self.latitude_deg is not None
+
+
+def _require_positive(params: EstimatorParams, names: list[str]) -> None:
+    for name in names:
+        value = getattr(params, name)
+        values = value if isinstance(value, tuple) else (value,)
+        if any(v <= 0 for v in values):
+            raise ValueError(f"{name}: {value!r} must be > 0")
+
+
+@dataclass(frozen=True)
+class Coefficients:
+    """Quantities derived once from the params (VQF's params / coefficients / state split)."""
+
+    filter_period_s: float
+    gyro_bias_inv_tau: Vec3
+    accel_bias_inv_tau: Vec3
+    mag_scale_to_gauss: float
+    latitude_rad: float
+    earth_rate_enabled: bool
+
+    @staticmethod
+    def from_params(p: EstimatorParams) -> Coefficients:
+        def inv(t: Vec3) -> Vec3:
+            return (1.0 / t[0], 1.0 / t[1], 1.0 / t[2])
+
+        return Coefficients(
+            filter_period_s=1.0 / p.filter_rate_hz,
+            gyro_bias_inv_tau=inv(p.gyro_bias_tau_s),
+            accel_bias_inv_tau=inv(p.accel_bias_tau_s),
+            mag_scale_to_gauss=p.mag_scale_to_gauss,
+            latitude_rad=math.radians(p.latitude_deg) if p.latitude_deg is not None else math.radians(45.0),
+            earth_rate_enabled=p.site_known,
+        )

@@ -1,0 +1,70 @@
+"""The error-state layout (one table, named slices) and the nominal state.
+
+Error state (18): position error in NED metres, velocity error, attitude error phi (NED rotation
+vector, C_true = Exp(phi) C_nominal), gyro bias error, accelerometer bias error, magnetometer
+hard-iron error. Slices are generated from ``ERROR_STATE_LAYOUT``; never index P by bare numbers.
+
+There is no barometer-offset state: without GNSS the absolute height is *defined* by the baro,
+so a baro offset would be unobservable and only inflate the covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mav_ahrs.core.rotation import FloatArray, Quat, Vec3
+
+ERROR_STATE_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("position_ned_m", 3),
+    ("velocity_ned_m_s", 3),
+    ("attitude_rad", 3),
+    ("gyro_bias_rad_s", 3),
+    ("accel_bias_m_s2", 3),
+    ("mag_bias_gauss", 3),
+)
+
+
+def _slices() -> dict[str, slice]:
+    out: dict[str, slice] = {}
+    start = 0
+    for name, size in ERROR_STATE_LAYOUT:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+SLICES = _slices()
+POS = SLICES["position_ned_m"]
+VEL = SLICES["velocity_ned_m_s"]
+ATT = SLICES["attitude_rad"]
+GYRO_BIAS = SLICES["gyro_bias_rad_s"]
+ACCEL_BIAS = SLICES["accel_bias_m_s2"]
+MAG_BIAS = SLICES["mag_bias_gauss"]
+ERROR_STATE_SIZE = MAG_BIAS.stop
+# Scalar indices used by the outputs.
+POS_D = POS.start + 2
+VEL_D = VEL.start + 2
+
+
+@dataclass(slots=True)
+class NominalState:
+    """Whole-valued navigation state, propagated on every IMU sample."""
+
+    latitude_rad: float = 0.0
+    longitude_rad: float = 0.0
+    height_m: float = 0.0
+    velocity_ned_m_s: Vec3 = (0.0, 0.0, 0.0)
+    quat_wxyz: Quat = (1.0, 0.0, 0.0, 0.0)
+    gyro_bias_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    accel_bias_m_s2: Vec3 = (0.0, 0.0, 0.0)
+    mag_bias_gauss: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(slots=True)
+class FilterState:
+    """Covariance and the time of the nominal state."""
+
+    covariance: FloatArray = field(default_factory=lambda: np.zeros((ERROR_STATE_SIZE, ERROR_STATE_SIZE)))
+    time_s: float = 0.0
