@@ -7,7 +7,8 @@ and Groves ch. 5.4 write it):
 
 IMU samples are mean rates over (t_{k-1}, t_k]. Attitude uses the two-sample coning correction
 alpha_k + alpha_{k-1} x alpha_k / 12 (Savage; Titterton & Weston 11.2), velocity the rotation and
-sculling corrections, so a variable sample interval is handled sample by sample.
+sculling corrections and the NED frame's own rotation over the interval (Savage, *Strapdown
+Analytics*, 7.2), so a variable sample interval is handled sample by sample.
 """
 
 from __future__ import annotations
@@ -62,6 +63,13 @@ def propagate_nominal(
     cor_n = cy * vd - cz * ve
     cor_e = cz * vn - cx * vd
     cor_d = cx * ve - cy * vn
+    # The NED frame rotates by zeta = w_in dt during the interval: Delta v^n = (I - [zeta x]/2) C Delta v^b.
+    zn, ze, zd = (wie_n + wen_n) * dt_s, wen_e * dt_s, (wie_d + wen_d) * dt_s
+    dvn, dve, dvd = (
+        dvn - 0.5 * (ze * dvd - zd * dve),
+        dve - 0.5 * (zd * dvn - zn * dvd),
+        dvd - 0.5 * (zn * dve - ze * dvn),
+    )
     new_vn = vn + dvn - cor_n * dt_s
     new_ve = ve + dve - cor_e * dt_s
     new_vd = vd + dvd + (earth.gravity_m_s2 - cor_d) * dt_s

@@ -1,0 +1,299 @@
+"""F and every H against finite differences of the nonlinear models, and Gauss-Markov against its closed form.
+
+The nonlinear continuous dynamics here are written out afresh from the paper's eq. 5 (not taken
+from mav_ahrs.core.strapdown), and the error is defined independently as x_true (-) x_nominal.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mav_ahrs.core import earth as E
+from mav_ahrs.core.aid_sources import baro_height, gravity, horizontal_constraint, mag_heading
+from mav_ahrs.core.error_model import (
+    error_dynamics,
+    gauss_markov_discrete,
+    process_noise_diagonal,
+    transition_matrix,
+)
+from mav_ahrs.core.params import Coefficients, EstimatorParams
+from mav_ahrs.core.state import ERROR_STATE_SIZE, SLICES, NominalState
+
+PARAMS = EstimatorParams(latitude_deg=40.0, longitude_deg=-105.0, gyro_bias_tau_s=(150.0, 200.0, 250.0))
+COEFFS = Coefficients.from_params(PARAMS)
+GYRO_MEAS = np.array([0.3, -0.2, 0.5])
+ACCEL_MEAS = np.array([1.2, -0.8, -9.6])
+
+
+def qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = p
+    w2, x2, y2, z2 = q
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+def qexp(v: np.ndarray) -> np.ndarray:
+    a = np.linalg.norm(v)
+    if a < 1e-15:
+        return np.array([1.0, *(0.5 * v)])
+    return np.array([math.cos(a / 2), *(math.sin(a / 2) * v / a)])
+
+
+def qlog(q: np.ndarray) -> np.ndarray:
+    q = q if q[0] >= 0 else -q
+    s = np.linalg.norm(q[1:])
+    if s < 1e-15:
+        return 2.0 * q[1:]
+    return 2.0 * math.atan2(s, q[0]) * q[1:] / s
+
+
+def dcm(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# Whole state as a dict of numpy arrays: lat, lon, h, v(3), q(4), bg(3), ba(3), bm(3).
+def nominal() -> dict[str, np.ndarray]:
+    q = qexp(np.array([0.3, -0.4, 2.0]))
+    return {
+        "pos": np.array([math.radians(40.0), math.radians(-105.0), 1600.0]),
+        "v": np.array([14.0, -9.0, 1.5]),
+        "q": q,
+        "bg": np.array([0.01, -0.02, 0.005]),
+        "ba": np.array([0.1, 0.05, -0.2]),
+        "bm": np.array([0.05, -0.03, 0.02]),
+    }
+
+
+def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Eq. 5 with Gauss-Markov biases (eqs. 1-2), written from scratch."""
+    lat, _, h = x["pos"]
+    vn, ve, vd = x["v"]
+    rm, rn = E.radii_of_curvature(lat)
+    w_ie = E.EARTH_RATE_RAD_S * np.array([math.cos(lat), 0.0, -math.sin(lat)])
+    w_en = np.array([ve / (rn + h), -vn / (rm + h), -ve * math.tan(lat) / (rn + h)])
+    c = dcm(x["q"])
+    f_b = ACCEL_MEAS - x["ba"]
+    w_ib = GYRO_MEAS - x["bg"]
+    g = np.array([0.0, 0.0, E.normal_gravity(lat, h)])
+    v_dot = c @ f_b - np.cross(2 * w_ie + w_en, x["v"]) + g
+    pos_dot = np.array([vn / (rm + h), ve / ((rn + h) * math.cos(lat)), -vd])
+    q_dot = 0.5 * qmul(x["q"], np.array([0.0, *w_ib])) - 0.5 * qmul(np.array([0.0, *(w_ie + w_en)]), x["q"])
+    return {
+        "pos": pos_dot,
+        "v": v_dot,
+        "q": q_dot,
+        "bg": -x["bg"] * np.asarray(COEFFS.gyro_bias_inv_tau),
+        "ba": -x["ba"] * np.asarray(COEFFS.accel_bias_inv_tau),
+        "bm": np.zeros(3),
+    }
+
+
+def inject(x: dict[str, np.ndarray], dx: np.ndarray) -> dict[str, np.ndarray]:
+    lat, lon, h = x["pos"]
+    rm, rn = E.radii_of_curvature(lat)
+    p = SLICES["position_ned_m"]
+    y = {k: v.copy() for k, v in x.items()}
+    y["pos"] = np.array(
+        [
+            lat + dx[p.start] / (rm + h),
+            lon + dx[p.start + 1] / ((rn + h) * math.cos(lat)),
+            h - dx[p.start + 2],
+        ]
+    )
+    y["v"] = x["v"] + dx[SLICES["velocity_ned_m_s"]]
+    y["q"] = qmul(qexp(dx[SLICES["attitude_rad"]]), x["q"])
+    y["bg"] = x["bg"] + dx[SLICES["gyro_bias_rad_s"]]
+    y["ba"] = x["ba"] + dx[SLICES["accel_bias_m_s2"]]
+    y["bm"] = x["bm"] + dx[SLICES["mag_bias_gauss"]]
+    return y
+
+
+def difference(xt: dict[str, np.ndarray], xn: dict[str, np.ndarray]) -> np.ndarray:
+    lat, _, h = xn["pos"]
+    rm, rn = E.radii_of_curvature(lat)
+    d = np.zeros(ERROR_STATE_SIZE)
+    p = SLICES["position_ned_m"]
+    d[p.start] = (xt["pos"][0] - lat) * (rm + h)
+    d[p.start + 1] = (xt["pos"][1] - xn["pos"][1]) * (rn + h) * math.cos(lat)
+    d[p.start + 2] = -(xt["pos"][2] - h)
+    d[SLICES["velocity_ned_m_s"]] = xt["v"] - xn["v"]
+    d[SLICES["attitude_rad"]] = qlog(qmul(xt["q"], xn["q"] * np.array([1, -1, -1, -1])))
+    d[SLICES["gyro_bias_rad_s"]] = xt["bg"] - xn["bg"]
+    d[SLICES["accel_bias_m_s2"]] = xt["ba"] - xn["ba"]
+    d[SLICES["mag_bias_gauss"]] = xt["bm"] - xn["bm"]
+    return d
+
+
+def step(x: dict[str, np.ndarray], h: float) -> dict[str, np.ndarray]:
+    d = derivative(x)
+    y = {k: x[k] + h * d[k] for k in x}
+    y["q"] = y["q"] / np.linalg.norm(y["q"])
+    return y
+
+
+def error_rate(dx0: np.ndarray) -> np.ndarray:
+    """d/dt of (x_true (-) x_nominal) at t = 0, by a central difference in time.
+
+    Position changes by ~1e-6 rad/s: a long step resolves it above float rounding of lat/lon,
+    while the fast attitude and velocity rows need a short one.
+    """
+    xn = nominal()
+    xt = inject(xn, dx0)
+    rates = []
+    for h in (1e-4, 10.0):
+        rates.append(
+            (difference(step(xt, h), step(xn, h)) - difference(step(xt, -h), step(xn, -h))) / (2 * h)
+        )
+    out = rates[0]
+    out[SLICES["position_ned_m"]] = rates[1][SLICES["position_ned_m"]]
+    return out
+
+
+def as_nominal_state(x: dict[str, np.ndarray]) -> NominalState:
+    return NominalState(
+        latitude_rad=float(x["pos"][0]),
+        longitude_rad=float(x["pos"][1]),
+        height_m=float(x["pos"][2]),
+        velocity_ned_m_s=tuple(x["v"]),
+        quat_wxyz=tuple(x["q"]),
+        gyro_bias_rad_s=tuple(x["bg"]),
+        accel_bias_m_s2=tuple(x["ba"]),
+        mag_bias_gauss=tuple(x["bm"]),
+    )
+
+
+def test_error_dynamics_matches_finite_differences() -> None:
+    # GIVEN a moving, rotating nominal state at 40 deg latitude
+    xn = nominal()
+    state = as_nominal_state(xn)
+    earth = E.local_earth(state.latitude_rad, state.height_m)
+    f_ned = dcm(xn["q"]) @ (ACCEL_MEAS - xn["ba"])
+    # WHEN F is evaluated analytically and by perturbing the nonlinear model
+    f_analytic = error_dynamics(state, earth, tuple(f_ned), COEFFS)
+    eps = np.array([100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] * 3)
+    f_numeric = np.zeros_like(f_analytic)
+    for i in range(ERROR_STATE_SIZE):
+        e = np.zeros(ERROR_STATE_SIZE)
+        e[i] = eps[i]
+        f_numeric[:, i] = (error_rate(e) - error_rate(-e)) / (2 * eps[i])
+    # THEN every entry agrees to 0.1 %, with an absolute floor of 1e-8 for rounding in the
+    # differences (the neglected dR/dlat terms are ~1e-12)
+    excess = np.abs(f_analytic - f_numeric) - (1e-3 * np.abs(f_numeric) + 1e-8)
+    assert excess.max() <= 0.0, np.unravel_index(np.argmax(excess), excess.shape)
+    # and the physically important couplings are really there (not both zero)
+    v, a = SLICES["velocity_ned_m_s"], SLICES["attitude_rad"]
+    assert np.abs(f_analytic[v, a]).max() > 5.0  # specific-force coupling ~ g
+    # and a height error feeds a vertical-velocity error of the same sign: the unstable vertical channel
+    assert f_analytic[v.start + 2, SLICES["position_ned_m"].start + 2] > 3e-6
+
+
+def residual_fd(residual_fn, x: dict[str, np.ndarray]) -> np.ndarray:
+    """-d residual / d dx by central differences (residual = z - h(x) ~ r0 - H dx)."""
+    r0 = np.atleast_1d(residual_fn(x))
+    jac = np.zeros((r0.size, ERROR_STATE_SIZE))
+    for i in range(ERROR_STATE_SIZE):
+        e = np.zeros(ERROR_STATE_SIZE)
+        # Metres of position must move lat/lon well above their rounding.
+        eps = 1e-2 if i < SLICES["velocity_ned_m_s"].start else 1e-6
+        e[i] = eps
+        jac[:, i] = -(
+            np.atleast_1d(residual_fn(inject(x, e))) - np.atleast_1d(residual_fn(inject(x, -e)))
+        ) / (2 * eps)
+    return jac
+
+
+def test_gravity_jacobian() -> None:
+    x = nominal()
+    g = 9.79
+    obs = gravity.observe(tuple(x["q"]), tuple(x["ba"]), tuple(ACCEL_MEAS), g, 0.1)
+
+    def residual(y: dict[str, np.ndarray]) -> np.ndarray:
+        return ACCEL_MEAS - y["ba"] + dcm(y["q"]).T @ np.array([0.0, 0.0, g])
+
+    np.testing.assert_allclose(obs.residual, residual(x), atol=1e-12)
+    np.testing.assert_allclose(obs.jacobian, residual_fd(residual, x), atol=1e-6)
+    # Gravity cannot see yaw.
+    assert np.allclose(obs.jacobian[:, SLICES["attitude_rad"].start + 2], 0.0)
+
+
+def euler(q: np.ndarray) -> tuple[float, float, float]:
+    c = dcm(q)
+    return math.atan2(c[2, 1], c[2, 2]), -math.asin(c[2, 0]), math.atan2(c[1, 0], c[0, 0])
+
+
+def test_mag_heading_jacobian() -> None:
+    x = nominal()
+    mag = np.array([0.18, -0.07, 0.41])
+    declination = math.radians(8.0)
+    obs = mag_heading.observe(tuple(x["q"]), tuple(mag), tuple(x["bm"]), declination, 0.01)
+    roll0, pitch0, _ = euler(x["q"])
+
+    def residual(y: dict[str, np.ndarray]) -> float:
+        # Eq. 4 with the filter's (nominal) roll and pitch held, as the measurement is formed.
+        cr, sr, cp, sp = math.cos(roll0), math.sin(roll0), math.cos(pitch0), math.sin(pitch0)
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        m_h = ry @ rx @ (mag - y["bm"])
+        psi = math.atan2(-m_h[1], m_h[0]) + declination
+        return (psi - euler(y["q"])[2] + math.pi) % (2 * math.pi) - math.pi
+
+    assert obs.residual[0] == pytest.approx(residual(x), abs=1e-12)
+    np.testing.assert_allclose(obs.jacobian, residual_fd(residual, x), atol=1e-5)
+
+
+def test_baro_and_horizontal_jacobians() -> None:
+    x = nominal()
+    obs = baro_height.observe(float(x["pos"][2]), 1601.3, 0.2)
+    np.testing.assert_allclose(obs.jacobian, residual_fd(lambda y: 1601.3 - y["pos"][2], x), atol=1e-6)
+    lat0, lon0 = x["pos"][0] - 1e-5, x["pos"][1] + 2e-5
+    rm, rn = E.radii_of_curvature(x["pos"][0])
+    h = x["pos"][2]
+
+    def residual(y: dict[str, np.ndarray]) -> np.ndarray:
+        dn = (y["pos"][0] - lat0) * (rm + h)
+        de = (y["pos"][1] - lon0) * (rn + h) * math.cos(x["pos"][0])
+        return -np.array([y["v"][0], y["v"][1], dn, de])
+
+    r = residual(x)
+    obs = horizontal_constraint.observe(x["v"][0], x["v"][1], -r[2], -r[3], 1.0, 1.0)
+    np.testing.assert_allclose(obs.residual, r)
+    np.testing.assert_allclose(obs.jacobian, residual_fd(residual, x), atol=1e-6)
+
+
+def test_gauss_markov_discretisation_matches_closed_form() -> None:
+    # GIVEN a bias with sigma and tau, starting known (variance 0)
+    sigma, tau, dt = 0.02, 120.0, 0.02
+    a, q = gauss_markov_discrete(sigma, tau, dt)
+    assert a == pytest.approx(math.exp(-dt / tau))
+    # WHEN the filter's own Phi and Q propagate the covariance for 10 minutes
+    params = EstimatorParams(gyro_bias_sigma_rad_s=(sigma,) * 3, gyro_bias_tau_s=(tau,) * 3)
+    coeffs = Coefficients.from_params(params)
+    f = np.zeros((ERROR_STATE_SIZE, ERROR_STATE_SIZE))
+    f[SLICES["gyro_bias_rad_s"], SLICES["gyro_bias_rad_s"]] = -np.eye(3) / tau
+    phi = transition_matrix(f, dt, coeffs)
+    qd = np.diag(process_noise_diagonal(params, dt))
+    p = np.zeros((ERROR_STATE_SIZE, ERROR_STATE_SIZE))
+    i = SLICES["gyro_bias_rad_s"].start
+    for k in range(1, 30001):
+        p = phi @ p @ phi.T + qd
+        if k in (100, 6000, 30000):
+            # THEN the variance follows sigma^2 (1 - exp(-2 t / tau)) exactly
+            t = k * dt
+            assert p[i, i] == pytest.approx(sigma**2 * (1 - math.exp(-2 * t / tau)), rel=1e-9)
+    assert p[i, i] == pytest.approx(sigma**2, rel=1e-3)
