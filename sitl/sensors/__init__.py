@@ -1,0 +1,1 @@
+"""Sensor error models (IMU, magnetometer, barometer, board temperature, vibration)."""
