@@ -26,6 +26,7 @@ SEGMENT_KEYS: dict[str, frozenset[str]] = {
     "accelerate": frozenset({"vn", "ve", "vd", "forward", "right"}),
     "yaw": frozenset({"delta_deg", "heading_deg"}),
     "turn": frozenset({"delta_deg"}),
+    "spin": frozenset({"rate_dps", "ramp_s"}),
     "bank_turn": frozenset({"bank_deg", "roll_s"}),
     "move": frozenset({"north_m", "east_m", "down_m", "forward_m", "right_m"}),
     "climb": frozenset({"height_m"}),

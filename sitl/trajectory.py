@@ -60,6 +60,13 @@ def _rotate_h(v: Array, ang: Array) -> Array:
     return out
 
 
+def _integrate_from_zero(tl: Array, rate: Array) -> Array:
+    """Trapezoid integral of ``rate`` (zero at tl = 0, which s7 envelopes guarantee) at each ``tl``."""
+    tt = np.concatenate([[0.0], tl])
+    rr = np.concatenate([[0.0], rate])
+    return np.cumsum(np.concatenate([[0.0], 0.5 * (rr[1:] + rr[:-1]) * np.diff(tt)]))[1:]
+
+
 def _segment_profile(
     seg: Segment, tl: Array, v0: Array, psi0: float, g: float, rng: np.random.Generator
 ) -> tuple[Array, Array]:
@@ -94,15 +101,16 @@ def _segment_profile(
         ang = math.radians(p["delta_deg"]) * s7(tau)
         psi = psi0 + ang
         vel = _rotate_h(vel, ang)
+    elif k == "spin":
+        rate = math.radians(p["rate_dps"]) * window(tl, T, p.get("ramp_s", 1.0))[0]
+        psi = psi0 + _integrate_from_zero(tl, rate)
     elif k == "bank_turn":
         speed = float(np.hypot(v0[0], v0[1]))
         if speed < 1.0:
             raise ScenarioError("bank_turn needs horizontal speed >= 1 m/s")
         bank = math.radians(p["bank_deg"]) * window(tl, T, p.get("roll_s", 2.0))[0]
         rate = g * np.tan(bank) / speed  # coordinated turn: psi_dot = g tan(phi) / V
-        tt = np.concatenate([[0.0], tl])
-        rr = np.concatenate([[0.0], rate])
-        ang = np.cumsum(np.concatenate([[0.0], 0.5 * (rr[1:] + rr[:-1]) * np.diff(tt)]))[1:]
+        ang = _integrate_from_zero(tl, rate)
         psi = psi0 + ang
         vel = _rotate_h(vel, ang)
     elif k in ("move", "climb"):
@@ -162,7 +170,7 @@ def _default_label(seg: Segment, v0: Array, hagl: float) -> str:
         if float(np.linalg.norm(v0)) < 1e-6:
             return "stationary" if hagl < 0.05 else "hover"
         return "cruise"
-    if k in ("yaw", "turn", "bank_turn"):
+    if k in ("yaw", "turn", "spin", "bank_turn"):
         return "turn"
     if k == "climb":
         return "climb" if seg.params["height_m"] > 0 else "descend"
