@@ -36,7 +36,9 @@ def normal_gravity(lat_rad: ArrayLike, h_m: ArrayLike) -> Array:
     s2 = np.sin(np.asarray(lat_rad, dtype=float)) ** 2
     h = np.asarray(h_m, dtype=float)
     g0 = GAMMA_E * (1.0 + K_SOMIGLIANA * s2) / np.sqrt(1.0 - E2 * s2)
-    return g0 * (1.0 - 2.0 / A * (1.0 + F + M_RATIO - 2.0 * F * s2) * h + 3.0 / A**2 * h * h)
+    return np.asarray(
+        g0 * (1.0 - 2.0 / A * (1.0 + F + M_RATIO - 2.0 * F * s2) * h + 3.0 / A**2 * h * h), dtype=np.float64
+    )
 
 
 def earth_rate_ned(lat_rad: ArrayLike) -> Array:

@@ -32,12 +32,12 @@ def quat_mul(p: ArrayLike, q: ArrayLike) -> Array:
 
 def quat_conj(q: ArrayLike) -> Array:
     q = np.asarray(q, dtype=float)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    return np.asarray(q * np.array([1.0, -1.0, -1.0, -1.0]), dtype=np.float64)
 
 
 def quat_normalize(q: ArrayLike) -> Array:
     q = np.asarray(q, dtype=float)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.asarray(q / np.linalg.norm(q, axis=-1, keepdims=True), dtype=np.float64)
 
 
 def quat_to_dcm(q: ArrayLike) -> Array:
@@ -139,13 +139,13 @@ def quat_to_rotvec(q: ArrayLike) -> Array:
 def rotate(q: ArrayLike, v: ArrayLike) -> Array:
     """Rotate body vector(s) ``v`` into NED with quaternion(s) ``q``."""
     c = quat_to_dcm(q)
-    return np.einsum("...ij,...j->...i", c, np.asarray(v, dtype=float))
+    return np.asarray(np.einsum("...ij,...j->...i", c, np.asarray(v, dtype=float)), dtype=np.float64)
 
 
 def rotate_inverse(q: ArrayLike, v: ArrayLike) -> Array:
     """Rotate NED vector(s) ``v`` into body axes (``C_n^b v``)."""
     c = quat_to_dcm(q)
-    return np.einsum("...ji,...j->...i", c, np.asarray(v, dtype=float))
+    return np.asarray(np.einsum("...ji,...j->...i", c, np.asarray(v, dtype=float)), dtype=np.float64)
 
 
 def make_continuous(q: ArrayLike) -> Array:
@@ -155,7 +155,7 @@ def make_continuous(q: ArrayLike) -> Array:
         return q
     dots = np.einsum("ij,ij->i", q[1:], q[:-1])
     flips = np.concatenate([[1.0], np.cumprod(np.where(dots < 0, -1.0, 1.0))])
-    return q * flips[:, None]
+    return np.asarray(q * flips[:, None], dtype=np.float64)
 
 
 def nlerp(q0: ArrayLike, q1: ArrayLike, frac: ArrayLike) -> Array:
@@ -171,4 +171,6 @@ def angle_between(a: ArrayLike, b: ArrayLike) -> Array:
     """Angle (rad) between vectors, robust near 0 and pi."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+    return np.asarray(
+        np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)), dtype=np.float64
+    )

@@ -282,7 +282,7 @@ def simulate(
         temperature_c=temp_imu,
         mag_hard_iron_gauss=mag_err.hard_iron_gauss,
         mag_soft_iron=mag_err.soft_iron,
-        mag_disturbed=disturbed,
+        mag_disturbed=np.asarray(disturbed, dtype=bool),
         gyro_rad_s=gyro_true,
         accel_m_s2=accel_true,
     )

@@ -20,13 +20,13 @@ S7_PEAK_D2 = 7.5132
 def s7(tau: ArrayLike) -> Array:
     """0 -> 1 on tau in [0, 1] (clipped outside)."""
     x = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
-    return x**4 * (35.0 - 84.0 * x + 70.0 * x**2 - 20.0 * x**3)
+    return np.asarray(x**4 * (35.0 - 84.0 * x + 70.0 * x**2 - 20.0 * x**3), dtype=np.float64)
 
 
 def s7_d1(tau: ArrayLike) -> Array:
     """d s7 / d tau (zero outside [0, 1])."""
     x = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
-    return 140.0 * x**3 * (1.0 - x) ** 3
+    return np.asarray(140.0 * x**3 * (1.0 - x) ** 3, dtype=np.float64)
 
 
 def window(t: ArrayLike, duration: float, ramp: float) -> tuple[Array, Array]:

@@ -22,7 +22,7 @@ try:
 except ImportError:  # running from a checkout without an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from sitl import SimulationRun, scenario_names, simulate
 from sitl import rotation as rot
@@ -49,12 +49,12 @@ def ref_normal_gravity(lat: float, h: float) -> float:
     ge, gp = 9.7803253359, 9.8321849378
     c2, s2 = math.cos(lat) ** 2, math.sin(lat) ** 2
     g0 = (a * ge * c2 + b * gp * s2) / math.sqrt(a * a * c2 + b * b * s2)
-    return g0 - 3.0877e-6 * (1 - 0.00142 * s2) * h + 7.2e-14 * h * h
+    return float(g0 - 3.0877e-6 * (1 - 0.00142 * s2) * h + 7.2e-14 * h * h)
 
 
 def ref_eq3_altitude(p_pa: float) -> float:
     """The paper's eq. 3 (geopotential altitude from pressure), then geopotential -> geometric."""
-    hgp = 44330.769 * (1.0 - (p_pa / 101325.0) ** 0.19026)
+    hgp = 44330.769 * (1.0 - float((p_pa / 101325.0) ** 0.19026))
     r = 6356766.0
     return r * hgp / (r - hgp)
 
@@ -528,7 +528,7 @@ def test_cli_tlog_and_truth_csv(tmp_path: Path) -> None:
     (first_us,) = struct.unpack(">Q", raw_bytes[:8])
     assert first_us == TLOG_EPOCH_US
     os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
+    from pymavlink import mavutil  # type: ignore[import-untyped, unused-ignore]
 
     conn = mavutil.mavlink_connection(str(tlog))
     counts: dict[str, int] = {}

@@ -99,7 +99,9 @@ def realise_disturbances(
     return out
 
 
-def earth_field(t: Array, field_ned: Array, disturbances: Sequence[MagDisturbance]) -> tuple[Array, Array]:
+def earth_field(
+    t: Array, field_ned: Array, disturbances: Sequence[MagDisturbance]
+) -> tuple[Array, NDArray[np.bool_]]:
     """Field in NED at times ``t`` (n, 3) and a bool "disturbed" flag (n,)."""
     m = np.tile(field_ned, (len(t), 1))
     disturbed = np.zeros(len(t), dtype=bool)

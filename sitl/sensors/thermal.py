@@ -33,7 +33,7 @@ class TemperatureProfile:
         t = np.asarray(t_s, dtype=float)
         if self.cfg.knots:
             k = np.asarray(self.cfg.knots, dtype=float)
-            return np.interp(t, k[:, 0], k[:, 1])
+            return np.asarray(np.interp(t, k[:, 0], k[:, 1]), dtype=np.float64)
         rise = self.cfg.self_heating_c * (1.0 - np.exp(-t / self.cfg.self_heating_tau_s))
         return self.ambient_c + rise
 
