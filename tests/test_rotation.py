@@ -1,4 +1,4 @@
-"""Conventions: Hamilton (w, x, y, z), body FRD -> NED, ZYX Euler, checked against scipy as an independent reference."""
+"""Conventions: Hamilton (w, x, y, z), body FRD -> NED, ZYX Euler, checked against scipy (independent)."""
 
 from __future__ import annotations
 

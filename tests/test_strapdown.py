@@ -45,7 +45,7 @@ def test_stationary_on_rotating_earth_stays_put() -> None:
 
 
 def test_stationary_without_earth_rate_compensation_drifts() -> None:
-    # The same, but the INS ignores earth rate: the attitude must drift at ~15 deg/h, proving the term matters.
+    # The same, but the INS ignores earth rate: attitude must drift ~15 deg/h, so the term matters.
     lat, h = math.radians(47.0), 430.0
     x = NominalState(latitude_rad=lat, height_m=h)
     earth_true = E.local_earth(lat, h)

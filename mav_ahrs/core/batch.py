@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from mav_ahrs.core.estimator import Estimator
+from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, quat_to_euler_array
 
@@ -43,8 +44,12 @@ def run_batch(
     baro_t_s: FloatArray | None = None,
     pressure_pa: FloatArray | None = None,
     estimator: Estimator | None = None,
+    on_sample: Callable[[int, EstimatorOutput], None] | None = None,
 ) -> BatchResult:
-    """Feed the streams in timestamp order and record the solution after every IMU sample."""
+    """Feed the streams in timestamp order and record the solution after every IMU sample.
+
+    ``on_sample(i, output)`` is called after IMU sample i (a live view hooks in here).
+    """
     est = estimator if estimator is not None else Estimator(params)
     imu_t = np.asarray(imu_t_s, dtype=float)
     n = imu_t.size
@@ -102,6 +107,8 @@ def run_batch(
             ba[i] = out.accel_bias_m_s2
             bm[i] = out.mag_bias_gauss
             flags[i] = int(out.flags)
+            if on_sample is not None:
+                on_sample(i, out)
         elif kind == _MAG:
             est.push_mag(mag_t[i], mag_list[i])
         else:

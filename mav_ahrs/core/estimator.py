@@ -28,6 +28,7 @@ from mav_ahrs.core.kalman import (
     GateRecovery,
     Observation,
     accept,
+    correlated_noise_variance,
     gate,
     joseph_update,
     record,
@@ -148,6 +149,7 @@ class EstimatorState:
     pending_mag: tuple[float, Vec3] | None = None
     pending_baro: tuple[float, float] | None = None
     last_mag_s: float | None = None
+    last_mag_fused_input_s: float | None = None
     last_baro_s: float | None = None
     earth: earth_model.LocalEarth | None = None
     origin_lat_rad: float = 0.0
@@ -301,7 +303,7 @@ class Estimator:
             return self._bad(c, "mag_rejected_nonfinite", t_s)
         if not all(map(math.isfinite, (t, *m))):
             return self._bad(c, "mag_rejected_nonfinite", t)
-        norm = math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2)
+        norm = math.hypot(*m)  # no overflow for absurd values
         if norm > MAG_ABSURD_GAUSS or norm < 1e-4:
             return self._bad(c, "mag_rejected_range", t)
         if s.last_mag_s is not None and t <= s.last_mag_s:
@@ -478,31 +480,37 @@ class Estimator:
 
         # Gravity / level.
         status = s.status["gravity"]
-        status.active = True
+        status.active = p.enable_gravity_aid
         corrected = _sub(mean_accel, x.accel_bias_m_s2)
-        reason = s.gravity.precheck(corrected, s.earth.gravity_m_s2)
+        reason = s.gravity.precheck(corrected, s.earth.gravity_m_s2) if p.enable_gravity_aid else "disabled"
         if reason:
             reject(status, reason)
         else:
+            noise = correlated_noise_variance(p.gravity_noise_m_s2, p.gravity_error_correlation_s, dt)
             obs = gravity.observe(
-                x.quat_wxyz, x.accel_bias_m_s2, mean_accel, s.earth.gravity_m_s2, s.gravity.noise_var
+                x.quat_wxyz, x.accel_bias_m_s2, mean_accel, s.earth.gravity_m_s2, noise, s.gravity.noise_var
             )
-            self._gate_and_fuse(status, obs, s.gravity.gate, t)
+            self._gate_and_fuse(status, obs, s.gravity.gate, t, _MASK_NO_MAG_BIAS)
 
         # Magnetic heading, at the magnetometer's own rate.
         if s.pending_mag is not None:
-            _, m = s.pending_mag
+            t_mag, m = s.pending_mag
             s.pending_mag = None
+            mag_interval = t_mag - s.last_mag_fused_input_s if s.last_mag_fused_input_s is not None else 0.0
+            s.last_mag_fused_input_s = t_mag
             status = s.status["mag_heading"]
-            status.active = True
+            status.active = p.enable_mag_aid
             corrected_m = _sub(m, x.mag_bias_gauss)
-            roll, pitch, _ = quat_to_euler(x.quat_wxyz)
-            reason = s.mag.precheck(x.quat_wxyz, corrected_m, pitch)
+            _, pitch, _ = quat_to_euler(x.quat_wxyz)
+            reason = s.mag.precheck(x.quat_wxyz, corrected_m, pitch) if p.enable_mag_aid else "disabled"
             if reason:
                 reject(status, reason)
             else:
+                noise = correlated_noise_variance(
+                    p.mag_heading_noise_rad, p.mag_error_correlation_s, mag_interval
+                )
                 obs = mag_heading.observe(
-                    x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, s.mag.noise_var
+                    x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, noise, s.mag.noise_var
                 )
                 mask = None if s.mag.bias_observable else _MASK_NO_MAG_BIAS
                 self._gate_and_fuse(status, obs, s.mag.gate, t, mask)
@@ -512,8 +520,10 @@ class Estimator:
             _, height = s.pending_baro
             s.pending_baro = None
             status = s.status["baro_height"]
-            status.active = True
-            if not s.baro_started:
+            status.active = p.enable_baro_aid
+            if not p.enable_baro_aid:
+                reject(status, "disabled")
+            elif not s.baro_started:
                 # First baro after an unaided start: take its height rather than fuse a huge step.
                 x.height_m = height
                 s.power_on_height_m = height
@@ -525,9 +535,18 @@ class Estimator:
                 accept(status, t)
             else:
                 obs = baro_height.observe(x.height_m, height, s.baro.noise_var)
-                self._gate_and_fuse(status, obs, s.baro.gate, t)
+                self._gate_and_fuse(status, obs, s.baro.gate, t, _MASK_NO_MAG_BIAS)
 
-        # Horizontal constraint: bounds P; corrects only position and velocity.
+        if p.enable_horizontal_constraint:
+            self._horizontal_constraint(t)
+        self._check_covariance(t)
+
+    def _horizontal_constraint(self, t: float) -> None:
+        """Bounds P; corrects only position and velocity."""
+        s = self._s
+        p = self.params
+        x = s.nominal
+        assert s.earth is not None
         status = s.status["horizontal_constraint"]
         status.active = True
         earth = s.earth
@@ -549,7 +568,6 @@ class Estimator:
         record(status, obs, sm, ratio)
         self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_HORIZONTAL))
         accept(status, t)
-        self._check_covariance(t)
 
     def _gate_and_fuse(
         self,
@@ -707,6 +725,8 @@ def _mask(keep: list[slice]) -> FloatArray:
     return m
 
 
+# Hard iron learns only from the magnetometer, and only while observable; other aids would
+# otherwise move it through its correlation with heading.
 _MASK_NO_MAG_BIAS = _mask([slice(0, MAG_BIAS.start)])
 _MASK_HORIZONTAL = _mask([horizontal_constraint.CORRECTABLE])
 

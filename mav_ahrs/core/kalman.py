@@ -38,16 +38,33 @@ class Observation:
 
     residual: FloatArray
     jacobian: FloatArray  # (m, ERROR_STATE_SIZE)
-    noise_variance: FloatArray  # (m,) diagonal R
+    noise_variance: FloatArray  # (m,) diagonal R used for the update
     extra: dict[str, float] = field(default_factory=dict)
+    gate_noise_variance: FloatArray | None = None
+    """Per-sample noise for the gate when R is inflated for time-correlated errors (None: R)."""
 
 
 def gate(obs: Observation, covariance: FloatArray, gate_sigma: float) -> tuple[FloatArray, FloatArray, float]:
-    """Innovation covariance S, per-component test ratios and their max."""
+    """Innovation covariance S (for the update), per-component test ratios and their max.
+
+    The ratios use the per-sample noise: inflating R for correlated errors must not widen the gate.
+    """
     h = obs.jacobian
-    s = h @ covariance @ h.T + np.diag(obs.noise_variance)
-    ratios = obs.residual**2 / (gate_sigma * gate_sigma * np.diag(s))
+    hph = h @ covariance @ h.T
+    s = hph + np.diag(obs.noise_variance)
+    gate_var = obs.noise_variance if obs.gate_noise_variance is None else obs.gate_noise_variance
+    ratios = obs.residual**2 / (gate_sigma * gate_sigma * (np.diag(hph) + gate_var))
     return s, ratios, float(np.max(ratios))
+
+
+def correlated_noise_variance(sigma: float, correlation_s: float, interval_s: float) -> float:
+    """R for one of a stream of samples whose errors stay correlated for ``correlation_s``.
+
+    Fusing every sample as if independent would shrink P by sqrt(rate * correlation) too much
+    (an overconfident heading or tilt). Scaling R by correlation / interval gives the stream the
+    weight of one independent sample per correlation time.
+    """
+    return sigma * sigma * max(1.0, correlation_s / max(interval_s, 1e-6))
 
 
 def record(status: AidStatus, obs: Observation, s: FloatArray, test_ratio: float) -> None:

@@ -50,14 +50,17 @@ class EstimatorParams:
     """Gauss-Markov correlation time of the gyro bias, per axis."""
     gyro_bias_sigma_rad_s: Vec3 = (3.5e-4, 3.5e-4, 3.5e-4)
     """Steady-state sigma of the Gauss-Markov gyro bias, per axis (0.02 deg/s)."""
-    accel_bias_tau_s: Vec3 = (300.0, 300.0, 300.0)
-    """Gauss-Markov correlation time of the accelerometer bias, per axis."""
-    accel_bias_sigma_m_s2: Vec3 = (0.05, 0.05, 0.05)
-    """Steady-state sigma of the Gauss-Markov accelerometer bias, per axis (5 mg)."""
+    accel_bias_tau_s: Vec3 = (3000.0, 3000.0, 3000.0)
+    """Gauss-Markov correlation time of the accelerometer bias, per axis. Long, because the bias
+    is mostly a turn-on offset that stays put, with slow in-run wander."""
+    accel_bias_sigma_m_s2: Vec3 = (0.1, 0.1, 0.1)
+    """Steady-state sigma of the Gauss-Markov accelerometer bias, per axis (10 mg): the whole
+    spread, turn-on plus in-run, so that the variance does not decay below the real uncertainty.
+    In-run wander is sigma * sqrt(2 / tau) per sqrt(s)."""
     gyro_bias_initial_sigma_rad_s: float = 0.01
     """Initial gyro-bias uncertainty when alignment could not average a stationary gyro."""
-    accel_bias_initial_sigma_m_s2: float = 0.4
-    """Initial accelerometer-bias uncertainty (turn-on bias of an uncalibrated part, ~40 mg)."""
+    accel_bias_initial_sigma_m_s2: float = 0.1
+    """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
 
     # --- Multi-rate -------------------------------------------------------------------------
     filter_rate_hz: float = 50.0
@@ -77,6 +80,9 @@ class EstimatorParams:
     # --- Gravity / level aid ----------------------------------------------------------------
     gravity_noise_m_s2: float = 0.6
     """1-sigma noise of the gravity observation: sensor noise plus unmodelled vehicle acceleration."""
+    gravity_error_correlation_s: float = 0.5
+    """Time over which gravity-observation errors (manoeuvres, vibration) stay correlated; see
+    kalman.correlated_noise_variance. 0 treats every filter step as independent."""
     gravity_norm_tolerance_m_s2: float = 0.8
     """Reject the observation when | |f| - g | exceeds this: the vehicle is accelerating."""
     gravity_gate_sigma: float = 3.0
@@ -89,6 +95,8 @@ class EstimatorParams:
     """Unit of the values given to push_mag."""
     mag_heading_noise_rad: float = 0.05
     """1-sigma noise of the tilt-compensated magnetic heading (about 3 deg)."""
+    mag_error_correlation_s: float = 1.0
+    """Time over which magnetic-heading errors (residual soft iron, tilt coupling) stay correlated."""
     mag_gate_sigma: float = 3.0
     """Innovation gate for the magnetic heading, in sigmas."""
     mag_norm_tolerance: float = 0.15
@@ -122,6 +130,16 @@ class EstimatorParams:
     horizontal_position_sigma_m: float = 500.0
     """Weak position-hold pseudo-measurement: bounds the horizontal position covariance."""
 
+    # --- Aid switches (all off = the paper's "pure SINS" baseline) ---------------------------
+    enable_gravity_aid: bool = True
+    """Fuse the accelerometer's gravity vector (roll, pitch)."""
+    enable_mag_aid: bool = True
+    """Fuse the magnetic heading."""
+    enable_baro_aid: bool = True
+    """Fuse barometric height."""
+    enable_horizontal_constraint: bool = True
+    """Fuse the weak zero-velocity / position-hold pseudo-measurement."""
+
     # --- Input checks -----------------------------------------------------------------------
     imu_max_dt_s: float = 0.1
     """A gap between IMU samples longer than this is a time jump: not integrated, flagged."""
@@ -139,6 +157,10 @@ class EstimatorParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name.startswith("enable_"):
+                if not isinstance(value, bool):
+                    raise ValueError(f"{f.name}: {value!r} is not true/false")
+                continue
             if f.name == "mag_unit":
                 if value not in MAG_UNIT_TO_GAUSS:
                     raise ValueError(f"mag_unit: {value!r} is not one of {sorted(MAG_UNIT_TO_GAUSS)}")

@@ -25,7 +25,12 @@ from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE
 
 
 def observe(
-    quat_wxyz: Quat, accel_bias_m_s2: Vec3, mean_accel_m_s2: Vec3, gravity_m_s2: float, noise_var: float
+    quat_wxyz: Quat,
+    accel_bias_m_s2: Vec3,
+    mean_accel_m_s2: Vec3,
+    gravity_m_s2: float,
+    noise_var: float,
+    gate_noise_var: float | None = None,
 ) -> Observation:
     c_bn = quat_to_dcm(quat_wxyz)
     g_n = np.array([0.0, 0.0, gravity_m_s2])
@@ -33,7 +38,12 @@ def observe(
     h = np.zeros((3, ERROR_STATE_SIZE))
     h[:, ATT] = -c_bn.T @ skew(g_n)
     h[:, ACCEL_BIAS] = np.eye(3)
-    return Observation(residual=residual, jacobian=h, noise_variance=np.full(3, noise_var))
+    return Observation(
+        residual=residual,
+        jacobian=h,
+        noise_variance=np.full(3, noise_var),
+        gate_noise_variance=None if gate_noise_var is None else np.full(3, gate_noise_var),
+    )
 
 
 class GravityControl:

@@ -41,7 +41,12 @@ def tilt_compensated_heading(mag_body: Vec3, roll: float, pitch: float) -> float
 
 
 def observe(
-    quat_wxyz: Quat, mag_meas_gauss: Vec3, mag_bias_gauss: Vec3, declination_rad: float, noise_var: float
+    quat_wxyz: Quat,
+    mag_meas_gauss: Vec3,
+    mag_bias_gauss: Vec3,
+    declination_rad: float,
+    noise_var: float,
+    gate_noise_var: float | None = None,
 ) -> Observation:
     roll, pitch, yaw = quat_to_euler(quat_wxyz)
     c_bh = level_matrix(roll, pitch)
@@ -58,6 +63,7 @@ def observe(
         residual=np.array([residual]),
         jacobian=h,
         noise_variance=np.array([noise_var]),
+        gate_noise_variance=None if gate_noise_var is None else np.array([gate_noise_var]),
         extra={"heading_rad": heading, "horizontal_gauss": math.sqrt(horizontal_sq)},
     )
 

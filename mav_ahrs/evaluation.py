@@ -1,0 +1,148 @@
+"""Run SITL scenarios through the estimator offline and score the solution against truth.
+
+Shared by ``scripts/evaluate.py``, the demo and the tests, so the figures always mean the same.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mav_ahrs.core.batch import BatchResult, run_batch
+from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.rotation import FloatArray
+
+# Targets from the foundation issue, for the default MEMS error levels.
+TARGETS = {
+    "roll_pitch_rmse_deg": {"maneuver": 0.5, "fixedwing": 1.5},
+    "heading_rmse_deg": {"maneuver": 2.0},
+    "heading_max_deg": {"magdisturb": 5.0},
+    "altitude_rmse_m": 0.5,
+    "time_to_valid_s": 5.0,
+    "consistency_2sigma": 0.90,
+}
+
+
+@dataclass(frozen=True)
+class Metrics:
+    scenario: str
+    seed: int
+    label: str
+    roll_pitch_rmse_deg: float
+    roll_pitch_max_deg: float
+    heading_rmse_deg: float
+    heading_max_deg: float
+    altitude_rmse_m: float
+    climb_rate_rmse_m_s: float
+    time_to_valid_s: float
+    final_gyro_bias_error_deg_s: float
+    consistency_2sigma: float
+    """Mean over roll, pitch and yaw of the fraction of valid time with |error| < 2 sigma."""
+    duration_s: float
+    cpu_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def params_for_site(run: Any, **overrides: Any) -> EstimatorParams:
+    """Estimator params as a user would configure them for the SITL run's site."""
+    site = run.site
+    base: dict[str, Any] = {
+        "latitude_deg": site.latitude_deg,
+        "longitude_deg": site.longitude_deg,
+        "altitude_m": site.altitude_m,
+        "decimal_year": 2026.5,
+    }
+    base.update(overrides)
+    return EstimatorParams(**base)
+
+
+def pure_sins_params(run: Any) -> EstimatorParams:
+    return params_for_site(
+        run,
+        enable_gravity_aid=False,
+        enable_mag_aid=False,
+        enable_baro_aid=False,
+        enable_horizontal_constraint=False,
+    )
+
+
+def run_scenario(run: Any, params: EstimatorParams) -> BatchResult:
+    return run_batch(
+        params,
+        run.imu.t_s,
+        run.imu.gyro_rad_s,
+        run.imu.accel_m_s2,
+        run.mag.t_s,
+        run.mag.field_gauss,
+        run.baro.t_s,
+        run.baro.pressure_pa,
+    )
+
+
+def _wrap_deg(a: FloatArray) -> FloatArray:
+    out: FloatArray = (a + 180.0) % 360.0 - 180.0
+    return out
+
+
+def score(run: Any, result: BatchResult, label: str = "aided", cpu_s: float = 0.0) -> Metrics:
+    truth = run.truth
+    flags = result.flags
+    att_valid = (flags & int(HealthFlags.ATTITUDE_VALID)) != 0
+    valid_idx = np.flatnonzero(att_valid)
+    t = result.t_s
+    time_to_valid = float(t[valid_idx[0]]) if valid_idx.size else math.inf
+    # Score from the first valid sample on (even if validity later drops: that counts against us).
+    start = int(valid_idx[0]) if valid_idx.size else len(t)
+    sl = slice(start, None)
+    est = np.degrees(result.euler_rad[sl])
+    tru = np.degrees(np.asarray(truth.euler_rad)[sl])
+    err = _wrap_deg(est - tru)
+    rp = err[:, :2]
+    yaw = err[:, 2]
+    alt_err = result.altitude_amsl_m[sl] - np.asarray(truth.alt_m)[sl]
+    climb_err = result.climb_rate_m_s[sl] + np.asarray(truth.vel_ned_m_s)[sl, 2]
+    sig = np.degrees(result.sigma_rpy_rad[sl])
+    inside = np.abs(err) < 2.0 * sig
+    bg_err = result.gyro_bias_rad_s[-1] - np.asarray(truth.gyro_bias_rad_s)[-1]
+
+    def rms(a: FloatArray) -> float:
+        return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
+
+    return Metrics(
+        scenario=run.scenario,
+        seed=run.seed,
+        label=label,
+        roll_pitch_rmse_deg=rms(rp),
+        roll_pitch_max_deg=float(np.max(np.abs(rp))) if rp.size else math.nan,
+        heading_rmse_deg=rms(yaw),
+        heading_max_deg=float(np.max(np.abs(yaw))) if yaw.size else math.nan,
+        altitude_rmse_m=rms(alt_err),
+        climb_rate_rmse_m_s=rms(climb_err),
+        time_to_valid_s=time_to_valid,
+        final_gyro_bias_error_deg_s=float(np.degrees(np.linalg.norm(bg_err))),
+        consistency_2sigma=float(np.mean(inside)) if inside.size else math.nan,
+        duration_s=float(t[-1] - t[0]),
+        cpu_s=cpu_s,
+    )
+
+
+def evaluate(
+    scenario: str, seed: int = 1, pure_sins: bool = False, **param_overrides: Any
+) -> tuple[Metrics, Any, BatchResult]:
+    import time
+
+    from sitl import simulate
+
+    run = simulate(scenario, seed=seed)
+    params = pure_sins_params(run) if pure_sins else params_for_site(run, **param_overrides)
+    t0 = time.process_time()
+    result = run_scenario(run, params)
+    cpu = time.process_time() - t0
+    return score(run, result, "pure SINS" if pure_sins else "aided", cpu), run, result

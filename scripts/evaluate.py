@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Accuracy table: every SITL scenario through the estimator, offline, plus the paper's pure-SINS baseline.
+
+Prints one row per scenario (roll/pitch and heading RMSE and max, altitude and climb-rate RMSE, time to
+a valid solution, final gyro-bias error, 2-sigma consistency), then the targets beside the measured
+figures. Usage: scripts/evaluate.py [SCENARIO ...] [--seed N] [--jobs N] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ProcessPoolExecutor
+
+from mav_ahrs.demo import format_table
+from mav_ahrs.evaluation import TARGETS, Metrics, evaluate
+from sitl import scenario_names
+
+
+def _one(job: tuple[str, int, bool]) -> Metrics:
+    name, seed, pure = job
+    return evaluate(name, seed=seed, pure_sins=pure)[0]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("scenarios", nargs="*", help="default: all")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--json", help="also write the rows as JSON")
+    args = parser.parse_args()
+    names = args.scenarios or scenario_names()
+    jobs = [(n, args.seed, False) for n in names] + [("maneuver", args.seed, True)]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(_one, jobs))
+    print(format_table(rows))
+    by = {(m.scenario, m.label): m for m in rows}
+    print("\ntargets (default MEMS error levels):")
+    checks = []
+    for scenario, bound in TARGETS["roll_pitch_rmse_deg"].items():
+        checks.append(
+            (f"roll/pitch RMSE {scenario}", "deg", by.get((scenario, "aided")), "roll_pitch_rmse_deg", bound)
+        )
+    for scenario, bound in TARGETS["heading_rmse_deg"].items():
+        checks.append(
+            (f"heading RMSE {scenario}", "deg", by.get((scenario, "aided")), "heading_rmse_deg", bound)
+        )
+    for scenario, bound in TARGETS["heading_max_deg"].items():
+        checks.append(
+            (f"heading max {scenario}", "deg", by.get((scenario, "aided")), "heading_max_deg", bound)
+        )
+    aided = [m for m in rows if m.label == "aided"]
+    worst_alt = max(aided, key=lambda m: m.altitude_rmse_m)
+    checks.append(
+        (
+            f"altitude RMSE (worst: {worst_alt.scenario})",
+            "m",
+            worst_alt,
+            "altitude_rmse_m",
+            TARGETS["altitude_rmse_m"],
+        )
+    )
+    worst_valid = max(aided, key=lambda m: m.time_to_valid_s)
+    checks.append(
+        (
+            f"time to valid (worst: {worst_valid.scenario})",
+            "s",
+            worst_valid,
+            "time_to_valid_s",
+            TARGETS["time_to_valid_s"],
+        )
+    )
+    for label, unit, m, field, bound in checks:
+        if m is None:
+            continue
+        value = getattr(m, field)
+        verdict = "met" if value <= bound else "NOT met"
+        print(f"  {label:<42} {value:8.2f} {unit:<4} target <= {bound:<5} {verdict}")
+    worst_cons = min(aided, key=lambda m: m.consistency_2sigma)
+    bound = TARGETS["consistency_2sigma"]
+    value = worst_cons.consistency_2sigma
+    print(
+        f"  {'2-sigma consistency (worst: ' + worst_cons.scenario + ')':<42} {value:8.2f} {'frac':<4} "
+        f"target >= {bound:<5} {'met' if value >= bound else 'NOT met'}"
+    )
+    mean_cons = sum(m.consistency_2sigma for m in aided) / len(aided)
+    print(f"  {'2-sigma consistency (mean over scenarios)':<42} {mean_cons:8.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([m.as_dict() for m in rows], f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,233 @@
+"""GIVEN/WHEN/THEN specs of the estimator, driven by the SITL's sensors (an independent simulator)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+
+from mav_ahrs import Estimator, EstimatorParams, HealthFlags
+from mav_ahrs.core.batch import BatchResult, run_batch
+from mav_ahrs.evaluation import params_for_site, pure_sins_params, run_scenario, score
+from sitl import simulate
+
+
+@cache
+def sim(name: str, seed: int = 1, duration_s: float | None = None):  # noqa: ANN201
+    return simulate(name, seed=seed, duration_s=duration_s)
+
+
+@cache
+def solve(name: str, seed: int = 1, duration_s: float | None = None, **overrides: object) -> BatchResult:
+    run = sim(name, seed, duration_s)
+    return run_scenario(run, params_for_site(run, **overrides))
+
+
+def window(run, label: str) -> tuple[float, float]:  # noqa: ANN001
+    for name, start, end in run.windows:
+        if name == label:
+            return start, end
+    raise AssertionError(f"no window {label!r} in {run.windows}")
+
+
+def heading_error_deg(run, result: BatchResult) -> np.ndarray:  # noqa: ANN001
+    d = result.euler_rad[:, 2] - run.truth.euler_rad[:, 2]
+    return np.degrees(np.abs((d + math.pi) % (2 * math.pi) - math.pi))
+
+
+def has(flags: np.ndarray, flag: HealthFlags) -> np.ndarray:
+    return (flags & int(flag)) != 0
+
+
+def test_nothing_is_valid_while_aligning_and_alignment_is_quick() -> None:
+    # GIVEN a vehicle standing still at power-on
+    run = sim("static", duration_s=30.0)
+    result = solve("static", duration_s=30.0)
+    aligning = has(result.flags, HealthFlags.ALIGNING)
+    valid = has(result.flags, HealthFlags.ATTITUDE_VALID)
+    # THEN it reports ALIGNING first, never valid at the same time, and is valid within 5 s
+    assert aligning[0]
+    assert not np.any(aligning & valid)
+    first_valid = result.t_s[np.argmax(valid)]
+    assert valid.any() and first_valid <= 5.0
+    # AND the initial gyro bias comes from the still start (turn-on bias is ~0.4 deg/s)
+    i = np.argmax(valid)
+    bias_error = np.degrees(np.abs(result.gyro_bias_rad_s[i] - run.truth.gyro_bias_rad_s[i]))
+    assert bias_error.max() < 0.02
+
+
+def test_maneuver_accuracy_is_bounded_and_beats_pure_sins() -> None:
+    # GIVEN the multirotor manoeuvre (banks to 35 deg, +/-0.5 g, yaw turns)
+    run = sim("maneuver")
+    aided = score(run, solve("maneuver"))
+    pure = score(run, run_scenario(run, pure_sins_params(run)), "pure SINS")
+    # THEN the aided solution stays bounded (generous breakage bounds; targets live in scripts/evaluate.py)
+    assert aided.roll_pitch_rmse_deg < 2.5
+    assert aided.heading_rmse_deg < 8.0
+    assert aided.altitude_rmse_m < 1.5
+    # AND the paper's baseline, pure SINS, drifts far worse (the vertical channel diverges)
+    assert pure.altitude_rmse_m > 20 * aided.altitude_rmse_m
+    assert pure.roll_pitch_rmse_deg > aided.roll_pitch_rmse_deg
+
+
+def test_gravity_is_rejected_while_accelerating() -> None:
+    # GIVEN the manoeuvre, WHEN the vehicle accelerates hard (|f| far from g)
+    run = sim("maneuver")
+    result = solve("maneuver")
+    f_norm = np.linalg.norm(run.imu.accel_m_s2, axis=1)
+    # smooth over the 50 Hz filter interval, as the aid sees it
+    f_mean = np.convolve(f_norm, np.ones(4) / 4, mode="same")
+    hard = np.abs(f_mean - 9.80) > 2.0
+    dynamic = has(result.flags, HealthFlags.ACCEL_DYNAMIC)
+    # THEN the gravity aid is flagged as rejected for most of those samples, and not all the time
+    assert hard.sum() > 100
+    assert dynamic[hard].mean() > 0.9
+    assert dynamic.mean() < 0.6
+
+
+def test_magnetic_disturbance_is_rejected_and_heading_holds() -> None:
+    # GIVEN a vehicle with a 20 s, ~30 % / ~20 deg magnetic disturbance
+    run = sim("magdisturb")
+    result = solve("magdisturb")
+    start, end = window(run, "mag_disturbance")
+    t = result.t_s
+    disturbed = has(result.flags, HealthFlags.MAG_DISTURBED)
+    in_window = (t > start + 1.5) & (t < end - 1.5)
+    # THEN the magnetometer is rejected within 1.5 s of onset (the ramp is 1 s) and through the window
+    assert disturbed[in_window].mean() > 0.95
+    # AND heading error stays small through it (gyro holds), and the mag is fused again afterwards
+    err = heading_error_deg(run, result)
+    around = (t > start - 5) & (t < end + 10)
+    assert err[around].max() < 8.0
+    after = (t > end + 5) & (t < end + 15)
+    assert (~disturbed[after]).mean() > 0.8
+
+
+def test_heading_is_gyro_only_without_magnetometer_and_altitude_invalid_without_baro() -> None:
+    run = sim("maneuver", duration_s=60.0)
+    result = run_batch(params_for_site(run), run.imu.t_s, run.imu.gyro_rad_s, run.imu.accel_m_s2)
+    late = result.t_s > 10.0
+    assert has(result.flags, HealthFlags.HEADING_GYRO_ONLY)[late].all()
+    assert not has(result.flags, HealthFlags.HEADING_VALID).any()
+    assert has(result.flags, HealthFlags.NO_MAG)[late].all()
+    assert not has(result.flags, HealthFlags.ALTITUDE_VALID).any()
+    assert has(result.flags, HealthFlags.NO_BARO)[late].all()
+    assert has(result.flags, HealthFlags.ATTITUDE_VALID)[late].all()
+    assert np.isfinite(result.quat_wxyz).all()
+
+
+def test_uncalibrated_hard_iron_is_learned_while_turning() -> None:
+    # GIVEN a 150 mG uncalibrated hard-iron offset, and params saying the mag is uncalibrated
+    run = sim("hardiron")
+    result = solve("hardiron", mag_bias_initial_sigma_gauss=0.2)
+    truth = np.asarray(run.truth.mag_hard_iron_gauss)
+    assert np.linalg.norm(truth) >= 0.1
+    # THEN after the turns the horizontal-plane offset is learned to within 40 mG (from 150)
+    final_error = result.mag_bias_gauss[-1] - truth
+    assert np.linalg.norm(final_error[:2]) < 0.04
+    # AND it only learned while rotating: during the still start it did not move
+    still = result.t_s < 9.0
+    assert np.abs(result.mag_bias_gauss[still]).max() < 1e-3
+
+
+def test_hard_iron_does_not_soak_up_heading_when_not_rotating() -> None:
+    # GIVEN a still vehicle with a factory seed of the hard iron that is 50 mG wrong
+    run = sim("static", duration_s=120.0)
+    seed = tuple(np.asarray(run.truth.mag_hard_iron_gauss) + np.array([0.05, 0.0, 0.0]))
+    result = solve("static", duration_s=120.0, mag_bias_initial_gauss=seed)
+    # THEN the estimate stays at the seed (unobservable without rotation): no fake learning
+    drift = np.abs(result.mag_bias_gauss[-1] - np.asarray(seed))
+    assert drift.max() < 2e-3
+    assert not has(result.flags, HealthFlags.MAG_BIAS_LEARNING).any()
+
+
+def test_magnetometer_units_are_a_parameter() -> None:
+    run = sim("maneuver", duration_s=40.0)
+    p = params_for_site(run)
+    gauss = run_batch(
+        p, run.imu.t_s, run.imu.gyro_rad_s, run.imu.accel_m_s2, run.mag.t_s, run.mag.field_gauss
+    )
+    mgauss = run_batch(
+        dataclasses.replace(p, mag_unit="milligauss"),
+        run.imu.t_s,
+        run.imu.gyro_rad_s,
+        run.imu.accel_m_s2,
+        run.mag.t_s,
+        run.mag.field_gauss * 1000.0,
+    )
+    np.testing.assert_allclose(mgauss.quat_wxyz, gauss.quat_wxyz, atol=1e-9)
+
+
+def test_deterministic_and_save_restore_reproduces_exactly() -> None:
+    run = sim("maneuver", duration_s=60.0)
+    p = params_for_site(run)
+    args = (run.imu.t_s, run.imu.gyro_rad_s, run.imu.accel_m_s2, run.mag.t_s, run.mag.field_gauss)
+    a = run_batch(p, *args)
+    b = run_batch(p, *args)
+    assert np.array_equal(a.quat_wxyz, b.quat_wxyz)
+    # Save mid-run, continue two ways: the original and a fresh estimator restored from the copy.
+    half = run.imu.t_s.size // 2
+    mag_half = int(np.searchsorted(run.mag.t_s, run.imu.t_s[half - 1], side="right"))
+    est = Estimator(p)
+    run_batch(
+        None,
+        run.imu.t_s[:half],
+        run.imu.gyro_rad_s[:half],
+        run.imu.accel_m_s2[:half],
+        run.mag.t_s[:mag_half],
+        run.mag.field_gauss[:mag_half],
+        estimator=est,
+    )
+    saved = est.get_state()
+    rest = (
+        run.imu.t_s[half:],
+        run.imu.gyro_rad_s[half:],
+        run.imu.accel_m_s2[half:],
+        run.mag.t_s[mag_half:],
+        run.mag.field_gauss[mag_half:],
+    )
+    continued = run_batch(None, *rest, estimator=est)
+    restored_est = Estimator(p)
+    restored_est.set_state(saved)
+    restored = run_batch(None, *rest, estimator=restored_est)
+    assert np.array_equal(continued.quat_wxyz, restored.quat_wxyz)
+    assert np.array_equal(continued.altitude_amsl_m, restored.altitude_amsl_m)
+    np.testing.assert_array_equal(continued.quat_wxyz[-1], a.quat_wxyz[-1])
+
+
+def test_time_problems_are_rejected_counted_and_flagged() -> None:
+    est = Estimator(EstimatorParams(latitude_deg=45.0, longitude_deg=7.0, altitude_m=300.0))
+    g = (0.0, 0.0, -9.806)
+    for k in range(1, 801):
+        est.push_imu(k * 0.005, (0.0, 0.0, 0.0), g)
+    assert est.aligned
+    assert not est.push_imu(4.0, (0.0, 0.0, 0.0), g)  # repeat
+    assert not est.push_imu(3.999, (0.0, 0.0, 0.0), g)  # small step back
+    assert est.counters["imu_rejected_time"] == 2
+    assert est.output().flags & HealthFlags.BAD_INPUT
+    assert est.push_imu(4.5, (0.0, 0.0, 0.0), g)  # 0.5 s gap: a time jump, not integrated
+    assert est.counters["imu_time_jumps"] == 1
+    assert est.output().flags & HealthFlags.TIME_JUMP
+    est.push_imu(0.01, (0.0, 0.0, 0.0), g)  # autopilot reboot: time restarts
+    assert est.counters["imu_time_resets"] == 1
+    for k in range(3, 400):
+        assert est.push_imu(k * 0.005, (0.0, 0.0, 0.0), g)
+    out = est.output()
+    assert all(math.isfinite(v) for v in out.quaternion_wxyz)
+    assert out.flags & HealthFlags.ATTITUDE_VALID
+
+
+def test_params_are_validated_with_the_name_of_the_bad_key() -> None:
+    with pytest.raises(ValueError, match="filter_rate_hz"):
+        EstimatorParams(filter_rate_hz=0.0)
+    with pytest.raises(ValueError, match="gyro_bias_tau_s"):
+        EstimatorParams(gyro_bias_tau_s=(1.0, 2.0))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="latitude_deg"):
+        EstimatorParams(latitude_deg=123.0)
+    with pytest.raises(ValueError, match="mag_unit"):
+        EstimatorParams(mag_unit="furlong")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="baro_noise_m"):
+        EstimatorParams(baro_noise_m=float("nan"))
