@@ -162,16 +162,13 @@ def encode_run(
     for t, kind, i in zip(st.tolist(), sk.tolist(), si.tolist(), strict=True):
         msgs: list[mavlink2.MAVLink_message] = []
         if kind == 0:
-            status = mavlink2.MAV_STATE_STANDBY if t < ground_end else mavlink2.MAV_STATE_ACTIVE
-            msgs.append(
-                mav.heartbeat_encode(
-                    vtype,
-                    mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                    mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                    0,
-                    status,
-                )
-            )
+            # Disarmed/standby during the initial stationary window, armed/active afterwards.
+            on_ground = t < ground_end
+            status = mavlink2.MAV_STATE_STANDBY if on_ground else mavlink2.MAV_STATE_ACTIVE
+            mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            if not on_ground:
+                mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+            msgs.append(mav.heartbeat_encode(vtype, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, mode, 0, status))
         elif kind == 1:
             a, g, mg = acc_mg[i], gyr_mrad[i], mag_mg[i]
             for name in imu_msgs:

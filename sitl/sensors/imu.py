@@ -54,7 +54,9 @@ class ImuConfig:
     accel_range_g: float = 16.0  # g full scale
     accel_bits: int = 16
     accel_noise_density_ug_rthz: float = 200.0  # micro-g/sqrt(Hz)
-    accel_turn_on_bias_sigma_mg: float = 30.0  # mg per axis, per power-on (seed)
+    # mg per axis, per power-on (seed): the residual after the autopilot's six-position calibration
+    # (ArduPilot's RAW_IMU is already calibrated); an uncalibrated ICM-20602 is +/-25 mg.
+    accel_turn_on_bias_sigma_mg: float = 10.0
     accel_gm_sigma_mg: float = 3.0  # mg
     accel_gm_tau_s: float = 300.0  # s
     accel_bias_tempco_sigma_mg_per_c: float = 0.3  # mg/degC per axis
