@@ -28,6 +28,10 @@ TARGETS = {
 }
 
 
+# What a user would configure differently for a scenario: `hardiron` flies an uncalibrated compass.
+SCENARIO_PARAMS: dict[str, dict[str, Any]] = {"hardiron": {"mag_bias_initial_sigma_gauss": 0.2}}
+
+
 @dataclass(frozen=True)
 class Metrics:
     scenario: str
@@ -141,7 +145,8 @@ def evaluate(
     from sitl import simulate
 
     run = simulate(scenario, seed=seed)
-    params = pure_sins_params(run) if pure_sins else params_for_site(run, **param_overrides)
+    overrides = {**SCENARIO_PARAMS.get(scenario, {}), **param_overrides}
+    params = pure_sins_params(run) if pure_sins else params_for_site(run, **overrides)
     t0 = time.process_time()
     result = run_scenario(run, params)
     cpu = time.process_time() - t0

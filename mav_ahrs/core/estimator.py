@@ -512,7 +512,11 @@ class Estimator:
                 obs = mag_heading.observe(
                     x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, noise, s.mag.noise_var
                 )
-                mask = None if s.mag.bias_observable else _MASK_NO_MAG_BIAS
+                mask = None
+                if not s.mag.bias_observable:
+                    if _horizontal_sigma(s.filt.covariance, MAG_BIAS) < p.mag_bias_consider_sigma_gauss:
+                        _consider_as_noise(obs, s.filt.covariance, MAG_BIAS)
+                    mask = _MASK_NO_MAG_BIAS
                 self._gate_and_fuse(status, obs, s.mag.gate, t, mask)
 
         # Barometric height, at the baro's own rate.
@@ -729,6 +733,26 @@ def _mask(keep: list[slice]) -> FloatArray:
 # otherwise move it through its correlation with heading.
 _MASK_NO_MAG_BIAS = _mask([slice(0, MAG_BIAS.start)])
 _MASK_HORIZONTAL = _mask([horizontal_constraint.CORRECTABLE])
+
+
+def _horizontal_sigma(cov: FloatArray, block: slice) -> float:
+    return math.sqrt(max(float(cov[block.start, block.start] + cov[block.start + 1, block.start + 1]), 0.0))
+
+
+def _consider_as_noise(obs: Observation, cov: FloatArray, block: slice) -> None:
+    """Treat the states in ``block`` as known-but-uncertain parameters for this update.
+
+    Their effect moves into R (H_b P_bb H_b^T) and out of H, so the other states take the whole
+    correction. Without this, an unobservable hard iron that is strongly correlated with heading
+    (the initial heading came from the mag) would soak up, then drop, most of each correction.
+    """
+    h_b = obs.jacobian[:, block]
+    extra = np.einsum("ij,jk,ik->i", h_b, cov[block, block], h_b)
+    obs.noise_variance = obs.noise_variance + extra
+    if obs.gate_noise_variance is not None:
+        obs.gate_noise_variance = obs.gate_noise_variance + extra
+    obs.jacobian = obs.jacobian.copy()
+    obs.jacobian[:, block] = 0.0
 
 
 def _sub(a: Vec3, b: Vec3) -> Vec3:

@@ -105,12 +105,17 @@ class EstimatorParams:
     """Reject the magnetometer when its inclination differs from the reference by more than this."""
     mag_bias_initial_gauss: Vec3 = (0.0, 0.0, 0.0)
     """Hard-iron offset seed (from a factory calibration), body frame, gauss."""
-    mag_bias_initial_sigma_gauss: float = 0.1
-    """Uncertainty of that seed. 0.1 G covers an uncalibrated small airframe."""
+    mag_bias_initial_sigma_gauss: float = 0.03
+    """Uncertainty of that seed: 30 mG suits a calibrated compass; say 0.2 G for an uncalibrated one."""
     mag_bias_noise_gauss_sqrt_s: float = 1.0e-5
     """Random-walk noise of the hard-iron states (slow drift from current and temperature)."""
     mag_bias_learn_min_rate_rad_s: float = 0.1
     """Hard-iron states learn only while the low-passed rotation rate exceeds this (observability)."""
+    mag_bias_consider_sigma_gauss: float = 0.06
+    """While the hard iron is unobservable and known better than this (x-y sigma), its effect is
+    treated as measurement noise and heading takes the whole correction (fast recovery after a
+    disturbance). Less well known, it stays a Schmidt 'consider' state: its correlation with heading
+    is kept, so an uncalibrated offset is not baked into the heading between turns."""
     mag_field_gauss: float | None = None
     """Reference field strength. None: WMM from the site, else measured at alignment."""
     mag_inclination_deg: float | None = None
@@ -199,6 +204,7 @@ class EstimatorParams:
                 "mag_inclination_tolerance_deg",
                 "mag_bias_initial_sigma_gauss",
                 "mag_bias_noise_gauss_sqrt_s",
+                "mag_bias_consider_sigma_gauss",
                 "baro_noise_m",
                 "baro_gate_sigma",
                 "baro_timeout_s",
