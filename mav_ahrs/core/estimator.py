@@ -634,6 +634,9 @@ class Estimator:
 
     # ------------------------------------------------------------------ outputs
     def flags(self) -> HealthFlags:
+        return self._flags(self._attitude_sigmas() if self._s.aligned else (math.pi,) * 3)
+
+    def _flags(self, sigmas: tuple[float, float, float]) -> HealthFlags:
         s = self._s
         p = self.params
         f = HealthFlags.NONE
@@ -659,7 +662,7 @@ class Estimator:
             return f | HealthFlags.ALIGNING
         if s.alignment is not None and not s.alignment.stationary:
             f |= HealthFlags.ALIGNED_IN_MOTION
-        sig_roll, sig_pitch, sig_yaw = self._attitude_sigmas()
+        sig_roll, sig_pitch, sig_yaw = sigmas
         if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad:
             f |= HealthFlags.ATTITUDE_VALID
         if sig_yaw < p.heading_valid_sigma_rad and mag_status.time_last_fused_s is not None:
@@ -717,7 +720,7 @@ class Estimator:
             sigma_yaw_rad=sig_yaw,
             sigma_altitude_m=math.sqrt(max(float(cov[POS_D, POS_D]), 0.0)) if s.aligned else math.inf,
             sigma_climb_rate_m_s=math.sqrt(max(float(cov[VEL_D, VEL_D]), 0.0)) if s.aligned else math.inf,
-            flags=self.flags(),
+            flags=self._flags((sig_roll, sig_pitch, sig_yaw)),
             aid_status={k: copy.copy(v) for k, v in s.status.items()} if with_aid_status else {},
         )
 
