@@ -10,10 +10,9 @@ from typing import TextIO
 
 import numpy as np
 
-from mav_ahrs.core.batch import run_batch
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.evaluation import Metrics, params_for_site, score
+from mav_ahrs.evaluation import Metrics, params_for_site, run_scenario, score
 
 
 def _flag_names(flags: HealthFlags) -> str:
@@ -41,11 +40,15 @@ def format_table(rows: list[Metrics]) -> str:
 
 
 def run_demo(
-    scenario: str = "maneuver", seed: int = 1, speed: float = 20.0, out: TextIO = sys.stdout
+    scenario: str = "maneuver",
+    seed: int = 1,
+    speed: float = 20.0,
+    out: TextIO = sys.stdout,
+    duration_s: float | None = None,
 ) -> Metrics:
     from sitl import simulate
 
-    run = simulate(scenario, seed=seed)
+    run = simulate(scenario, seed=seed, duration_s=duration_s)
     params = params_for_site(run)
     truth = run.truth
     t0_wall = time.monotonic()
@@ -83,17 +86,7 @@ def run_demo(
         f"site {run.site.latitude_deg:.4f}, {run.site.longitude_deg:.4f}\n"
         "live: estimate (error vs truth)\n"
     )
-    result = run_batch(
-        params,
-        run.imu.t_s,
-        run.imu.gyro_rad_s,
-        run.imu.accel_m_s2,
-        run.mag.t_s,
-        run.mag.field_gauss,
-        run.baro.t_s,
-        run.baro.pressure_pa,
-        on_sample=on_sample,
-    )
+    result = run_scenario(run, params, on_sample=on_sample)
     metrics = score(run, result)
     out.write("\n\naccuracy against SITL truth (from the first valid sample):\n")
     out.write(format_table([metrics]) + "\n")

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from mav_ahrs.core.batch import BatchResult, run_batch
+from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray
@@ -77,7 +79,9 @@ def pure_sins_params(run: Any) -> EstimatorParams:
     )
 
 
-def run_scenario(run: Any, params: EstimatorParams) -> BatchResult:
+def run_scenario(
+    run: Any, params: EstimatorParams, on_sample: Callable[[int, EstimatorOutput], None] | None = None
+) -> BatchResult:
     return run_batch(
         params,
         run.imu.t_s,
@@ -87,6 +91,7 @@ def run_scenario(run: Any, params: EstimatorParams) -> BatchResult:
         run.mag.field_gauss,
         run.baro.t_s,
         run.baro.pressure_pa,
+        on_sample=on_sample,
     )
 
 
