@@ -1,0 +1,1 @@
+"""The edges: MAVLink codec, transports, MQTT, log readers. Wire units become SI here, once."""

@@ -1,0 +1,38 @@
+"""SI sensor samples as the estimator takes them: the one seam between the edges and the core.
+
+Times are seconds on the autopilot's clock (from the message, never arrival time). Vectors are
+body FRD after the configured sensor -> body rotation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    t_s: float
+    gyro_rad_s: Vec3
+    accel_m_s2: Vec3
+    temperature_c: float | None = None
+    source: str = ""  # e.g. "RAW_IMU[0]"
+
+
+@dataclass(frozen=True, slots=True)
+class MagSample:
+    t_s: float
+    field_gauss: Vec3
+    source: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class BaroSample:
+    t_s: float
+    pressure_pa: float
+    temperature_c: float | None = None
+    source: str = ""
+
+
+Sample = ImuSample | MagSample | BaroSample
