@@ -111,15 +111,18 @@ def gauss_markov_discrete(sigma: float, tau_s: float, dt_s: float) -> tuple[floa
     return a, sigma * sigma * (1.0 - a * a)
 
 
-def process_noise_diagonal(params: EstimatorParams, dt_s: float) -> FloatArray:
+def process_noise_diagonal(params: EstimatorParams, dt_s: float, mean_rate_sq: float = 0.0) -> FloatArray:
     """Diagonal of the discrete Q over dt.
 
     Sensor white noise enters velocity and attitude through C_b^n, which is orthonormal, so an
-    isotropic density stays diagonal: Q_v = sigma_a^2 dt I, Q_phi = sigma_g^2 dt I.
+    isotropic density stays diagonal: Q_v = sigma_a^2 dt I, Q_phi = sigma_g^2 dt I. Gyro scale and
+    misalignment errors (not states) add attitude noise in proportion to the rotation rate:
+    (k |w|)^2 dt over a one-second correlation, with ``mean_rate_sq`` the mean |w|^2 over dt.
     """
     q = np.zeros(ERROR_STATE_SIZE)
     q[VEL] = params.accel_noise_m_s2_sqrt_hz**2 * dt_s
-    q[ATT] = params.gyro_noise_rad_s_sqrt_hz**2 * dt_s
+    k = params.gyro_scale_misalignment
+    q[ATT] = (params.gyro_noise_rad_s_sqrt_hz**2 + k * k * mean_rate_sq) * dt_s
     for i in range(3):
         q[GYRO_BIAS.start + i] = gauss_markov_discrete(
             params.gyro_bias_sigma_rad_s[i], params.gyro_bias_tau_s[i], dt_s

@@ -146,6 +146,7 @@ class EstimatorState:
     interval_fned_sum: Vec3 = (0.0, 0.0, 0.0)
     interval_n: int = 0
     interval_yaw_rate_sum: float = 0.0
+    interval_rate_sq_sum: float = 0.0
     pending_mag: tuple[float, Vec3] | None = None
     pending_baro: tuple[float, float] | None = None
     last_mag_s: float | None = None
@@ -438,6 +439,7 @@ class Estimator:
         s.interval_accel_sum = (a[0] + accel[0], a[1] + accel[1], a[2] + accel[2])
         fs = s.interval_fned_sum
         s.interval_fned_sum = (fs[0] + f_ned[0] * dt, fs[1] + f_ned[1] * dt, fs[2] + f_ned[2] * dt)
+        s.interval_rate_sq_sum += (rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2]) * dt
         # Yaw rate in NED for the hard-iron observability test.
         w, qx, qy, qz = x.quat_wxyz
         s.interval_yaw_rate_sum += (
@@ -446,7 +448,7 @@ class Estimator:
             + (1.0 - 2.0 * (qx * qx + qy * qy)) * rate[2]
         ) * dt
 
-    def _propagate_covariance(self, dt: float, f_ned: Vec3 | None = None) -> None:
+    def _propagate_covariance(self, dt: float, f_ned: Vec3 | None = None, mean_rate_sq: float = 0.0) -> None:
         s = self._s
         assert s.earth is not None
         if f_ned is None:
@@ -454,7 +456,7 @@ class Estimator:
         f = error_dynamics(s.nominal, s.earth, f_ned, self.coeffs)
         phi = transition_matrix(f, dt, self.coeffs)
         cov = phi @ s.filt.covariance @ phi.T
-        cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(self.params, dt)
+        cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(self.params, dt, mean_rate_sq)
         s.filt.covariance = 0.5 * (cov + cov.T)
 
     def _filter_step(self) -> None:
@@ -466,7 +468,7 @@ class Estimator:
         dt = s.interval_s
         n = s.interval_n
         fs = s.interval_fned_sum
-        self._propagate_covariance(dt, (fs[0] / dt, fs[1] / dt, fs[2] / dt))
+        self._propagate_covariance(dt, (fs[0] / dt, fs[1] / dt, fs[2] / dt), s.interval_rate_sq_sum / dt)
         mean_accel = (s.interval_accel_sum[0] / n, s.interval_accel_sum[1] / n, s.interval_accel_sum[2] / n)
         s.mag.update_rotation_rate(s.interval_yaw_rate_sum / dt, dt)
         s.interval_s = 0.0
@@ -474,6 +476,7 @@ class Estimator:
         s.interval_accel_sum = (0.0, 0.0, 0.0)
         s.interval_fned_sum = (0.0, 0.0, 0.0)
         s.interval_yaw_rate_sum = 0.0
+        s.interval_rate_sq_sum = 0.0
         s.counters["filter_steps"] += 1
         s.filt.time_s = t
         s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
@@ -512,11 +515,9 @@ class Estimator:
                 obs = mag_heading.observe(
                     x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, noise, s.mag.noise_var
                 )
-                mask = None
-                if not s.mag.bias_observable:
-                    if _horizontal_sigma(s.filt.covariance, MAG_BIAS) < p.mag_bias_consider_sigma_gauss:
-                        _consider_as_noise(obs, s.filt.covariance, MAG_BIAS)
-                    mask = _MASK_NO_MAG_BIAS
+                # Unobservable hard iron stays a Schmidt "consider" state: no gain, but its
+                # correlation with heading is kept, so its uncertainty stays in the heading sigma.
+                mask = None if s.mag.bias_observable else _MASK_NO_MAG_BIAS
                 self._gate_and_fuse(status, obs, s.mag.gate, t, mask)
 
         # Barometric height, at the baro's own rate.
@@ -736,26 +737,6 @@ def _mask(keep: list[slice]) -> FloatArray:
 # otherwise move it through its correlation with heading.
 _MASK_NO_MAG_BIAS = _mask([slice(0, MAG_BIAS.start)])
 _MASK_HORIZONTAL = _mask([horizontal_constraint.CORRECTABLE])
-
-
-def _horizontal_sigma(cov: FloatArray, block: slice) -> float:
-    return math.sqrt(max(float(cov[block.start, block.start] + cov[block.start + 1, block.start + 1]), 0.0))
-
-
-def _consider_as_noise(obs: Observation, cov: FloatArray, block: slice) -> None:
-    """Treat the states in ``block`` as known-but-uncertain parameters for this update.
-
-    Their effect moves into R (H_b P_bb H_b^T) and out of H, so the other states take the whole
-    correction. Without this, an unobservable hard iron that is strongly correlated with heading
-    (the initial heading came from the mag) would soak up, then drop, most of each correction.
-    """
-    h_b = obs.jacobian[:, block]
-    extra = np.einsum("ij,jk,ik->i", h_b, cov[block, block], h_b)
-    obs.noise_variance = obs.noise_variance + extra
-    if obs.gate_noise_variance is not None:
-        obs.gate_noise_variance = obs.gate_noise_variance + extra
-    obs.jacobian = obs.jacobian.copy()
-    obs.jacobian[:, block] = 0.0
 
 
 def _sub(a: Vec3, b: Vec3) -> Vec3:

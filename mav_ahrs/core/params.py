@@ -46,6 +46,10 @@ class EstimatorParams:
     """Gyro white-noise density (angle random walk). 1.5e-4 rad/s/sqrt(Hz) = 0.0086 deg/s/sqrt(Hz)."""
     accel_noise_m_s2_sqrt_hz: float = 2.5e-3
     """Accelerometer white-noise density (velocity random walk), about 250 ug/sqrt(Hz)."""
+    gyro_scale_misalignment: float = 0.002
+    """Unmodelled gyro scale-factor and axis-misalignment error (fraction; the SITL IMU has 0.3 %
+    and 2 mrad). Adds attitude process noise in proportion to the rotation rate, so that long
+    turns keep sigma honest."""
     gyro_bias_tau_s: Vec3 = (200.0, 200.0, 200.0)
     """Gauss-Markov correlation time of the gyro bias, per axis."""
     gyro_bias_sigma_rad_s: Vec3 = (3.5e-4, 3.5e-4, 3.5e-4)
@@ -80,7 +84,7 @@ class EstimatorParams:
     # --- Gravity / level aid ----------------------------------------------------------------
     gravity_noise_m_s2: float = 0.6
     """1-sigma noise of the gravity observation: sensor noise plus unmodelled vehicle acceleration."""
-    gravity_error_correlation_s: float = 0.5
+    gravity_error_correlation_s: float = 0.2
     """Time over which gravity-observation errors (manoeuvres, vibration) stay correlated; see
     kalman.correlated_noise_variance. 0 treats every filter step as independent."""
     gravity_norm_tolerance_m_s2: float = 0.8
@@ -99,9 +103,9 @@ class EstimatorParams:
     """Time over which magnetic-heading errors (residual soft iron, tilt coupling) stay correlated."""
     mag_gate_sigma: float = 3.0
     """Innovation gate for the magnetic heading, in sigmas."""
-    mag_norm_tolerance: float = 0.15
+    mag_norm_tolerance: float = 0.1
     """Reject the magnetometer when its field norm differs from the reference by more than this fraction."""
-    mag_inclination_tolerance_deg: float = 8.0
+    mag_inclination_tolerance_deg: float = 5.0
     """Reject the magnetometer when its inclination differs from the reference by more than this."""
     mag_bias_initial_gauss: Vec3 = (0.0, 0.0, 0.0)
     """Hard-iron offset seed (from a factory calibration), body frame, gauss."""
@@ -111,11 +115,6 @@ class EstimatorParams:
     """Random-walk noise of the hard-iron states (slow drift from current and temperature)."""
     mag_bias_learn_min_rate_rad_s: float = 0.1
     """Hard-iron states learn only while the low-passed rotation rate exceeds this (observability)."""
-    mag_bias_consider_sigma_gauss: float = 0.06
-    """While the hard iron is unobservable and known better than this (x-y sigma), its effect is
-    treated as measurement noise and heading takes the whole correction (fast recovery after a
-    disturbance). Less well known, it stays a Schmidt 'consider' state: its correlation with heading
-    is kept, so an uncalibrated offset is not baked into the heading between turns."""
     mag_field_gauss: float | None = None
     """Reference field strength. None: WMM from the site, else measured at alignment."""
     mag_inclination_deg: float | None = None
@@ -204,7 +203,6 @@ class EstimatorParams:
                 "mag_inclination_tolerance_deg",
                 "mag_bias_initial_sigma_gauss",
                 "mag_bias_noise_gauss_sqrt_s",
-                "mag_bias_consider_sigma_gauss",
                 "baro_noise_m",
                 "baro_gate_sigma",
                 "baro_timeout_s",
