@@ -1,0 +1,418 @@
+"""Decoded MAVLink sensor messages -> SI samples: wire units, time and frame are converted here, once.
+
+* Time comes from the message (``time_usec`` or ``time_boot_ms``), never from arrival. Each stream
+  (imu, mag, baro) keeps its own clock in integer microseconds, so duplicate detection is exact.
+  Same stamp as the last: duplicate (dropped). Earlier by less than ``reboot_threshold_s``:
+  reordered (dropped). Earlier by more: autopilot reboot (emitted; the estimator restarts its
+  time base on it).
+* Stale repeats (ArduCopter repeats its 10 Hz compass and baro values in every RAW_IMU /
+  SCALED_PRESSURE) are not measurements: a mag vector or a (pressure, temperature) pair
+  bit-identical to the previous one on its stream is dropped. HIGHRES_IMU says so itself in
+  ``fields_updated``. A genuinely unchanged reading (quantised, very still) is dropped too:
+  losing one sample costs less than fusing a repeat as new.
+* Wire units: RAW_IMU per the configured LSBs (ArduPilot: calibrated mg, mrad/s, mgauss);
+  SCALED_IMU/2/3 mg, mrad/s, mgauss, cdegC; HIGHRES_IMU SI with gauss, hPa, degC;
+  SCALED_PRESSURE/2/3 hPa, cdegC.
+* The sensor -> body rotation is one fixed 3x3 matrix, applied to gyro, accel and mag.
+* Assumes all configured streams share one time base (since boot, as ArduPilot and PX4 send).
+
+Pure: no I/O, no clock.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
+
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample, Vec3
+
+IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
+BARO_MESSAGES = ("SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3", "HIGHRES_IMU")
+_INSTANCED = ("RAW_IMU", "HIGHRES_IMU")  # carry an ``id`` field; SCALED_IMUn are numbered by type
+
+G_PER_MG_M_S2 = 9.80665e-3  # m/s^2 per mg (ArduPilot's GRAVITY_MSS / 1000)
+_MAV_AUTOPILOT_INVALID = 8
+_MAV_TYPE_GCS = 6
+
+# HIGHRES_IMU fields_updated bits (HIGHRES_IMU_UPDATED_FLAGS).
+HR_ACCEL_GYRO = 0x003F
+HR_MAG = 0x01C0
+HR_ABS_PRESSURE = 0x0200
+HR_TEMPERATURE = 0x1000
+
+STREAMS = ("imu", "mag", "baro")
+COUNTER_NAMES = (
+    *STREAMS,  # samples emitted
+    *(f"{s}_{e}" for e in ("duplicates", "reordered", "reboots", "nonfinite") for s in STREAMS),
+    "imu_not_updated",  # HIGHRES_IMU without all accel and gyro bits
+    "mag_stale",
+    "baro_stale",
+    "mag_unit_suspect",
+    "wrong_source",
+    "other_instance",
+    "ignored_type",
+    "source_changes",  # provisional source lock replaced by an autopilot heartbeat
+)
+
+Matrix3 = tuple[Vec3, Vec3, Vec3]
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Which messages feed which stream, wire scales, mounting and source. Validated on creation."""
+
+    imu_message: str = "RAW_IMU"
+    """RAW_IMU | SCALED_IMU | SCALED_IMU2 | SCALED_IMU3 | HIGHRES_IMU."""
+    imu_instance: int = 0
+    """RAW_IMU.id / HIGHRES_IMU.id of the IMU (and of HIGHRES_IMU baro); ignored for SCALED_IMUn."""
+    mag_message: str | None = None
+    """Message carrying the magnetometer; None: the IMU message. Any IMU message type."""
+    mag_instance: int | None = None
+    """RAW_IMU.id / HIGHRES_IMU.id of the magnetometer; None: imu_instance."""
+    baro_message: str = "SCALED_PRESSURE"
+    """SCALED_PRESSURE | SCALED_PRESSURE2 | SCALED_PRESSURE3 | HIGHRES_IMU."""
+    raw_imu_accel_lsb_m_s2: float = G_PER_MG_M_S2
+    """RAW_IMU is 'sensor units'; ArduPilot sends calibrated mg."""
+    raw_imu_gyro_lsb_rad_s: float = 1e-3
+    """RAW_IMU gyro scale; ArduPilot: mrad/s."""
+    raw_imu_mag_lsb_gauss: float = 1e-3
+    """RAW_IMU mag scale; ArduPilot: mgauss."""
+    sensor_rotation: str = "NONE"
+    """MAV_SENSOR_ORIENTATION name without its prefix (NONE, YAW_90, ROLL_180_YAW_45, ...), or CUSTOM."""
+    sensor_rotation_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """With CUSTOM: the sensor -> body rotation as ZYX roll, pitch, yaw (v_body = Rz Ry Rx v_sensor)."""
+    source_system: int | None = None
+    """Accept sensor messages only from this system id. None: the first system whose HEARTBEAT
+    names a real autopilot; until one is heard, the first system that sends sensor messages."""
+    mag_expected_gauss: float = 0.5
+    """A mag norm outside [expected / 4, expected * 4] is a unit error: counted, not emitted."""
+    reboot_threshold_s: float = 1.0
+    """Time going back by more than this is an autopilot reboot (emitted, counted)."""
+
+    def __post_init__(self) -> None:
+        if self.imu_message not in IMU_MESSAGES:
+            raise ValueError(f"imu_message: {self.imu_message!r} is not one of {', '.join(IMU_MESSAGES)}")
+        if self.mag_message is not None and self.mag_message not in IMU_MESSAGES:
+            raise ValueError(f"mag_message: {self.mag_message!r} is not one of {', '.join(IMU_MESSAGES)}")
+        if self.baro_message not in BARO_MESSAGES:
+            raise ValueError(f"baro_message: {self.baro_message!r} is not one of {', '.join(BARO_MESSAGES)}")
+        for name in ("imu_instance", "mag_instance"):
+            v = getattr(self, name)
+            if v is not None and (not _is_int(v) or not 0 <= v <= 255):
+                raise ValueError(f"{name}: {v!r} is not an integer in 0..255")
+        if self.source_system is not None and (
+            not _is_int(self.source_system) or not 1 <= self.source_system <= 255
+        ):
+            raise ValueError(f"source_system: {self.source_system!r} is not an integer in 1..255")
+        for name in (
+            "raw_imu_accel_lsb_m_s2",
+            "raw_imu_gyro_lsb_rad_s",
+            "raw_imu_mag_lsb_gauss",
+            "mag_expected_gauss",
+            "reboot_threshold_s",
+        ):
+            v = getattr(self, name)
+            if not _is_number(v) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}: {v!r} must be a finite number > 0")
+        rpy = self.sensor_rotation_rpy_deg
+        if len(rpy) != 3 or not all(_is_number(v) and math.isfinite(v) for v in rpy):
+            raise ValueError(f"sensor_rotation_rpy_deg: {rpy!r} is not 3 finite numbers")
+        sensor_rotation_matrix(self.sensor_rotation, rpy)  # raises with the key name
+
+    @property
+    def effective_mag_message(self) -> str:
+        return self.mag_message if self.mag_message is not None else self.imu_message
+
+    @property
+    def effective_mag_instance(self) -> int:
+        return self.mag_instance if self.mag_instance is not None else self.imu_instance
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+# ---------------------------------------------------------------------------- rotation
+_TOKEN = re.compile(r"(ROLL|PITCH|YAW)_(\d+)")
+
+
+@functools.cache
+def orientation_names() -> tuple[str, ...]:
+    """The MAV_SENSOR_ORIENTATION names (without prefix) accepted here: multiples of 45 degrees."""
+    names = []
+    for entry in mavlink2.enums["MAV_SENSOR_ORIENTATION"].values():
+        name = entry.name.removeprefix("MAV_SENSOR_ROTATION_")
+        if name == "CUSTOM" or name.startswith("ENUM_END"):
+            continue
+        if _rpy_from_name(name) is not None:
+            names.append(name)
+    return tuple(names)
+
+
+def _rpy_from_name(name: str) -> tuple[float, float, float] | None:
+    """Roll, pitch, yaw in degrees from e.g. ROLL_180_YAW_45; None unless every angle is k*45."""
+    if name == "NONE":
+        return (0.0, 0.0, 0.0)
+    angles = {"ROLL": 0.0, "PITCH": 0.0, "YAW": 0.0}
+    pos = 0
+    for m in _TOKEN.finditer(name):
+        if m.start() != pos:
+            return None
+        angles[m.group(1)] = float(m.group(2))
+        pos = m.end() + 1  # skip the "_" between tokens
+    if pos != len(name) + 1 or any(a % 45.0 for a in angles.values()):
+        return None
+    return (angles["ROLL"], angles["PITCH"], angles["YAW"])
+
+
+def sensor_rotation_matrix(rotation: str, rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Matrix3:
+    """R with v_body = R v_sensor: Rz(yaw) Ry(pitch) Rx(roll), as ArduPilot applies its rotations."""
+    name = rotation.strip().upper().removeprefix("MAV_SENSOR_ROTATION_")
+    if name == "CUSTOM":
+        rpy = rpy_deg
+    else:
+        parsed = _rpy_from_name(name)
+        if parsed is None or name not in orientation_names():
+            raise ValueError(
+                f"sensor_rotation: {rotation!r} is not a 45-degree MAV_SENSOR_ORIENTATION name "
+                "(e.g. NONE, YAW_90, ROLL_180) or CUSTOM"
+            )
+        rpy = parsed
+    cr, sr = _cos_sin(rpy[0])
+    cp, sp = _cos_sin(rpy[1])
+    cy, sy = _cos_sin(rpy[2])
+    return (
+        _row(cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+        _row(sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+        _row(-sp, cp * sr, cp * cr),
+    )
+
+
+def _row(a: float, b: float, c: float) -> Vec3:
+    return (_snap(a), _snap(b), _snap(c))
+
+
+def _cos_sin(deg: float) -> tuple[float, float]:
+    # Exact 0 / +-1 for multiples of 90 degrees, so orthogonal mountings are pure axis swaps.
+    a = math.radians(deg)
+    return _snap(math.cos(a)), _snap(math.sin(a))
+
+
+def _snap(v: float) -> float:
+    r = float(round(v))
+    return r + 0.0 if abs(v - r) < 1e-12 else v  # + 0.0: no -0.0
+
+
+def _rotate(m: Matrix3 | None, v: Vec3) -> Vec3:
+    if m is None:
+        return v
+    x, y, z = v
+    r0, r1, r2 = m
+    return (
+        r0[0] * x + r0[1] * y + r0[2] * z,
+        r1[0] * x + r1[1] * y + r1[2] * z,
+        r2[0] * x + r2[1] * y + r2[2] * z,
+    )
+
+
+# ---------------------------------------------------------------------------- ingest
+@dataclass(slots=True)
+class _Stream:
+    last_t_us: int | None = None
+    last_raw: tuple[float, ...] | None = None  # wire values of the last message, for stale repeats
+
+
+class Ingest:
+    """Feed decoded messages one at a time; get 0..3 SI samples back. See the module docstring."""
+
+    def __init__(self, cfg: IngestConfig) -> None:
+        self.cfg = cfg
+        rot = sensor_rotation_matrix(cfg.sensor_rotation, cfg.sensor_rotation_rpy_deg)
+        identity = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+        self._rot: Matrix3 | None = None if rot == identity else rot
+        self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        self._locked_system: int | None = cfg.source_system
+        self._lock_final = cfg.source_system is not None
+        self._streams = {s: _Stream() for s in STREAMS}
+        # message type -> [(stream, instance or None)], in emit order imu, mag, baro
+        self._roles: dict[str, list[tuple[str, int | None]]] = {}
+        wanted = (
+            ("imu", cfg.imu_message, cfg.imu_instance),
+            ("mag", cfg.effective_mag_message, cfg.effective_mag_instance),
+            ("baro", cfg.baro_message, cfg.imu_instance),
+        )
+        for stream, mtype, inst in wanted:
+            self._roles.setdefault(mtype, []).append((stream, inst if mtype in _INSTANCED else None))
+        lo, hi = cfg.mag_expected_gauss / 4.0, cfg.mag_expected_gauss * 4.0
+        self._mag_norm_sq_range = (lo * lo, hi * hi)
+        self._reboot_us = round(cfg.reboot_threshold_s * 1e6)
+
+    @property
+    def locked_system(self) -> int | None:
+        """The system id sensor messages are accepted from (None until one is known)."""
+        return self._locked_system
+
+    def feed(self, msg: Any) -> list[Sample]:
+        """One pymavlink MAVLink_message in; the SI samples it carries out (usually 0 or 1)."""
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            self._heartbeat(msg)
+            return []
+        roles = self._roles.get(mtype)
+        if roles is None:
+            self.counters["ignored_type"] += 1
+            return []
+        sysid = msg.get_srcSystem()
+        if self._locked_system is None:
+            self._locked_system = sysid
+        elif sysid != self._locked_system:
+            self.counters["wrong_source"] += 1
+            return []
+        out: list[Sample] = []
+        matched = False
+        for stream, inst in roles:
+            if inst is not None and msg.id != inst:
+                continue
+            matched = True
+            sample = self._decode(stream, mtype, msg)
+            if sample is not None:
+                self.counters[stream] += 1
+                out.append(sample)
+        if not matched:
+            self.counters["other_instance"] += 1
+        return out
+
+    def _heartbeat(self, msg: Any) -> None:
+        if self._lock_final or msg.autopilot == _MAV_AUTOPILOT_INVALID or msg.type == _MAV_TYPE_GCS:
+            return
+        sysid = msg.get_srcSystem()
+        if self._locked_system is not None and sysid != self._locked_system:
+            # The provisional lock came from some other system's sensors: the autopilot wins.
+            self.counters["source_changes"] += 1
+            self._streams = {s: _Stream() for s in STREAMS}
+        self._locked_system = sysid
+        self._lock_final = True
+
+    def _clock(self, stream: str, t_us: int) -> bool:
+        """Per-stream time check; False drops the sample (counted)."""
+        st = self._streams[stream]
+        last = st.last_t_us
+        if last is not None and t_us <= last:
+            if t_us == last:
+                self.counters[f"{stream}_duplicates"] += 1
+                return False
+            if last - t_us <= self._reboot_us:
+                self.counters[f"{stream}_reordered"] += 1
+                return False
+            self.counters[f"{stream}_reboots"] += 1
+            st.last_raw = None  # a new boot: nothing to be a stale repeat of
+        st.last_t_us = t_us
+        return True
+
+    def _decode(self, stream: str, mtype: str, msg: Any) -> Sample | None:
+        highres = mtype == "HIGHRES_IMU"
+        t_us = int(msg.time_usec) if highres or mtype == "RAW_IMU" else int(msg.time_boot_ms) * 1000
+        if not self._clock(stream, t_us):
+            return None
+        t_s = t_us * 1e-6
+        if stream == "imu":
+            return self._imu(mtype, msg, t_s)
+        if stream == "mag":
+            return self._mag(mtype, msg, t_s)
+        return self._baro(mtype, msg, t_s)
+
+    def _imu(self, mtype: str, msg: Any, t_s: float) -> ImuSample | None:
+        cfg = self.cfg
+        temp_c: float | None
+        if mtype == "HIGHRES_IMU":
+            if msg.fields_updated & HR_ACCEL_GYRO != HR_ACCEL_GYRO:
+                self.counters["imu_not_updated"] += 1
+                return None
+            acc_scale = gyro_scale = 1.0
+            temp_c = float(msg.temperature) if msg.fields_updated & HR_TEMPERATURE else None
+        else:
+            if mtype == "RAW_IMU":
+                acc_scale, gyro_scale = cfg.raw_imu_accel_lsb_m_s2, cfg.raw_imu_gyro_lsb_rad_s
+            else:
+                acc_scale, gyro_scale = G_PER_MG_M_S2, 1e-3
+            # cdegC; 0 means "no temperature" on the wire.
+            temp_c = msg.temperature * 0.01 if msg.temperature != 0 else None
+        acc = (msg.xacc * acc_scale, msg.yacc * acc_scale, msg.zacc * acc_scale)
+        gyro = (msg.xgyro * gyro_scale, msg.ygyro * gyro_scale, msg.zgyro * gyro_scale)
+        if not _finite(*acc, *gyro) or (temp_c is not None and not math.isfinite(temp_c)):
+            self.counters["imu_nonfinite"] += 1
+            return None
+        return ImuSample(t_s, _rotate(self._rot, gyro), _rotate(self._rot, acc), temp_c, _label(mtype, msg))
+
+    def _mag(self, mtype: str, msg: Any, t_s: float) -> MagSample | None:
+        raw = (msg.xmag, msg.ymag, msg.zmag)
+        st = self._streams["mag"]
+        if mtype == "HIGHRES_IMU":
+            scale = 1.0
+            fresh = msg.fields_updated & HR_MAG == HR_MAG
+        else:
+            scale = self.cfg.raw_imu_mag_lsb_gauss if mtype == "RAW_IMU" else 1e-3
+            fresh = raw != st.last_raw
+            st.last_raw = raw
+        # Stale first: HIGHRES_IMU may carry NaN in fields it has not updated.
+        if not fresh:
+            self.counters["mag_stale"] += 1
+            return None
+        m = (raw[0] * scale, raw[1] * scale, raw[2] * scale)
+        if not _finite(*m):
+            self.counters["mag_nonfinite"] += 1
+            return None
+        lo, hi = self._mag_norm_sq_range
+        if not lo <= m[0] * m[0] + m[1] * m[1] + m[2] * m[2] <= hi:
+            self.counters["mag_unit_suspect"] += 1
+            return None
+        return MagSample(t_s, _rotate(self._rot, m), _label(mtype, msg))
+
+    def _baro(self, mtype: str, msg: Any, t_s: float) -> BaroSample | None:
+        temp_c: float | None
+        if mtype == "HIGHRES_IMU":
+            pressure_pa = msg.abs_pressure * 100.0
+            temp_c = float(msg.temperature) if msg.fields_updated & HR_TEMPERATURE else None
+            fresh = bool(msg.fields_updated & HR_ABS_PRESSURE)
+        else:
+            st = self._streams["baro"]
+            raw = (msg.press_abs, msg.temperature)
+            fresh = raw != st.last_raw
+            st.last_raw = raw
+            pressure_pa = msg.press_abs * 100.0
+            temp_c = msg.temperature * 0.01
+        if not fresh:
+            self.counters["baro_stale"] += 1
+            return None
+        if not math.isfinite(pressure_pa) or (temp_c is not None and not math.isfinite(temp_c)):
+            self.counters["baro_nonfinite"] += 1
+            return None
+        return BaroSample(t_s, pressure_pa, temp_c, _label(mtype, msg))
+
+
+def _finite(*values: float) -> bool:
+    return all(map(math.isfinite, values))
+
+
+def _label(mtype: str, msg: Any) -> str:
+    return f"{mtype}[{msg.id}]" if mtype in _INSTANCED else mtype
+
+
+__all__ = [
+    "BARO_MESSAGES",
+    "COUNTER_NAMES",
+    "IMU_MESSAGES",
+    "Ingest",
+    "IngestConfig",
+    "orientation_names",
+    "sensor_rotation_matrix",
+]
