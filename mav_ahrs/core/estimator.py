@@ -151,6 +151,7 @@ class EstimatorState:
     pending_baro: tuple[float, float] | None = None
     last_mag_s: float | None = None
     last_mag_fused_input_s: float | None = None
+    last_constraint_s: float = -math.inf
     last_baro_s: float | None = None
     earth: earth_model.LocalEarth | None = None
     origin_lat_rad: float = 0.0
@@ -542,7 +543,11 @@ class Estimator:
                 obs = baro_height.observe(x.height_m, height, s.baro.noise_var)
                 self._gate_and_fuse(status, obs, s.baro.gate, t, _MASK_NO_MAG_BIAS)
 
-        if p.enable_horizontal_constraint:
+        if (
+            p.enable_horizontal_constraint
+            and t - s.last_constraint_s >= 1.0 / p.horizontal_constraint_rate_hz - 1e-6
+        ):
+            s.last_constraint_s = t
             self._horizontal_constraint(t)
         self._check_covariance(t)
 

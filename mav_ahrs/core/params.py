@@ -131,6 +131,10 @@ class EstimatorParams:
     # --- Horizontal channel constraint (no GNSS) --------------------------------------------
     horizontal_velocity_sigma_m_s: float = 5.0
     """Weak zero-horizontal-velocity pseudo-measurement: bounds the velocity covariance."""
+    horizontal_constraint_rate_hz: float = 1.0
+    """How often the pseudo-measurement is fused. It only bounds P; fused at the 50 Hz filter rate
+    it becomes strong enough to bend the tilt through its velocity correlations (measured on
+    SITL: roll/pitch RMSE on fixedwing 1.0 deg at 50 Hz, 0.3 deg at 1 Hz)."""
     horizontal_position_sigma_m: float = 500.0
     """Weak position-hold pseudo-measurement: bounds the horizontal position covariance."""
 
@@ -207,6 +211,7 @@ class EstimatorParams:
                 "baro_gate_sigma",
                 "baro_timeout_s",
                 "horizontal_velocity_sigma_m_s",
+                "horizontal_constraint_rate_hz",
                 "horizontal_position_sigma_m",
                 "imu_max_dt_s",
                 "gyro_range_rad_s",
