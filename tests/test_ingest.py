@@ -6,7 +6,7 @@ import math
 from typing import Any
 
 import pytest
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs.io.ingest import (
     COUNTER_NAMES,
@@ -172,7 +172,7 @@ def test_highres_imu_is_si_with_gauss_hpa_and_degc_and_can_feed_all_three_stream
     out = ingest.feed(msg)
     # THEN one message gives one sample of each, in SI (float32 on the wire)
     assert [type(s) for s in out] == [ImuSample, MagSample, BaroSample]
-    imu, mag, baro = out
+    imu, mag, baro = of_type(out, ImuSample)[0], of_type(out, MagSample)[0], of_type(out, BaroSample)[0]
     assert imu.t_s == pytest.approx(3.0005, abs=1e-12)
     assert close3(imu.accel_m_s2, (0.5, -0.25, -9.7), 1e-6)
     assert close3(imu.gyro_rad_s, (0.125, -0.0625, 0.5))

@@ -8,7 +8,7 @@ import struct
 from typing import Any
 
 import pytest
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
 from mav_ahrs.io.mavlink_out import (
