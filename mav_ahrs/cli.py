@@ -19,10 +19,32 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--seed", type=int, default=1)
     demo.add_argument("--speed", type=float, default=20.0, help="x real time; 0 = as fast as possible")
     sub.add_parser("sitl", help="run the SITL feeder (see 'mav-ahrs sitl --help')")
+    run = sub.add_parser("run", help="run the AHRS service: autopilot MAVLink in, attitude/altitude out")
+    run.add_argument("--config", help="TOML config file")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any config key, e.g. rates.attitude_hz=25 (repeatable)",
+    )
+    run.add_argument(
+        "--input", help="autopilot link: udpin:0.0.0.0:14551, udpout:H:P, tcp:H:P, /dev/ttyACM0,921600"
+    )
+    run.add_argument(
+        "--out", action="append", help="ground-station endpoint, e.g. udpout:127.0.0.1:14550 (repeatable)"
+    )
+    run.add_argument("--mqtt", help="mqtt://HOST:PORT/prefix")
+    run.add_argument(
+        "--print-config", action="store_true", help="print the effective config as TOML and exit"
+    )
+    run.add_argument("-v", "--verbose", action="store_true")
     ev = sub.add_parser("evaluate", help="accuracy table over SITL scenarios (scripts/evaluate.py)")
     ev.add_argument("scenarios", nargs="*")
     ev.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(args_in)
+    if args.command == "run":
+        return _run_service(args)
     if args.command == "demo":
         from mav_ahrs.demo import run_demo
 
@@ -39,6 +61,38 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(rows))
         return 0
     return 2
+
+
+def _run_service(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+    import logging
+
+    from mav_ahrs.config import ConfigError, config_to_toml, load_config
+
+    overrides = list(args.set)
+    if args.input:
+        overrides.append(f"input={json.dumps(args.input)}")
+    if args.out:
+        overrides.append(f"outputs={json.dumps(args.out)}")
+    if args.mqtt:
+        overrides.append(f"mqtt.url={json.dumps(args.mqtt)}")
+    try:
+        cfg = load_config(args.config, overrides)
+    except (ConfigError, OSError) as exc:
+        print(f"mav-ahrs: config error: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(config_to_toml(cfg), end="")
+        return 0
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    from mav_ahrs.service import run_service
+
+    asyncio.run(run_service(cfg))
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,240 @@
+"""MAVLink byte transports: UDP in/out, TCP client, serial. Async context managers + async iterators.
+
+Every link keeps a *bounded* receive buffer: when the consumer falls behind, the oldest chunk is
+shed and counted (``counters["rx_dropped"]``), so memory never grows. ``send`` never blocks: a full
+socket buffer or a missing peer is counted, not raised.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import socket
+from collections.abc import AsyncIterator
+from typing import Any
+
+from mav_ahrs.config import ConnectionSpec, parse_connection
+
+log = logging.getLogger("mav_ahrs.link")
+
+
+class _Inbox:
+    """Bounded FIFO of received chunks with an awaitable 'not empty'."""
+
+    def __init__(self, maxlen: int, counters: dict[str, int]) -> None:
+        self._q: collections.deque[bytes] = collections.deque(maxlen=maxlen)
+        self._ready = asyncio.Event()
+        self._closed = False
+        self._counters = counters
+
+    def put(self, data: bytes) -> None:
+        if len(self._q) == self._q.maxlen:
+            self._counters["rx_dropped"] += 1
+        self._q.append(data)
+        self._counters["rx_chunks"] += 1
+        self._counters["rx_bytes"] += len(data)
+        self._ready.set()
+
+    def close(self) -> None:
+        self._closed = True
+        self._ready.set()
+
+    async def get(self) -> bytes | None:
+        while not self._q:
+            if self._closed:
+                return None
+            self._ready.clear()
+            await self._ready.wait()
+        return self._q.popleft()
+
+
+def _new_counters() -> dict[str, int]:
+    return dict.fromkeys(("rx_chunks", "rx_bytes", "rx_dropped", "tx_chunks", "tx_bytes", "tx_errors"), 0)
+
+
+class Link:
+    """Base: ``async with open_link(spec) as link: async for chunk in link: ...; link.send(data)``."""
+
+    def __init__(self, spec: ConnectionSpec, max_pending: int) -> None:
+        self.spec = spec
+        self.counters = _new_counters()
+        self._inbox = _Inbox(max_pending, self.counters)
+
+    @property
+    def name(self) -> str:
+        return str(self.spec)
+
+    def send(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    async def __aenter__(self) -> Link:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self._inbox.close()
+
+    def __aiter__(self) -> AsyncIterator[bytes]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[bytes]:
+        while True:
+            chunk = await self._inbox.get()
+            if chunk is None:
+                return
+            yield chunk
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: UdpLink) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable when nobody listens on udpout: normal, counted.
+        self.link.counters["tx_errors"] += 1
+
+
+class UdpLink(Link):
+    """``udpin:HOST:PORT`` listens and replies to the last sender; ``udpout:HOST:PORT`` sends there."""
+
+    def __init__(self, spec: ConnectionSpec, max_pending: int) -> None:
+        super().__init__(spec, max_pending)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._peer: Any = None
+
+    async def __aenter__(self) -> UdpLink:
+        loop = asyncio.get_running_loop()
+        assert self.spec.host is not None and self.spec.port is not None
+        if self.spec.kind == "udpin":
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProtocol(self), local_addr=(self.spec.host, self.spec.port)
+            )
+        else:
+            self._peer = (self.spec.host, self.spec.port)
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProtocol(self), remote_addr=self._peer, family=socket.AF_INET
+            )
+        self._transport = transport
+        log.info("link up %s", self.name)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await super().__aexit__(*exc)
+        if self._transport is not None:
+            self._transport.close()
+
+    @property
+    def local_port(self) -> int:
+        assert self._transport is not None
+        return int(self._transport.get_extra_info("sockname")[1])
+
+    def _on_datagram(self, data: bytes, addr: Any) -> None:
+        if self.spec.kind == "udpin":
+            self._peer = addr
+        self._inbox.put(data)
+
+    def send(self, data: bytes) -> None:
+        if self._transport is None or self._peer is None:
+            self.counters["tx_errors"] += 1
+            return
+        try:
+            if self.spec.kind == "udpin":
+                self._transport.sendto(data, self._peer)
+            else:
+                self._transport.sendto(data)
+        except OSError:
+            self.counters["tx_errors"] += 1
+            return
+        self.counters["tx_chunks"] += 1
+        self.counters["tx_bytes"] += len(data)
+
+
+class StreamLink(Link):
+    """TCP client (``tcp:HOST:PORT``) or serial (``/dev/ttyACM0,921600``), reconnecting with back-off."""
+
+    def __init__(self, spec: ConnectionSpec, max_pending: int, reconnect_max_s: float = 5.0) -> None:
+        super().__init__(spec, max_pending)
+        self._writer: asyncio.StreamWriter | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._reconnect_max_s = reconnect_max_s
+        self.counters["connects"] = 0
+        self._connected = asyncio.Event()
+
+    async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        if self.spec.kind == "tcp":
+            assert self.spec.host is not None and self.spec.port is not None
+            return await asyncio.open_connection(self.spec.host, self.spec.port)
+        import serial_asyncio_fast  # optional extra: pip install mav-ahrs[serial]
+
+        reader, writer = await serial_asyncio_fast.open_serial_connection(
+            url=self.spec.device, baudrate=self.spec.baud or 115200
+        )
+        return reader, writer
+
+    async def _pump(self) -> None:
+        delay = 0.2
+        while True:
+            try:
+                reader, writer = await self._open()
+            except (OSError, ValueError) as exc:
+                log.warning("link %s: connect failed (%s); retry in %.1f s", self.name, exc, delay)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2.0, self._reconnect_max_s)
+                continue
+            delay = 0.2
+            self._writer = writer
+            self.counters["connects"] += 1
+            self._connected.set()
+            log.info("link up %s", self.name)
+            try:
+                while data := await reader.read(65536):
+                    self._inbox.put(data)
+            except OSError as exc:
+                log.warning("link %s: read failed (%s)", self.name, exc)
+            finally:
+                self._writer = None
+                self._connected.clear()
+                with contextlib.suppress(Exception):
+                    writer.close()
+            log.warning("link %s: closed; reconnecting", self.name)
+
+    async def __aenter__(self) -> StreamLink:
+        self._task = asyncio.create_task(self._pump(), name=f"link {self.name}")
+        # Wait briefly for the first connection so early sends are not lost; carry on regardless.
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._connected.wait(), 2.0)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await super().__aexit__(*exc)
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        if self._writer is not None:
+            self._writer.close()
+
+    def send(self, data: bytes) -> None:
+        w = self._writer
+        if w is None or w.is_closing():
+            self.counters["tx_errors"] += 1
+            return
+        transport = w.transport
+        if transport.get_write_buffer_size() > 1 << 20:
+            # A stalled peer must not grow our memory: shed instead.
+            self.counters["tx_errors"] += 1
+            return
+        w.write(data)
+        self.counters["tx_chunks"] += 1
+        self.counters["tx_bytes"] += len(data)
+
+
+def open_link(text_or_spec: str | ConnectionSpec, max_pending: int = 4096) -> Link:
+    spec = parse_connection(text_or_spec) if isinstance(text_or_spec, str) else text_or_spec
+    if spec.kind in ("udpin", "udpout"):
+        return UdpLink(spec, max_pending)
+    return StreamLink(spec, max_pending)

@@ -1,0 +1,383 @@
+"""The asyncio service: autopilot MAVLink in, fused attitude and altitude out to ground stations and MQTT.
+
+One deterministic sequence per received chunk: parse -> ingest (wire units -> SI, once) -> estimator
+-> outputs that fall due *by sample time* (so latency is one IMU sample, and a replayed log gives
+the same outputs). Heartbeat and health run on the wall clock so that silence is visible too.
+Nothing queues without bound: links shed their oldest chunk when the loop falls behind.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
+
+from mav_ahrs.config import ServiceConfig
+from mav_ahrs.core.estimator import Estimator, EstimatorOutput
+from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.io.ingest import Ingest
+from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
+from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.transports import Link, open_link
+
+log = logging.getLogger("mav_ahrs.service")
+
+MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+MSG_ALTITUDE = mavlink2.MAVLINK_MSG_ID_ALTITUDE
+MSG_SYS_STATUS = mavlink2.MAVLINK_MSG_ID_SYS_STATUS
+MSG_ESTIMATOR_STATUS = mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+SAMPLE_CLOCKED = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_ALTITUDE)
+WALL_CLOCKED = (MSG_SYS_STATUS, MSG_ESTIMATOR_STATUS)
+# Flag changes worth a STATUSTEXT (severity per MAV_SEVERITY).
+_NOTICES: tuple[tuple[HealthFlags, str, str, int], ...] = (
+    (HealthFlags.ATTITUDE_VALID, "AHRS: attitude valid", "AHRS: attitude INVALID", 2),
+    (HealthFlags.HEADING_VALID, "AHRS: heading valid", "AHRS: heading invalid", 4),
+    (HealthFlags.ALTITUDE_VALID, "AHRS: altitude valid", "AHRS: altitude invalid", 4),
+    (HealthFlags.MAG_DISTURBED, "AHRS: mag disturbed, heading on gyro", "AHRS: mag ok", 4),
+    (HealthFlags.TIME_JUMP, "AHRS: IMU time jump", "", 4),
+    (HealthFlags.BAD_INPUT, "AHRS: bad sensor input rejected", "", 4),
+)
+STATUSTEXT_MIN_INTERVAL_S = 0.5
+
+
+@dataclass
+class ServiceStats:
+    counters: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys(
+            (
+                "rx_messages",
+                "rx_bad_data",
+                "rx_mavlink1",
+                "commands_for_us",
+                "commands_not_for_us",
+                "tx_messages",
+                "tx_nonfinite_skipped",
+                "statustext",
+                "statustext_suppressed",
+            ),
+            0,
+        )
+    )
+    rx_by_type: dict[str, int] = field(default_factory=dict)
+    tx_by_type: dict[str, int] = field(default_factory=dict)
+
+
+class Service:
+    """Composition root. ``await Service(cfg).run(stop_event)``."""
+
+    def __init__(
+        self, cfg: ServiceConfig, on_output: Callable[[EstimatorOutput], None] | None = None
+    ) -> None:
+        self.cfg = cfg
+        self.estimator = Estimator(cfg.estimator)
+        self.ingest = Ingest(cfg.ingest)
+        self.stats = ServiceStats()
+        self.on_output = on_output
+        self._parser = mavlink2.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._encoder: OutputEncoder | None = None
+        self._system_id: int | None = cfg.system_id
+        self._inputs: list[Link] = []
+        self._outputs: list[Link] = []
+        self._mqtt: Any = None
+        self.vehicle_armed = False
+        self.intervals_s: dict[int, float | None] = {
+            MSG_ATTITUDE_QUATERNION: 1.0 / cfg.rates.attitude_hz,
+            MSG_ATTITUDE: 1.0 / cfg.rates.attitude_hz,
+            MSG_ALTITUDE: 1.0 / cfg.rates.altitude_hz,
+            MSG_SYS_STATUS: 1.0 / cfg.rates.health_hz,
+            MSG_ESTIMATOR_STATUS: 1.0 / cfg.rates.health_hz,
+        }
+        self._defaults = dict(self.intervals_s)
+        self._next_due_s: dict[int, float] = {}
+        self._last_flags = HealthFlags.NONE
+        self._last_statustext_wall = -math.inf
+        self._started_wall = time.monotonic()
+
+    # ------------------------------------------------------------------ lifecycle
+    async def run(self, stop: asyncio.Event | None = None) -> None:
+        stop = stop or asyncio.Event()
+        cfg = self.cfg
+        async with contextlib.AsyncExitStack() as stack:
+            self._inputs = [await stack.enter_async_context(open_link(cfg.input, cfg.input_queue))]
+            for text in cfg.outputs:
+                self._outputs.append(await stack.enter_async_context(open_link(text, 64)))
+            if cfg.mqtt.url:
+                from mav_ahrs.io.mqtt import MqttPublisher
+
+                m = cfg.mqtt
+                self._mqtt = await stack.enter_async_context(
+                    MqttPublisher(
+                        m.url,
+                        username=m.username,
+                        password=m.password,
+                        ca_file=m.ca_file,
+                        insecure=m.insecure,
+                        client_id=m.client_id,
+                        queue_size=m.queue_size,
+                    )
+                )
+            log.info("service up: input=%s outputs=%s mqtt=%s", cfg.input, list(cfg.outputs), cfg.mqtt.url)
+            async with asyncio.TaskGroup() as tg:
+                tasks = [
+                    tg.create_task(self._receive(link), name=f"receive {link.name}") for link in self._inputs
+                ]
+                tasks += [
+                    tg.create_task(self._receive(link), name=f"receive {link.name}") for link in self._outputs
+                ]
+                tasks.append(tg.create_task(self._heartbeat(), name="heartbeat"))
+                tasks.append(tg.create_task(self._health(), name="health"))
+                await stop.wait()
+                for task in tasks:
+                    task.cancel()
+        log.info(
+            "service down: counters=%s estimator=%s ingest=%s",
+            self.stats.counters,
+            self.estimator.counters,
+            self.ingest.counters,
+        )
+
+    # ------------------------------------------------------------------ input path
+    async def _receive(self, link: Link) -> None:
+        async for chunk in link:
+            self.feed_bytes(chunk, link)
+
+    def feed_bytes(self, chunk: bytes, link: Link | None = None) -> None:
+        """Parse one received chunk and run everything it makes due. Never raises on bad bytes."""
+        try:
+            messages = self._parser.parse_buffer(chunk) or []
+        except Exception:  # pymavlink raises on some corrupt frames even when robust
+            self.stats.counters["rx_bad_data"] += 1
+            return
+        for msg in messages:
+            self._on_message(msg, link)
+
+    def _on_message(self, msg: Any, link: Link | None) -> None:
+        c = self.stats.counters
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            c["rx_bad_data"] += 1
+            return
+        c["rx_messages"] += 1
+        self.stats.rx_by_type[mtype] = self.stats.rx_by_type.get(mtype, 0) + 1
+        if msg.get_msgbuf()[:1] == b"\xfe":
+            c["rx_mavlink1"] += 1
+        src = msg.get_srcSystem()
+        if mtype == "HEARTBEAT":
+            if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+                if self._system_id is None:
+                    self._system_id = src
+                if src == self._system_id:
+                    self.vehicle_armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.ingest.feed(msg)
+            return
+        if mtype == "COMMAND_LONG":
+            self._on_command(msg, link)
+            return
+        for sample in self.ingest.feed(msg):
+            if isinstance(sample, ImuSample):
+                if self.estimator.push_imu(
+                    sample.t_s, sample.gyro_rad_s, sample.accel_m_s2, sample.temperature_c
+                ):
+                    self._after_imu(sample.t_s)
+            elif isinstance(sample, MagSample):
+                self.estimator.push_mag(sample.t_s, sample.field_gauss)
+            elif isinstance(sample, BaroSample):
+                self.estimator.push_baro(sample.t_s, sample.pressure_pa, sample.temperature_c)
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def encoder(self) -> OutputEncoder | None:
+        if self._encoder is None and self._system_id is not None:
+            self._encoder = OutputEncoder(self._system_id, self.cfg.component_id)
+        return self._encoder
+
+    def _after_imu(self, t_s: float) -> None:
+        due = []
+        for msg_id in SAMPLE_CLOCKED:
+            interval = self.intervals_s.get(msg_id)
+            if interval is None:
+                continue
+            next_due = self._next_due_s.get(msg_id)
+            if next_due is None or t_s >= next_due or t_s < next_due - 10.0 * interval:
+                due.append(msg_id)
+                # Keep the phase; restart it after a gap or a reboot.
+                base = next_due if next_due is not None and 0.0 <= t_s - next_due < interval else t_s
+                self._next_due_s[msg_id] = base + interval
+        if not due:
+            return
+        out = self.estimator.output()
+        for msg_id in due:
+            self._emit(msg_id, out)
+        if self.on_output is not None:
+            self.on_output(out)
+        self._notice(out)
+
+    def _emit(self, msg_id: int, out: EstimatorOutput) -> None:
+        enc = self.encoder
+        if enc is None:
+            return
+        t_ms = int(max(out.time_s, 0.0) * 1000.0) & 0xFFFFFFFF
+        t_us = int(max(out.time_s, 0.0) * 1e6)
+        try:
+            if msg_id == MSG_ATTITUDE_QUATERNION:
+                data, name = enc.attitude_quaternion(out, t_ms), "ATTITUDE_QUATERNION"
+                if self._mqtt is not None:
+                    from mav_ahrs.io.mqtt import attitude_payload
+
+                    self._mqtt.publish_nowait("attitude", attitude_payload(out))
+            elif msg_id == MSG_ATTITUDE:
+                data, name = enc.attitude(out, t_ms), "ATTITUDE"
+            elif msg_id == MSG_ALTITUDE:
+                data, name = enc.altitude(out, t_us), "ALTITUDE"
+                if self._mqtt is not None:
+                    from mav_ahrs.io.mqtt import altitude_payload
+
+                    self._mqtt.publish_nowait("altitude", altitude_payload(out))
+            elif msg_id == MSG_SYS_STATUS:
+                dropped = sum(link.counters["rx_dropped"] for link in self._inputs)
+                data, name = (
+                    enc.sys_status(out, 0, min(dropped, 10000), self.stats.counters["rx_bad_data"]),
+                    "SYS_STATUS",
+                )
+            elif msg_id == MSG_ESTIMATOR_STATUS:
+                data, name = enc.estimator_status(out, t_us), "ESTIMATOR_STATUS"
+            else:
+                return
+        except NonFiniteOutput:
+            self.stats.counters["tx_nonfinite_skipped"] += 1
+            return
+        self._send(data, name)
+
+    def _send(self, data: bytes, name: str) -> None:
+        for link in self._outputs:
+            link.send(data)
+        if self.cfg.output_to_input:
+            for link in self._inputs:
+                link.send(data)
+        self.stats.counters["tx_messages"] += 1
+        self.stats.tx_by_type[name] = self.stats.tx_by_type.get(name, 0) + 1
+
+    def _notice(self, out: EstimatorOutput) -> None:
+        changed = out.flags ^ self._last_flags
+        self._last_flags = out.flags
+        if not changed:
+            return
+        for flag, on_text, off_text, severity in _NOTICES:
+            if not changed & flag:
+                continue
+            text = on_text if out.flags & flag else off_text
+            if text:
+                self.statustext(severity, text)
+
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT, rate-limited so a flapping flag cannot flood the link."""
+        now = time.monotonic()
+        if now - self._last_statustext_wall < STATUSTEXT_MIN_INTERVAL_S:
+            self.stats.counters["statustext_suppressed"] += 1
+            return
+        enc = self.encoder
+        if enc is None:
+            return
+        self._last_statustext_wall = now
+        self.stats.counters["statustext"] += 1
+        self._send(enc.statustext(severity, text), "STATUSTEXT")
+
+    async def _heartbeat(self) -> None:
+        period = 1.0 / self.cfg.rates.heartbeat_hz
+        while True:
+            enc = self.encoder
+            if enc is not None:
+                out = self.estimator.output(with_aid_status=False)
+                self._send(enc.heartbeat(system_status_for(out.flags)), "HEARTBEAT")
+            await asyncio.sleep(period)
+
+    async def _health(self) -> None:
+        while True:
+            interval = self.intervals_s.get(MSG_SYS_STATUS) or 1.0
+            await asyncio.sleep(interval)
+            out = self.estimator.output()
+            for msg_id in WALL_CLOCKED:
+                if self.intervals_s.get(msg_id) is not None:
+                    self._emit(msg_id, out)
+            if self._mqtt is not None:
+                from mav_ahrs.io.mqtt import health_payload
+
+                counters = {**self.stats.counters, **self.estimator.counters, **self.ingest.counters}
+                self._mqtt.publish_nowait("health", health_payload(out, counters, "normal"))
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, msg: Any, link: Link | None) -> None:
+        c = self.stats.counters
+        if (
+            self._system_id is None
+            or msg.target_system != self._system_id
+            or (msg.target_component != self.cfg.component_id)
+        ):
+            c["commands_not_for_us"] += 1
+            return
+        c["commands_for_us"] += 1
+        enc = self.encoder
+        assert enc is not None
+        result = mavlink2.MAV_RESULT_UNSUPPORTED
+        if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(msg.param1), float(msg.param2))
+        elif msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            result = self._request_message(int(msg.param1))
+        ack = enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent())
+        # Answer on the link it came from as well as the outputs: the GCS may be on either.
+        if link is not None and link not in self._outputs:
+            link.send(ack)
+        self._send(ack, "COMMAND_ACK")
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        if msg_id not in self.intervals_s:
+            return int(mavlink2.MAV_RESULT_DENIED)
+        if interval_us == -1:
+            self.intervals_s[msg_id] = None
+        elif interval_us == 0:
+            self.intervals_s[msg_id] = self._defaults[msg_id]
+        elif interval_us > 0 and math.isfinite(interval_us):
+            self.intervals_s[msg_id] = max(interval_us * 1e-6, 0.001)
+        else:
+            return int(mavlink2.MAV_RESULT_DENIED)
+        self._next_due_s.pop(msg_id, None)
+        log.info("message %d interval -> %s s", msg_id, self.intervals_s[msg_id])
+        return int(mavlink2.MAV_RESULT_ACCEPTED)
+
+    def _request_message(self, msg_id: int) -> int:
+        if msg_id == MSG_HEARTBEAT:
+            enc = self.encoder
+            assert enc is not None
+            self._send(enc.heartbeat(system_status_for(self.estimator.output().flags)), "HEARTBEAT")
+            return int(mavlink2.MAV_RESULT_ACCEPTED)
+        if msg_id not in self.intervals_s:
+            return int(mavlink2.MAV_RESULT_DENIED)
+        self._emit(msg_id, self.estimator.output())
+        return int(mavlink2.MAV_RESULT_ACCEPTED)
+
+
+def install_signal_handlers(stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+
+
+async def run_service(cfg: ServiceConfig) -> Service:
+    service = Service(cfg)
+    stop = asyncio.Event()
+    install_signal_handlers(stop)
+    await service.run(stop)
+    return service
