@@ -59,6 +59,8 @@ class ServiceStats:
                 "rx_messages",
                 "rx_bad_data",
                 "rx_mavlink1",
+                "rx_seq_lost",
+                "internal_errors",
                 "commands_for_us",
                 "commands_not_for_us",
                 "tx_messages",
@@ -103,6 +105,7 @@ class Service:
         self._next_due_s: dict[int, float] = {}
         self._last_flags = HealthFlags.NONE
         self._last_statustext_wall = -math.inf
+        self._last_seq: dict[tuple[int, int], int] = {}
         self._started_wall = time.monotonic()
 
     # ------------------------------------------------------------------ lifecycle
@@ -161,7 +164,12 @@ class Service:
             self.stats.counters["rx_bad_data"] += 1
             return
         for msg in messages:
-            self._on_message(msg, link)
+            try:
+                self._on_message(msg, link)
+            except Exception:
+                # One bad message must never take the service down: count it, log it, carry on.
+                self.stats.counters["internal_errors"] += 1
+                log.exception("error handling %s", msg.get_type())
 
     def _on_message(self, msg: Any, link: Link | None) -> None:
         c = self.stats.counters
@@ -174,6 +182,15 @@ class Service:
         if msg.get_msgbuf()[:1] == b"\xfe":
             c["rx_mavlink1"] += 1
         src = msg.get_srcSystem()
+        # Sequence gaps count messages lost anywhere upstream: radio, kernel buffer, or our shedding.
+        key = (src, msg.get_srcComponent())
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if gap < 128:  # a larger "gap" is a duplicate or reordering, not loss
+                c["rx_seq_lost"] += gap
+        self._last_seq[key] = seq
         if mtype == "HEARTBEAT":
             if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
                 if self._system_id is None:
@@ -246,9 +263,10 @@ class Service:
 
                     self._mqtt.publish_nowait("altitude", altitude_payload(out))
             elif msg_id == MSG_SYS_STATUS:
-                dropped = sum(link.counters["rx_dropped"] for link in self._inputs)
                 data, name = (
-                    enc.sys_status(out, 0, min(dropped, 10000), self.stats.counters["rx_bad_data"]),
+                    enc.sys_status(
+                        out, 0, self._drop_rate_centi_percent(), self.stats.counters["rx_bad_data"]
+                    ),
                     "SYS_STATUS",
                 )
             elif msg_id == MSG_ESTIMATOR_STATUS:
@@ -259,6 +277,13 @@ class Service:
             self.stats.counters["tx_nonfinite_skipped"] += 1
             return
         self._send(data, name)
+
+    def _drop_rate_centi_percent(self) -> int:
+        """SYS_STATUS drop_rate_comm: lost / (lost + received), in units of 0.01 %."""
+        c = self.stats.counters
+        lost = c["rx_seq_lost"] + sum(link.counters["rx_dropped"] for link in self._inputs)
+        total = lost + c["rx_messages"]
+        return int(10000 * lost / total) if total else 0
 
     def _send(self, data: bytes, name: str) -> None:
         for link in self._outputs:

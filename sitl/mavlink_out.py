@@ -235,7 +235,10 @@ def encode_run(
                 )
             )
         for msg in msgs:
-            data = bytes(msg.pack(mav))  # packing advances the sequence number even if later dropped
+            data = bytes(msg.pack(mav))
+            # pack() does not advance the sequence (only MAVLink.send does); a real autopilot counts
+            # every packet, even one the link later drops, so receivers can measure loss.
+            mav.seq = (mav.seq + 1) % 256
             send = t + (float(r_send.uniform(0.0, jit)) if jit > 0 else 0.0)
             last_send = max(last_send, send)  # a link delays but does not reorder
             if imp.drop_prob > 0 and r_drop.random() < imp.drop_prob:
