@@ -63,6 +63,7 @@ from mav_ahrs.core.state import (
 from mav_ahrs.core.strapdown import propagate_nominal
 from mav_ahrs.core.wmm import geomagnetic_field
 
+_NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
 AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint")
 RECENT_EVENT_S = 1.0
 TIME_RESET_S = 1.0  # a step back in time larger than this is an autopilot reboot, not a glitch
@@ -675,9 +676,10 @@ class Estimator:
             f |= HealthFlags.HEADING_VALID
         if mag_status.time_last_fused_s is None or t - mag_status.time_last_fused_s > 5.0:
             f |= HealthFlags.HEADING_GYRO_ONLY
-        if mag_status.rejected and mag_status.reject_reason != "pitch too steep for heading":
+        if mag_status.rejected and mag_status.reject_reason not in _NOT_A_DISTURBANCE:
             f |= HealthFlags.MAG_DISTURBED
-        if s.status["gravity"].rejected:
+        gravity_status = s.status["gravity"]
+        if gravity_status.rejected and gravity_status.reject_reason != "disabled":
             f |= HealthFlags.ACCEL_DYNAMIC
         if s.mag is not None and s.mag.bias_observable and mag_status.fused:
             f |= HealthFlags.MAG_BIAS_LEARNING
