@@ -231,3 +231,32 @@ def test_params_are_validated_with_the_name_of_the_bad_key() -> None:
         EstimatorParams(mag_unit="furlong")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="baro_noise_m"):
         EstimatorParams(baro_noise_m=float("nan"))
+
+
+def test_baro_inertial_channel_tracks_height_and_climb_rate() -> None:
+    # GIVEN the manoeuvre's climb to ~20 m and descent, WHEN baro height is fused
+    run = sim("maneuver")
+    result = solve("maneuver")
+    late = result.t_s > 5.0
+    climb_truth = -np.asarray(run.truth.vel_ned_m_s)[:, 2]
+    # THEN climb rate (never measured directly) follows truth, and height stays on it
+    climb_err = result.climb_rate_m_s[late] - climb_truth[late]
+    assert np.sqrt(np.mean(climb_err**2)) < 0.3
+    assert np.abs(climb_truth).max() > 2.0  # it really climbed
+    alt_err = result.altitude_amsl_m[late] - np.asarray(run.truth.alt_m)[late]
+    assert np.abs(alt_err).max() < 2.5
+    assert has(result.flags, HealthFlags.ALTITUDE_VALID)[late].mean() > 0.99
+
+
+def test_horizontal_constraint_keeps_covariance_bounded() -> None:
+    # GIVEN no GNSS, WHEN an hour-like stretch passes (here 5 min still), THEN with the constraint
+    # the horizontal position/velocity variance stays bounded; without it, it grows without limit.
+    run = sim("static")
+    variances = {}
+    for enabled in (True, False):
+        est = Estimator(params_for_site(run, enable_horizontal_constraint=enabled))
+        run_batch(None, run.imu.t_s, run.imu.gyro_rad_s, run.imu.accel_m_s2, estimator=est)
+        variances[enabled] = np.diag(est.covariance)[:5]
+    assert variances[True][3] < 30.0  # velocity variance (m/s)^2
+    assert variances[True][0] < 1e6  # position variance m^2
+    assert variances[False][0] > 100 * variances[True][0]
