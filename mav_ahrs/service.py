@@ -86,8 +86,9 @@ class Service:
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
         self.on_output = on_output
-        self._parser = mavlink2.MAVLink(None)
-        self._parser.robust_parsing = True
+        # One parser per link: a stream link (serial, TCP) delivers frames in pieces, and a shared parser
+        # would splice another link's datagram into the middle of a half-received frame.
+        self._parsers: dict[Link | None, Any] = {}
         self._encoder: OutputEncoder | None = None
         self._system_id: int | None = cfg.system_id
         self._inputs: list[Link] = []
@@ -159,7 +160,7 @@ class Service:
     def feed_bytes(self, chunk: bytes, link: Link | None = None) -> None:
         """Parse one received chunk and run everything it makes due. Never raises on bad bytes."""
         try:
-            messages = self._parser.parse_buffer(chunk) or []
+            messages = self._parser_for(link).parse_buffer(chunk) or []
         except Exception:  # pymavlink raises on some corrupt frames even when robust
             self.stats.counters["rx_bad_data"] += 1
             return
@@ -170,6 +171,13 @@ class Service:
                 # One bad message must never take the service down: count it, log it, carry on.
                 self.stats.counters["internal_errors"] += 1
                 log.exception("error handling %s", msg.get_type())
+
+    def _parser_for(self, link: Link | None) -> Any:
+        parser = self._parsers.get(link)
+        if parser is None:
+            parser = self._parsers[link] = mavlink2.MAVLink(None)
+            parser.robust_parsing = True
+        return parser
 
     def _on_message(self, msg: Any, link: Link | None) -> None:
         c = self.stats.counters
