@@ -14,10 +14,13 @@ def main(argv: list[str] | None = None) -> int:
         return sitl_main(args_in[1:])
     parser = argparse.ArgumentParser(prog="mav-ahrs", description="Error-state Kalman AHRS for MAVLink")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="run the estimator live on the built-in SITL and print accuracy")
+    demo = sub.add_parser(
+        "demo", help="SITL feeder -> UDP -> the AHRS service, with a live view; accuracy table at the end"
+    )
     demo.add_argument("--scenario", default="maneuver")
     demo.add_argument("--seed", type=int, default=1)
-    demo.add_argument("--speed", type=float, default=20.0, help="x real time; 0 = as fast as possible")
+    demo.add_argument("--speed", type=float, default=1.0, help="x real time (default 1; must be > 0)")
+    demo.add_argument("--duration", type=float, help="seconds of flight (default: the scenario's)")
     sub.add_parser("sitl", help="run the SITL feeder (see 'mav-ahrs sitl --help')")
     run = sub.add_parser("run", help="run the AHRS service: autopilot MAVLink in, attitude/altitude out")
     run.add_argument("--config", help="TOML config file")
@@ -48,7 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "demo":
         from mav_ahrs.demo import run_demo
 
-        run_demo(args.scenario, args.seed, args.speed)
+        if not args.speed > 0:
+            parser.error("demo --speed must be > 0 (the feeder paces real UDP; e.g. --speed 50 to hurry)")
+        try:
+            run_demo(args.scenario, args.seed, args.speed, duration_s=args.duration)
+        except (ValueError, KeyError) as exc:
+            print(f"mav-ahrs demo: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+            return 2
         return 0
     if args.command == "evaluate":
         from mav_ahrs.demo import format_table

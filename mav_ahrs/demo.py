@@ -1,23 +1,30 @@
-"""The demo: the built-in SITL flies a scenario, the estimator runs on its sensor stream in-process,
-and a live line shows attitude and altitude with the error against truth; an accuracy table ends it."""
+"""The demo, over real UDP: the SITL feeder (a subprocess, ``python -m sitl`` = ``mav-ahrs sitl``) flies a
+scenario and streams it as an autopilot would; the AHRS service (:class:`mav_ahrs.service.Service`, in
+this process) listens on a free loopback port, fuses, and sends its MAVLink outputs to a ground-station
+socket on another free port. A live view (``mav_ahrs.live``) shows the solution against the SITL truth,
+the health flags and the message rates; the accuracy table ends it (also on Ctrl-C)."""
 
 from __future__ import annotations
 
-import math
+import asyncio
+import contextlib
+import json
+import signal
+import socket
 import sys
 import time
-from typing import TextIO
+from typing import Any, TextIO
 
-import numpy as np
+from mav_ahrs.evaluation import SCENARIO_PARAMS, Metrics
 
-from mav_ahrs.core.estimator import EstimatorOutput
-from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.evaluation import Metrics, params_for_site, run_scenario, score
-
-
-def _flag_names(flags: HealthFlags) -> str:
-    names = [f.name for f in HealthFlags if f and f in flags and f.name]
-    return ",".join(n for n in names if n)
+PLAIN_LINE_EVERY_S = 5.0  # flight time between two lines of the plain (non-terminal) log
+REFRESH_S = 0.25  # the live view's refresh period (4 Hz)
+DRAIN_S = 0.5  # after the feeder ends: this long without a new output ends the run
+# Counters that only count throughput (the rate table shows that): the live view lists the others.
+_THROUGHPUT = frozenset(
+    ("rx_messages", "tx_messages", "statustext", "filter_steps")
+    + ("imu", "mag", "baro", "imu_accepted", "mag_accepted", "baro_accepted")
+)
 
 
 def format_table(rows: list[Metrics]) -> str:
@@ -39,57 +46,217 @@ def format_table(rows: list[Metrics]) -> str:
     return "\n".join(lines)
 
 
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class _GcsCounter(asyncio.DatagramProtocol):
+    """The ground-station end: counts what arrives by message type (header only, no full decode)."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
+
+        self._map = mavlink2.mavlink_map
+        self.counts: dict[str, int] = {}
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        if len(data) >= 10 and data[0] == 0xFD:
+            msg_id = data[7] | data[8] << 8 | data[9] << 16
+        elif len(data) >= 6 and data[0] == 0xFE:
+            msg_id = data[5]
+        else:
+            msg_id = -1
+        cls = self._map.get(msg_id)
+        name = cls.msgname if cls is not None else "unknown"
+        self.counts[name] = self.counts.get(name, 0) + 1
+
+
+def service_overrides(run: Any, port_in: int, port_out: int) -> list[str]:
+    """The `mav-ahrs run --set` list a user would give for this SITL run's site and vehicle."""
+    site = run.site
+    sets = [
+        f"input={json.dumps(f'udpin:127.0.0.1:{port_in}')}",
+        f"outputs={json.dumps([f'udpout:127.0.0.1:{port_out}'])}",
+        f"estimator.latitude_deg={site.latitude_deg!r}",
+        f"estimator.longitude_deg={site.longitude_deg!r}",
+        f"estimator.altitude_m={site.altitude_m!r}",
+        "estimator.decimal_year=2026.5",
+    ]
+    sets += [f"estimator.{k}={v!r}" for k, v in SCENARIO_PARAMS.get(run.scenario, {}).items()]
+    return sets
+
+
 def run_demo(
     scenario: str = "maneuver",
     seed: int = 1,
-    speed: float = 20.0,
+    speed: float = 1.0,
     out: TextIO = sys.stdout,
     duration_s: float | None = None,
-) -> Metrics:
+    *,
+    live: bool | None = None,
+) -> Metrics | None:
+    """Fly ``scenario`` at ``speed`` x real time through the service over UDP; print the live view to
+    ``out`` (rich on a terminal, plain lines otherwise, or as ``live`` says), then the accuracy table.
+
+    Returns the metrics of the outputs received (None if there were none, e.g. Ctrl-C at once).
+    """
+    if not speed > 0:
+        raise ValueError("speed must be > 0: the feeder paces real UDP (use e.g. --speed 50 to hurry)")
     from sitl import simulate
 
-    run = simulate(scenario, seed=seed, duration_s=duration_s)
-    params = params_for_site(run)
-    truth = run.truth
-    t0_wall = time.monotonic()
-    t0_sim = float(run.imu.t_s[0])
-    next_print = [t0_sim]
-    period = 0.5
-    tty = out.isatty()
-    prefix = "\r" if tty else ""
-    if not tty:
-        period = 5.0  # a log, not a live line: fewer rows
+    run = simulate(scenario, seed=seed, duration_s=duration_s)  # the truth; the feeder flies the same
+    use_rich = out.isatty() if live is None else live
+    return asyncio.run(_demo(run, scenario, speed, out, use_rich, duration_s))
 
-    def on_sample(i: int, o: EstimatorOutput) -> None:
-        if o.time_s < next_print[0]:
-            return
-        next_print[0] += period
-        if speed > 0:
-            lag = (o.time_s - t0_sim) / speed - (time.monotonic() - t0_wall)
-            if lag > 0:
-                time.sleep(lag)
-        err = [
-            math.degrees(math.remainder(o.euler_rad[k] - float(truth.euler_rad[i, k]), 2 * math.pi))
-            for k in range(3)
-        ]
-        r, p, y = (math.degrees(v) for v in o.euler_rad)
-        alt_err = o.altitude_amsl_m - float(truth.alt_m[i])
-        out.write(
-            f"{prefix}t={o.time_s:6.1f}s  roll {r:6.1f}°({err[0]:+5.2f})  pitch {p:6.1f}°({err[1]:+5.2f})  "
-            f"yaw {y:7.1f}°({err[2]:+5.2f})  alt {o.altitude_amsl_m:7.1f}m({alt_err:+5.2f})  "
-            f"climb {o.climb_rate_m_s:+5.1f}m/s  [{_flag_names(o.flags)[:48]:<48}]" + ("" if tty else "\n")
+
+async def _demo(
+    run: Any, scenario: str, speed: float, out: TextIO, use_rich: bool, duration_s: float | None
+) -> Metrics | None:
+    from mav_ahrs.config import load_config
+    from mav_ahrs.live import LiveInfo, LiveView, OutputLog, Truth
+    from mav_ahrs.service import Service
+
+    loop = asyncio.get_running_loop()
+    gcs_transport, gcs = await loop.create_datagram_endpoint(_GcsCounter, local_addr=("127.0.0.1", 0))
+    port_out = int(gcs_transport.get_extra_info("sockname")[1])
+    port_in = free_udp_port()
+    cfg = load_config(None, service_overrides(run, port_in, port_out))
+    log = OutputLog(Truth.from_run(run))
+    service = Service(cfg, on_output=log)
+    feeder_cmd = [
+        sys.executable, "-m", "sitl", "--scenario", scenario, "--seed", str(run.seed),
+        "--udp", f"127.0.0.1:{port_in}", "--speed", f"{speed:g}", "--quiet",
+    ]  # fmt: skip
+    if duration_s is not None:
+        feeder_cmd += ["--duration", repr(float(duration_s))]
+    route = f"SITL feeder -> udp 127.0.0.1:{port_in} -> service -> udp :{port_out} -> GCS socket"
+    info = LiveInfo(run.scenario, run.seed, speed, run.duration_s, route)
+    view = LiveView(
+        info,
+        log,
+        rx_counts=lambda: service.stats.rx_by_type,
+        tx_counts=lambda: service.stats.tx_by_type,
+        gcs_counts=lambda: gcs.counts,
+        counters=lambda: {
+            k: v
+            for k, v in {
+                **service.stats.counters,
+                **service.ingest.counters,
+                **service.estimator.counters,
+            }.items()
+            if k not in _THROUGHPUT
+        },
+    )
+    out.write(
+        f"mav-ahrs demo: SITL scenario '{run.scenario}' (seed {run.seed}, {run.duration_s:.0f} s at "
+        f"{speed:g}x) over loopback UDP, site {run.site.latitude_deg:.4f}, {run.site.longitude_deg:.4f}\n"
+        f"feeder : python {' '.join(feeder_cmd[1:])}\n"
+        f"service: {cfg.input} -> {', '.join(cfg.outputs)}\n"
+    )
+    if not use_rich:
+        out.write("live: estimate (error vs truth), messages/s in and out of the service, [health flags]\n")
+    out.flush()
+
+    interrupted = asyncio.Event()
+    stop_service = asyncio.Event()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, interrupted.set)
+            installed.append(sig)
+
+    service_task = asyncio.create_task(service.run(stop_service), name="service")
+    feeder: asyncio.subprocess.Process | None = None
+    live_cm: Any = None
+    console: Any = None
+    t0 = time.monotonic()
+    try:
+        await asyncio.sleep(0.2)  # the service binds its port
+        if service_task.done():
+            service_task.result()  # raises what stopped it (e.g. the port was taken)
+        feeder = await asyncio.create_subprocess_exec(
+            *feeder_cmd,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            start_new_session=True,  # Ctrl-C reaches us only; we stop the feeder ourselves
         )
-        out.flush()
+        feeder_done = asyncio.create_task(feeder.wait())
+        if use_rich:
+            from rich.console import Console
+            from rich.live import Live
+
+            console = Console(file=out, force_terminal=True)
+            live_cm = Live(view.render(), console=console, auto_refresh=False, transient=False)
+            live_cm.start()
+        view.status = "SITL feeder starting"
+        next_line = PLAIN_LINE_EVERY_S
+        quiet_since: float | None = None
+        last_n = -1
+        while not interrupted.is_set():
+            now = time.monotonic()
+            view.sample(now - t0)
+            if live_cm is not None:
+                live_cm.update(view.render(), refresh=True)
+            elif log.current is not None and log.current.out.time_s >= next_line:
+                out.write(view.line() + "\n")
+                out.flush()
+                next_line = (log.current.out.time_s // PLAIN_LINE_EVERY_S + 1) * PLAIN_LINE_EVERY_S
+            if service_task.done():
+                break
+            if feeder_done.done():
+                view.status = "SITL feeder finished"
+                view.freeze_rates()  # the rates while it streamed, not their decay
+                if len(log) != last_n:
+                    last_n, quiet_since = len(log), now
+                elif quiet_since is not None and now - quiet_since >= DRAIN_S:
+                    break
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(interrupted.wait(), REFRESH_S)
+    finally:
+        if feeder is not None and feeder.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                feeder.terminate()
+            await feeder.wait()
+        stop_service.set()
+        with contextlib.suppress(asyncio.CancelledError):
+            await service_task
+        if live_cm is not None:
+            view.sample(time.monotonic() - t0)
+            live_cm.update(view.render(), refresh=True)
+            live_cm.stop()
+        gcs_transport.close()
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+    if feeder is not None and feeder.returncode not in (0, None) and not interrupted.is_set():
+        err = (await feeder.stderr.read()).decode(errors="replace") if feeder.stderr else ""
+        out.write(f"\nSITL feeder exited with {feeder.returncode}:\n{err}\n")
+    t_end = log.current.out.time_s if log.current is not None else 0.0
+    if interrupted.is_set():
+        out.write(f"\ninterrupted at {t_end:.1f} s of {run.duration_s:.0f} s flight time\n")
+    metrics = log.metrics(run.scenario, run.seed)
+    if metrics is None:
+        out.write("\nno output received from the service: no accuracy table\n")
+        return None
+    rate = len(log) / max(t_end, 1e-9)
+    out.write(
+        f"\naccuracy against SITL truth ({len(log)} outputs over UDP, {rate:.0f} per flight second, "
+        "scored from the first valid sample):\n"
+    )
+    out.write(format_table([metrics]) + "\n")
+
+    def counts(d: dict[str, int]) -> str:
+        return ", ".join(f"{k} {v}" for k, v in sorted(d.items()) if v) or "none"
 
     out.write(
-        f"mav-ahrs demo: SITL scenario '{scenario}' (seed {seed}, {run.imu.t_s[-1]:.0f} s at {speed:g}x), "
-        f"site {run.site.latitude_deg:.4f}, {run.site.longitude_deg:.4f}\n"
-        "live: estimate (error vs truth)\n"
+        f"non-finite outputs: {log.nonfinite}\n"
+        f"service in : {counts(service.stats.rx_by_type)}\n"
+        f"service out: {counts(service.stats.tx_by_type)}; at the GCS socket: {sum(gcs.counts.values())}\n"
+        f"input counters: {counts(service.ingest.counters)}\n"
+        f"estimator counters: {counts(service.estimator.counters)}\n"
     )
-    result = run_scenario(run, params, on_sample=on_sample)
-    metrics = score(run, result)
-    out.write("\n\naccuracy against SITL truth (from the first valid sample):\n")
-    out.write(format_table([metrics]) + "\n")
-    bad = int(np.sum(~np.isfinite(result.quat_wxyz)))
-    out.write(f"non-finite outputs: {bad}; input counters: {result.counters}\n")
+    out.flush()
     return metrics
