@@ -235,10 +235,11 @@ class Service:
             if interval is None:
                 continue
             next_due = self._next_due_s.get(msg_id)
-            if next_due is None or t_s >= next_due or t_s < next_due - 10.0 * interval:
+            # A microsecond of slack: due times accumulate float rounding against integer-us stamps.
+            if next_due is None or t_s >= next_due - 1e-6 or t_s < next_due - 10.0 * interval:
                 due.append(msg_id)
                 # Keep the phase; restart it after a gap or a reboot.
-                base = next_due if next_due is not None and 0.0 <= t_s - next_due < interval else t_s
+                base = next_due if next_due is not None and -1e-6 <= t_s - next_due < interval else t_s
                 self._next_due_s[msg_id] = base + interval
         if not due:
             return
