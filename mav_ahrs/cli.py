@@ -12,6 +12,10 @@ def main(argv: list[str] | None = None) -> int:
         from sitl.cli import main as sitl_main
 
         return sitl_main(args_in[1:])
+    if args_in and args_in[0] == "replay":
+        from mav_ahrs.replay.cli import main as replay_main
+
+        return replay_main(args_in[1:])
     parser = argparse.ArgumentParser(prog="mav-ahrs", description="Error-state Kalman AHRS for MAVLink")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(

@@ -1,0 +1,85 @@
+"""What the log readers yield besides sensor samples: references, positions, events, and read counts.
+
+Times are seconds on the autopilot's clock (since boot), the same clock as the sensor samples.
+Angles in rad, heights in m, NED / FRD as everywhere else.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+
+
+@dataclass(frozen=True, slots=True)
+class RefAttitude:
+    """The autopilot's (or a simulator's) attitude: ZYX roll, pitch, yaw in rad, yaw true north."""
+
+    t_s: float
+    source: str  # e.g. "ATTITUDE", "XKF1[0]", "vehicle_attitude", "truth"
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class RefAltitude:
+    """A height reference. ``absolute``: AMSL; otherwise relative to some ground / origin of its own."""
+
+    t_s: float
+    source: str  # e.g. "GLOBAL_POSITION_INT.alt", "CTUN.Alt"
+    alt_m: float
+    absolute: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Position:
+    """A GNSS fix, used for the site (gravity, earth rate, declination), never fused."""
+
+    t_s: float
+    source: str
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    fix_3d: bool
+    unix_time_s: float | None = None  # from the fix's own clock when it has one
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something the log marks: ``armed`` / ``disarmed`` / ``mode`` (value = mode name) / ``text``."""
+
+    t_s: float
+    kind: str
+    value: str = ""
+
+
+Item = ImuSample | MagSample | BaroSample | RefAttitude | RefAltitude | Position | Event
+
+
+@dataclass
+class ReadStats:
+    """What a reader saw: ``records`` counts well-framed records, ``bad`` what was skipped, by reason."""
+
+    records: int = 0
+    by_type: Counter[str] = field(default_factory=Counter)
+    bad: Counter[str] = field(default_factory=Counter)
+    bytes_total: int = 0
+    bytes_read: int = 0
+    bytes_skipped: int = 0  # garbage between records, resynchronised over
+    truncated_tail_bytes: int = 0  # an incomplete record at the end of the file
+
+    @property
+    def skipped(self) -> int:
+        return sum(self.bad.values())
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "records": self.records,
+            "skipped": self.skipped,
+            "bad": dict(self.bad),
+            "bytes_total": self.bytes_total,
+            "bytes_skipped": self.bytes_skipped,
+            "truncated_tail_bytes": self.truncated_tail_bytes,
+        }

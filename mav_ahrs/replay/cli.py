@@ -1,0 +1,124 @@
+"""``mav-ahrs replay LOG [LOG...]``: recorded logs through the live estimator, with a report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mav_ahrs.replay.fleet import Settings, format_fleet, replay_to_dir, run_fleet, write_fleet
+
+
+def _window(text: str) -> tuple[float, float]:
+    a, sep, b = text.partition(":")
+    try:
+        lo, hi = float(a or 0.0), float(b) if b else float("inf")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END seconds, got {text!r}") from None
+    if not sep or hi <= lo:
+        raise argparse.ArgumentTypeError(f"expected START:END seconds with END > START, got {text!r}")
+    return lo, hi
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mav-ahrs replay",
+        description="Replay .tlog / DataFlash .bin / PX4 .ulg logs through the estimator and compare it "
+        "with the autopilot's own solution (and SITL truth where present).",
+    )
+    p.add_argument("logs", nargs="+", help="log files (.tlog, .bin, .ulg: recognised by content)")
+    p.add_argument("--out", type=Path, default=Path("out/replay"), help="output folder (default out/replay)")
+    p.add_argument("--no-plots", action="store_true", help="CSV, summary and HTML only")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument("--jobs", type=int, default=1, help="replay N logs at once on local processes")
+    p.add_argument(
+        "--dask", metavar="ADDRESS", help="run on a Dask distributed scheduler, e.g. tcp://host:8786"
+    )
+    p.add_argument(
+        "--realtime", action="store_true", help="re-broadcast the log and our estimate on UDP, paced"
+    )
+    p.add_argument(
+        "--udp", default="127.0.0.1:14550", help="--realtime destination HOST:PORT (default 127.0.0.1:14550)"
+    )
+    p.add_argument("--speed", type=float, default=1.0, help="--realtime pace, x real time (default 1)")
+    p.add_argument(
+        "--rate", type=float, default=50.0, help="solution recording rate Hz; 0 = every IMU sample"
+    )
+    p.add_argument("--window", type=_window, help="metrics over START:END s from the first IMU sample")
+    p.add_argument("--imu", help="IMU stream by label, e.g. IMU[1] (default: instance 0)")
+    p.add_argument("--mag", help="magnetometer stream by label, e.g. MAG[1]")
+    p.add_argument("--baro", help="barometer stream by label, e.g. BARO[1]")
+    p.add_argument("--min-imu-rate", type=float, default=20.0, help="sparse-input threshold, Hz (default 20)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="estimator.KEY=VALUE or ingest.KEY=VALUE override (TOML value; repeatable)",
+    )  # fmt: skip
+    return p
+
+
+def _progress(name: str) -> object:
+    last = [0.0]
+
+    def show(frac: float) -> None:
+        now = time.monotonic()
+        if frac < 1.0 and now - last[0] < 0.5:
+            return
+        last[0] = now
+        bar = "#" * int(frac * 30)
+        print(
+            f"\r{name[:40]:40s} [{bar:30s}] {frac:4.0%}",
+            end="\n" if frac >= 1.0 else "",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    return show
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    settings = Settings(
+        rate_hz=args.rate, min_imu_rate_hz=args.min_imu_rate, imu=args.imu, mag=args.mag, baro=args.baro,
+        window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots,
+    )  # fmt: skip
+    if args.realtime:
+        from mav_ahrs.replay.realtime import rebroadcast
+
+        for log in args.logs:
+            stats = rebroadcast(log, args.udp, args.speed, settings, quiet=args.quiet)
+            if not args.quiet:
+                print(stats)
+        return 0
+    paths = [str(p) for p in args.logs]
+    single = len(paths) == 1
+    if single:
+        show = _progress(Path(paths[0]).name) if not args.quiet and sys.stderr.isatty() else None
+        from mav_ahrs.replay.fleet import out_dirs
+
+        rows = [replay_to_dir(paths[0], out_dirs(paths, args.out)[0], settings, show)]  # type: ignore[arg-type]
+    else:
+        rows = run_fleet(paths, args.out, settings, jobs=args.jobs, dask=args.dask)
+    failed = 0
+    for r in rows:
+        if r.status == "error":
+            failed += 1
+            print(f"mav-ahrs replay: {r.log}: {r.error}", file=sys.stderr)
+        elif not args.quiet:
+            print(f"== {r.log}")
+            print("\n".join(r.console))
+            print()
+    if not single:
+        csv_path, html_path = write_fleet(rows, args.out)
+        if not args.quiet:
+            print(format_fleet(rows))
+            print(f"\nfleet summary: {csv_path}, {html_path}")
+    elif not args.quiet and rows[0].status != "error":
+        from mav_ahrs.replay.fleet import out_dirs
+
+        print(f"report: {Path(out_dirs(paths, args.out)[0] or '.') / 'report.html'}")
+    return 1 if failed == len(rows) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,607 @@
+"""One recorded log -> the same Estimator the live service runs -> arrays, references and input rates.
+
+Two passes over the file, both streaming:
+
+1. **Survey** (the start of the log only: until a 3-D fix and a minute of IMU data, or 64 MB): which
+   messages or instances carry the sensors, the site (first 3-D GNSS fix; else a SITL truth file's
+   first row; else unknown), the date for the magnetic model, and the IMU rate.
+2. **Replay**: every sample in time order into :class:`~mav_ahrs.Estimator` (for a .tlog through
+   :class:`~mav_ahrs.io.ingest.Ingest`, the same sequence as ``Service._on_message``), the solution
+   recorded at ``rate_hz`` of sample time, the references kept as they come.
+
+Sparse input: when the chosen IMU stream's median interval is longer than the estimator's
+``imu_max_dt_s`` or its rate is under ``min_imu_rate_hz`` (default 20 Hz), every interval would be
+a time jump that the estimator refuses to integrate: the attitude could not follow the vehicle, and
+any figure would describe the power-on alignment, not the flight. The estimator is then **not run**;
+the verdict is printed and written in the report, and the references and input rates are still
+reported (see docs/replay.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mav_ahrs.core.estimator import Estimator, EstimatorOutput
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.logs import detect_format
+from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+
+MIN_IMU_RATE_HZ = 20.0
+SURVEY_MAX_BYTES = 64 << 20
+SURVEY_IMU_SPAN_S = 60.0
+AID_NAMES = ("gravity", "mag_heading", "baro_height")
+FloatArray = np.ndarray
+
+
+# ---------------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How to replay. ``estimator`` / ``ingest`` are ``key=value`` overrides as ``mav-ahrs run --set``."""
+
+    rate_hz: float = 50.0
+    """Solution recording rate in sample time; 0 records after every IMU sample."""
+    min_imu_rate_hz: float = MIN_IMU_RATE_HZ
+    """Below this IMU rate the input is too sparse for inertial propagation (the estimator is not run)."""
+    imu: str | None = None
+    """IMU stream by its source label, e.g. ``IMU[1]`` (.bin); None: instance 0 / the survey's choice."""
+    mag: str | None = None
+    baro: str | None = None
+    window_s: tuple[float, float] | None = None
+    """Metrics over this span of seconds from the first IMU sample (plots show the whole log)."""
+    overrides: tuple[str, ...] = ()
+    """``estimator.key=value`` and ``ingest.key=value`` (TOML values), as in the service config."""
+    truth: bool = True
+    """Use ``NAME.truth.csv`` beside a SITL ``NAME.tlog`` as a reference (and its site)."""
+    progress: Callable[[float], None] | None = None
+    """Called with the fraction of the file read, now and then."""
+
+
+# ---------------------------------------------------------------------------- results
+@dataclass
+class StreamRates:
+    """Sample timing of one input stream (times from the autopilot's clock)."""
+
+    name: str
+    source: str
+    count: int
+    median_dt_s: float
+    rate_hz: float
+    p99_dt_s: float
+    max_gap_s: float
+    gaps: int  # intervals longer than the gap threshold
+    gap_threshold_s: float
+    gap_time_s: float
+
+    @staticmethod
+    def of(name: str, source: str, t: FloatArray, gap_threshold_s: float) -> StreamRates:
+        if t.size < 2:
+            return StreamRates(
+                name, source, int(t.size), math.nan, 0.0, math.nan, math.nan, 0, gap_threshold_s, 0.0
+            )
+        dt = np.diff(t)
+        dt = dt[dt > 0]
+        if dt.size == 0:
+            return StreamRates(
+                name, source, int(t.size), math.nan, 0.0, math.nan, math.nan, 0, gap_threshold_s, 0.0
+            )
+        med = float(np.median(dt))
+        big = dt[dt > gap_threshold_s]
+        return StreamRates(
+            name, source, int(t.size), med, 1.0 / med, float(np.percentile(dt, 99)), float(dt.max()),
+            int(big.size), gap_threshold_s, float(big.sum()),
+        )  # fmt: skip
+
+
+@dataclass
+class Verdict:
+    """Whether the inertial solution could be computed, and why not."""
+
+    ok: bool
+    reason: str  # "" when ok
+    imu_source: str
+    imu_rate_hz: float
+    median_dt_s: float
+
+
+@dataclass
+class Series:
+    """A reference time series. ``kind``: attitude (roll, pitch, yaw rad) or altitude (m)."""
+
+    name: str
+    kind: str
+    t_s: FloatArray
+    values: FloatArray  # (N, 3) attitude or (N,) altitude
+    absolute: bool = True  # altitude: AMSL (else relative to its own zero)
+    truth: bool = False
+
+
+@dataclass
+class Solution:
+    """Our solution at the recorded instants."""
+
+    t_s: FloatArray
+    quat_wxyz: FloatArray  # (N, 4)
+    euler_rad: FloatArray  # (N, 3)
+    altitude_amsl_m: FloatArray
+    altitude_relative_m: FloatArray
+    climb_rate_m_s: FloatArray
+    sigma_rpy_rad: FloatArray  # (N, 3)
+    sigma_altitude_m: FloatArray
+    gyro_bias_rad_s: FloatArray  # (N, 3)
+    flags: FloatArray  # (N,) int64
+    test_ratio: FloatArray  # (N, 3) gravity, mag_heading, baro_height (NaN: not active)
+    fused: FloatArray  # (N, 3) bool: that aid fused at its latest observation
+
+    @staticmethod
+    def empty() -> Solution:
+        z = np.zeros(0)
+        z3 = np.zeros((0, 3))
+        return Solution(
+            z, np.zeros((0, 4)), z3, z, z, z, z3, z, z3, np.zeros(0, np.int64), z3, np.zeros((0, 3), bool)
+        )
+
+
+@dataclass
+class ReplayResult:
+    path: Path
+    format: str
+    stats: ReadStats
+    reader_counters: dict[str, int]
+    estimator_counters: dict[str, int]
+    params: EstimatorParams | None
+    site: str  # where the site came from
+    date: str  # where the date came from
+    verdict: Verdict
+    rates: list[StreamRates]
+    solution: Solution
+    references: list[Series]
+    events: list[Event]
+    t0_s: float  # first IMU sample time (window origin)
+    t_end_s: float
+    imu_times_s: FloatArray
+    mag_times_s: FloatArray
+    baro_times_s: FloatArray
+    notes: list[str] = field(default_factory=list)
+    streams: dict[str, str] = field(default_factory=dict)  # imu/mag/baro -> source label
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+
+# ---------------------------------------------------------------------------- sources
+def open_source(path: Path, fmt: str, ingest_cfg: IngestConfig | None = None) -> Any:
+    if fmt == "tlog":
+        from mav_ahrs.io.logs.tlog import TlogSource
+
+        assert ingest_cfg is not None
+        return TlogSource(path, ingest_cfg)
+    if fmt == "bin":
+        from mav_ahrs.io.logs.dataflash import DataflashSource
+
+        return DataflashSource(path)
+    from mav_ahrs.io.logs.ulog import UlogSource
+
+    return UlogSource(path)
+
+
+@dataclass
+class Survey:
+    imu_times: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    mag_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    baro_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    position: Position | None = None
+    unix_time_s: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def survey(source: Any, max_bytes: int = SURVEY_MAX_BYTES, imu_span_s: float = SURVEY_IMU_SPAN_S) -> Survey:
+    sv = Survey()
+    t_first: float | None = None
+    t_last = 0.0
+    for item in source:
+        if isinstance(item, ImuSample):
+            sv.imu_times[item.source].append(item.t_s)
+            t_first = item.t_s if t_first is None else t_first
+            t_last = item.t_s
+        elif isinstance(item, MagSample):
+            sv.mag_sources[item.source] += 1
+        elif isinstance(item, BaroSample):
+            sv.baro_sources[item.source] += 1
+        elif isinstance(item, Position) and item.fix_3d and sv.position is None:
+            sv.position = item
+            if item.unix_time_s is not None:
+                sv.unix_time_s = item.unix_time_s - item.t_s
+        span = t_last - t_first if t_first is not None else 0.0
+        if span >= imu_span_s and (sv.position is not None or span >= 5 * imu_span_s):
+            break
+        if source.bytes_consumed > max_bytes:
+            break
+    return sv
+
+
+def _pick(label: str | None, available: Iterable[str], what: str) -> str | None:
+    names = sorted(available)
+    if label is not None:
+        if label not in names:
+            raise ValueError(f"{what} {label!r} is not in the log (it has {', '.join(names) or 'none'})")
+        return label
+    if not names:
+        return None
+    return next((n for n in names if n.endswith("[0]")), names[0])
+
+
+def _decimal_year(unix_s: float) -> float | None:
+    try:
+        d = datetime.fromtimestamp(unix_s, UTC)
+    except (OverflowError, OSError, ValueError):
+        return None
+    if not 2000 <= d.year <= 2100:
+        return None
+    start = datetime(d.year, 1, 1, tzinfo=UTC).timestamp()
+    end = datetime(d.year + 1, 1, 1, tzinfo=UTC).timestamp()
+    return d.year + (unix_s - start) / (end - start)
+
+
+def _split_overrides(overrides: Iterable[str]) -> tuple[list[str], set[str]]:
+    keys = set()
+    for text in overrides:
+        key, sep, _ = text.partition("=")
+        if not sep or not key.strip().startswith(("estimator.", "ingest.")):
+            raise ValueError(f"--set {text!r}: expected estimator.KEY=VALUE or ingest.KEY=VALUE")
+        keys.add(key.strip())
+    return list(overrides), keys
+
+
+def _configs(overrides: Iterable[str]) -> tuple[EstimatorParams, IngestConfig, set[str]]:
+    from mav_ahrs.config import load_config
+
+    sets, keys = _split_overrides(overrides)
+    cfg = load_config(None, sets)
+    return cfg.estimator, cfg.ingest, keys
+
+
+# ---------------------------------------------------------------------------- truth file
+def truth_path_for(path: Path) -> Path | None:
+    p = path.with_name(path.stem + ".truth.csv")
+    return p if p.exists() else None
+
+
+def load_truth(path: Path) -> tuple[Series, Series, tuple[float, float, float]]:
+    """Our SITL's truth CSV: attitude and AMSL height at the IMU times, and the site (first row)."""
+    with open(path) as fh:
+        header = fh.readline().strip().split(",")
+    col = {name: i for i, name in enumerate(header)}
+    need = ("t_s", "roll_rad", "pitch_rad", "yaw_rad", "lat_rad", "lon_rad", "alt_m")
+    missing = [n for n in need if n not in col]
+    if missing:
+        raise ValueError(f"{path}: truth file lacks columns {missing}")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[col[n] for n in need], ndmin=2)
+    t = data[:, 0]
+    att = Series("truth", "attitude", t, data[:, 1:4], truth=True)
+    alt = Series("truth.alt_m", "altitude", t, data[:, 6], absolute=True, truth=True)
+    site = (math.degrees(data[0, 4]), math.degrees(data[0, 5]), float(data[0, 6]))
+    return att, alt, site
+
+
+# ---------------------------------------------------------------------------- recorder
+class _Recorder:
+    def __init__(self, rate_hz: float) -> None:
+        self.interval = 1.0 / rate_hz if rate_hz > 0 else 0.0
+        self.next_due: float | None = None
+        self.rows: list[tuple[float, ...]] = []
+
+    def due(self, t: float) -> bool:
+        if self.interval == 0.0:
+            return True
+        nd = self.next_due
+        if nd is None or t >= nd or t < nd - 10.0 * self.interval:
+            base = nd if nd is not None and 0.0 <= t - nd < self.interval else t
+            self.next_due = base + self.interval
+            return True
+        return False
+
+    def record(self, out: EstimatorOutput) -> None:
+        st = out.aid_status
+        ratios = []
+        fused = []
+        for name in AID_NAMES:
+            s = st.get(name)
+            ratios.append(s.test_ratio if s is not None and s.active else math.nan)
+            fused.append(1.0 if s is not None and s.fused else 0.0)
+        self.rows.append(
+            (
+                out.time_s, *out.quaternion_wxyz, *out.euler_rad, out.altitude_amsl_m,
+                out.altitude_relative_m,
+                out.climb_rate_m_s, out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad,
+                out.sigma_altitude_m, *out.gyro_bias_rad_s, float(int(out.flags)), *ratios, *fused,
+            )
+        )  # fmt: skip
+
+    def solution(self) -> Solution:
+        if not self.rows:
+            return Solution.empty()
+        a = np.asarray(self.rows, dtype=float)
+        return Solution(
+            t_s=a[:, 0], quat_wxyz=a[:, 1:5], euler_rad=a[:, 5:8], altitude_amsl_m=a[:, 8],
+            altitude_relative_m=a[:, 9], climb_rate_m_s=a[:, 10], sigma_rpy_rad=a[:, 11:14],
+            sigma_altitude_m=a[:, 14], gyro_bias_rad_s=a[:, 15:18], flags=a[:, 18].astype(np.int64),
+            test_ratio=a[:, 19:22], fused=a[:, 22:25] > 0.5,
+        )  # fmt: skip
+
+
+class _SeriesBuilder:
+    def __init__(self) -> None:
+        self.att: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
+        self.alt: dict[str, list[tuple[float, float]]] = defaultdict(list)
+        self.alt_absolute: dict[str, bool] = {}
+
+    def add(self, item: RefAttitude | RefAltitude) -> None:
+        if isinstance(item, RefAttitude):
+            self.att[item.source].append((item.t_s, item.roll_rad, item.pitch_rad, item.yaw_rad))
+        else:
+            self.alt[item.source].append((item.t_s, item.alt_m))
+            self.alt_absolute[item.source] = item.absolute
+
+    def series(self) -> list[Series]:
+        out = []
+        for name, rows in self.att.items():
+            a = _time_sorted(np.asarray(rows, dtype=float))
+            out.append(
+                Series(name, "attitude", a[:, 0], a[:, 1:4], truth=name in ("SIMSTATE", "SIM", "groundtruth"))
+            )
+        for name, alt_rows in self.alt.items():
+            a = _time_sorted(np.asarray(alt_rows, dtype=float))
+            out.append(Series(name, "altitude", a[:, 0], a[:, 1], absolute=self.alt_absolute[name]))
+        return out
+
+
+def _time_sorted(a: FloatArray) -> FloatArray:
+    a = a[np.all(np.isfinite(a), axis=1)]
+    if a.size and np.any(np.diff(a[:, 0]) < 0):
+        a = a[np.argsort(a[:, 0], kind="stable")]
+    return a
+
+
+# ---------------------------------------------------------------------------- replay
+def replay_log(
+    path: str | Path,
+    opts: ReplayOptions | None = None,
+    tap: Callable[[Item], None] | None = None,
+    on_output: Callable[[EstimatorOutput], None] | None = None,
+    on_message: Callable[[int, Any], None] | None = None,
+) -> ReplayResult:
+    """Replay one log. Raises only for a file that holds no usable data (or bad options).
+
+    Hooks for the re-broadcast: ``tap(item)`` sees every item of the replay pass, ``on_output`` every
+    recorded solution, ``on_message(wall_us, msg)`` every decoded MAVLink message of a .tlog.
+    """
+    opts = opts or ReplayOptions()
+    path = Path(path)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    fmt = detect_format(path)
+    user_params, user_ingest, user_keys = _configs(opts.overrides)
+    notes: list[str] = []
+
+    ingest_cfg: IngestConfig | None = None
+    tlog_unix: float | None = None
+    if fmt == "tlog":
+        from mav_ahrs.io.logs.tlog import survey_tlog
+
+        tsv = survey_tlog(path, SURVEY_MAX_BYTES)
+        ingest_over = {
+            k.split(".", 1)[1]: getattr(user_ingest, k.split(".", 1)[1])
+            for k in user_keys
+            if k.startswith("ingest.")
+        }
+        ingest_cfg = tsv.ingest_config(**ingest_over)
+        if tsv.first_wall_us is not None and _decimal_year(tsv.first_wall_us * 1e-6) is not None:
+            tlog_unix = tsv.first_wall_us * 1e-6
+        if tsv.unix_time_s:
+            tlog_unix = tsv.unix_time_s
+    source = open_source(path, fmt, ingest_cfg)
+    sv = survey(source)
+
+    imu_label = _pick(opts.imu, sv.imu_times, "IMU")
+    mag_label = _pick(opts.mag, sv.mag_sources, "magnetometer")
+    baro_label = _pick(opts.baro, sv.baro_sources, "barometer")
+    if fmt == "bin" and getattr(source, "params", {}).get("BARO_PRIMARY") and opts.baro is None:
+        notes.append(
+            f"BARO_PRIMARY={source.params['BARO_PRIMARY']:g}: the autopilot's primary baro is another "
+            f"instance (ArduSub: the water-depth sensor); {baro_label} (air pressure) is used here."
+        )
+
+    # Site and date.
+    truth_file = truth_path_for(path) if opts.truth and fmt == "tlog" else None
+    truth_series: list[Series] = []
+    site_note = "unknown (no GNSS fix in the log): no earth rate, normal gravity at 45 deg, magnetic heading"
+    site: tuple[float, float, float] | None = None
+    if sv.position is not None:
+        p = sv.position
+        site = (p.lat_deg, p.lon_deg, p.alt_m)
+        site_note = f"{p.lat_deg:.5f}, {p.lon_deg:.5f}, {p.alt_m:.0f} m from the first 3-D fix ({p.source})"
+    if truth_file is not None:
+        att, alt, tsite = load_truth(truth_file)
+        truth_series = [att, alt]
+        if site is None:
+            site = tsite
+            site_note = (
+                f"{tsite[0]:.5f}, {tsite[1]:.5f}, {tsite[2]:.0f} m from the truth file {truth_file.name}"
+            )
+    unix = sv.unix_time_s if sv.unix_time_s is not None else tlog_unix
+    year = _decimal_year(unix) if unix is not None else None
+    date_note = "unknown: the magnetic model's default date" if year is None else f"{year:.2f}"
+    if year is not None:
+        date_note += " (GNSS time)" if sv.unix_time_s is not None else " (ground-station clock of the tlog)"
+
+    base: dict[str, Any] = {}
+    if site is not None:
+        base.update(latitude_deg=site[0], longitude_deg=site[1], altitude_m=site[2])
+    if year is not None:
+        base["decimal_year"] = year
+    base = {k: v for k, v in base.items() if f"estimator.{k}" not in user_keys}
+    params = dataclasses.replace(user_params, **base)
+    if site is not None and any(
+        k in user_keys for k in ("estimator.latitude_deg", "estimator.longitude_deg")
+    ):
+        site_note = "from --set"
+
+    # Sparse verdict from the survey.
+    t_imu = np.asarray(sv.imu_times.get(imu_label, []) if imu_label else [], dtype=float)
+    verdict = _verdict(imu_label, t_imu, params, opts.min_imu_rate_hz)
+
+    # Replay pass.
+    est = Estimator(params) if verdict.ok else None
+    rec = _Recorder(opts.rate_hz)
+    if on_message is not None and fmt == "tlog":
+        source.messages = on_message
+    refs = _SeriesBuilder()
+    events: list[Event] = []
+    imu_t: list[float] = []
+    mag_t: list[float] = []
+    baro_t: list[float] = []
+    total = max(path.stat().st_size, 1)
+    n = 0
+    for item in source:
+        n += 1
+        if tap is not None:
+            tap(item)
+        if isinstance(item, ImuSample):
+            if item.source != imu_label:
+                continue
+            imu_t.append(item.t_s)
+            if est is not None and est.push_imu(
+                item.t_s, item.gyro_rad_s, item.accel_m_s2, item.temperature_c
+            ):
+                if rec.due(item.t_s):
+                    out = est.output()
+                    rec.record(out)
+                    if on_output is not None:
+                        on_output(out)
+        elif isinstance(item, MagSample):
+            if item.source != mag_label:
+                continue
+            mag_t.append(item.t_s)
+            if est is not None:
+                est.push_mag(item.t_s, item.field_gauss)
+        elif isinstance(item, BaroSample):
+            if item.source != baro_label:
+                continue
+            baro_t.append(item.t_s)
+            if est is not None:
+                est.push_baro(item.t_s, item.pressure_pa, item.temperature_c)
+        elif isinstance(item, RefAttitude | RefAltitude):
+            refs.add(item)
+        elif isinstance(item, Event):
+            events.append(item)
+        if opts.progress is not None and n % 20000 == 0:
+            opts.progress(source.bytes_consumed / total)
+    if opts.progress is not None:
+        opts.progress(1.0)
+
+    references = refs.series() + truth_series
+    if not imu_t and not mag_t and not baro_t and not references:
+        st = source.stats
+        raise ValueError(
+            f"no usable data: {st.records} records read, {st.skipped} bad, {st.bytes_skipped} of "
+            f"{st.bytes_total} bytes garbage, no sensor samples and no references"
+        )
+    imu_arr = np.asarray(imu_t)
+    mag_arr = np.asarray(mag_t)
+    baro_arr = np.asarray(baro_t)
+    # The verdict again over the whole log (the survey saw only its start).
+    full = _verdict(imu_label, imu_arr, params, opts.min_imu_rate_hz)
+    if verdict.ok and not full.ok:
+        notes.append(f"over the whole log: {full.reason}")
+    elif not verdict.ok:
+        verdict = full if not full.ok else verdict
+    rates = [
+        StreamRates.of("imu", imu_label or "-", imu_arr, params.imu_max_dt_s),
+        StreamRates.of("mag", mag_label or "-", mag_arr, 1.0),
+        StreamRates.of("baro", baro_label or "-", baro_arr, params.baro_timeout_s),
+    ]
+    trim = getattr(source, "params", {})
+    if trim.get("AHRS_TRIM_X") or trim.get("AHRS_TRIM_Y"):
+        notes.append(
+            f"AHRS_TRIM_X/Y = {math.degrees(trim.get('AHRS_TRIM_X', 0.0)):.2f} / "
+            f"{math.degrees(trim.get('AHRS_TRIM_Y', 0.0)):.2f} deg: ATT, AHR2 and XKF1 are in the trimmed "
+            "vehicle frame; XKQ and this estimator use the IMU frame, so expect roll / pitch biases of about "
+            "these values against them."
+        )
+    if not params.site_known:
+        notes.append(
+            "site unknown: our heading is magnetic, the autopilot's is true; the heading bias is about "
+            "minus the local declination."
+        )
+    if getattr(source, "units_checked", None):
+        notes.append("units: " + ", ".join(f"{k} {v}" for k, v in source.units_checked.items()))
+    t0 = float(imu_arr[0]) if imu_arr.size else 0.0
+    t_end = float(imu_arr[-1]) if imu_arr.size else 0.0
+    return ReplayResult(
+        path=path,
+        format=fmt,
+        stats=source.stats,
+        reader_counters=source.counters(),
+        estimator_counters=dict(est.counters) if est is not None else {},
+        params=params,
+        site=site_note,
+        date=date_note,
+        verdict=verdict,
+        rates=rates,
+        solution=rec.solution(),
+        references=references,
+        events=events,
+        t0_s=t0,
+        t_end_s=t_end,
+        imu_times_s=imu_arr,
+        mag_times_s=mag_arr,
+        baro_times_s=baro_arr,
+        notes=notes,
+        streams={"imu": imu_label or "-", "mag": mag_label or "-", "baro": baro_label or "-"},
+        cpu_s=time.process_time() - cpu0,
+        wall_s=time.perf_counter() - wall0,
+    )
+
+
+def _verdict(label: str | None, t: FloatArray, params: EstimatorParams, min_rate_hz: float) -> Verdict:
+    if label is None or t.size < 10:
+        return Verdict(False, "no IMU stream in the log: nothing to propagate", label or "-", 0.0, math.nan)
+    dt = np.diff(t)
+    dt = dt[dt > 0]
+    med = float(np.median(dt)) if dt.size else math.inf
+    rate = 1.0 / med if med > 0 else 0.0
+    if med > params.imu_max_dt_s or rate < min_rate_hz:
+        reason = (
+            f"insufficient IMU rate: {label} arrives at {rate:.1f} Hz (median interval {med:.2f} s). "
+            f"Inertial propagation needs at least {min_rate_hz:.0f} Hz, and the estimator integrates no "
+            f"interval longer than imu_max_dt_s = {params.imu_max_dt_s:g} s: at this rate every interval "
+            "is a time jump, the rotation between samples is unobserved, and any attitude shown would "
+            "be the power-on alignment, not the flight. The estimator was not run; the autopilot's "
+            "references and the input rates are reported. (Ground-station tlogs carry raw sensors at "
+            "the telemetry stream rate, often 1-4 Hz: replay the on-board log, or raise the RAW_SENSORS "
+            "stream rate to 50 Hz or more when recording.)"
+        )
+        return Verdict(False, reason, label, rate, med)
+    return Verdict(True, "", label, rate, med)
+
+
+def iter_items(path: str | Path) -> Iterator[Item]:
+    """Every item of a log with the default stream choice (for tools and tests)."""
+    path = Path(path)
+    fmt = detect_format(path)
+    cfg = None
+    if fmt == "tlog":
+        from mav_ahrs.io.logs.tlog import survey_tlog
+
+        cfg = survey_tlog(path).ingest_config()
+    yield from open_source(path, fmt, cfg)

@@ -1,0 +1,306 @@
+"""Replay specs: every real log end to end, agreement with the autopilots' own estimators, SITL truth
+gives the offline evaluation's figures, corrupt input is counted not fatal, the report renders."""
+
+from __future__ import annotations
+
+import math
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.io.logs import detect_format
+from mav_ahrs.io.logs.tlog import TlogReader
+from mav_ahrs.replay.engine import ReplayOptions, ReplayResult, replay_log
+from mav_ahrs.replay.metrics import find_row, format_table, sitl_metrics, summary_rows
+
+REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
+needs_real = pytest.mark.skipif(
+    not REAL.is_dir(), reason=f"real logs not present at {REAL} (shared/data/real)"
+)
+INTERVAL_S = 1.0 / 50.0
+
+# file -> (format, records, skipped, references that must be found, inertial solution?)
+EXPECTED = {
+    "ardusub_bluerov2_small.tlog": (
+        "tlog", 35916, 4,
+        {"ATTITUDE", "AHRS2", "VFR_HUD.alt", "GLOBAL_POSITION_INT.alt", "GLOBAL_POSITION_INT.relative_alt"},
+        False,
+    ),
+    "apm_copter_2013-10-13_18-50-10.tlog": (
+        "tlog", 19359, 0, {"ATTITUDE", "VFR_HUD.alt", "GLOBAL_POSITION_INT.relative_alt"}, False,
+    ),
+    "pixhawk_copter33_log171.bin": (
+        "bin", 91530, 0, {"ATT", "EKF1", "AHR2", "CTUN.Alt", "EKF1.PD", "BARO[0].Alt"}, True,
+    ),
+    "ardusub_bluerov2_small.BIN": (
+        "bin", 7510, 0, {"ATT", "AHR2", "XKF1[0]", "XKQ[0]", "XKF1[0].PD", "CTUN.Alt"}, True,
+    ),
+    "px4_auav_x21_sample.ulg": ("ulg", 64599, 0, {"vehicle_attitude", "vehicle_local_position.z"}, True),
+}  # fmt: skip
+
+_cache: dict[str, ReplayResult] = {}
+
+
+def replayed(name: str) -> ReplayResult:
+    if name not in _cache:
+        _cache[name] = replay_log(REAL / name, ReplayOptions())
+    return _cache[name]
+
+
+@needs_real
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_every_real_log_replays_end_to_end(name: str) -> None:
+    fmt, records, skipped, refs, inertial = EXPECTED[name]
+    # GIVEN a real autopilot log WHEN it is replayed
+    r = replayed(name)
+    # THEN every record was read, the bad ones skipped and counted
+    assert r.format == fmt == detect_format(REAL / name)
+    assert r.stats.records == records
+    assert r.stats.skipped == skipped
+    # AND the autopilot's references were found automatically
+    found = {s.name for s in r.references}
+    assert refs <= found, f"missing {refs - found}"
+    # AND the sparse-input verdict is the right one, said in plain words
+    assert r.verdict.ok is inertial
+    sol = r.solution
+    if not inertial:
+        assert "insufficient IMU rate" in r.verdict.reason and r.verdict.imu_rate_hz < 4.0
+        assert sol.t_s.size == 0  # nothing printed as if it were valid
+        return
+    # AND the outputs are finite once aligned, with a unit quaternion
+    aligned = (sol.flags & int(HealthFlags.ALIGNING)) == 0
+    assert aligned.sum() > 100
+    for a in (sol.quat_wxyz, sol.euler_rad, sol.altitude_relative_m, sol.sigma_rpy_rad):
+        assert np.all(np.isfinite(a[aligned]))
+    assert np.allclose(np.linalg.norm(sol.quat_wxyz[aligned], axis=1), 1.0, atol=1e-6)
+    assert (sol.flags & int(HealthFlags.ATTITUDE_VALID) != 0).mean() > 0.8
+
+
+@needs_real
+def test_sparse_tlog_names_the_stream_and_rate() -> None:
+    r = replayed("apm_copter_2013-10-13_18-50-10.tlog")
+    assert r.stats.truncated_tail_bytes == 9  # the file ends inside a record
+    assert "RAW_IMU[0]" in r.verdict.reason and "1.9 Hz" in r.verdict.reason
+    imu = next(s for s in r.rates if s.name == "imu")
+    assert imu.count == 791 and 1.5 < imu.rate_hz < 2.5
+
+
+@needs_real
+def test_pixhawk_bin_agrees_with_the_autopilot_ekf_before_the_crash() -> None:
+    # GIVEN log171 (APM:Copter 3.3, Pixhawk, 50 Hz IMU), metrics over 0-227 s: before its flip and crash
+    r = replay_log(REAL / "pixhawk_copter33_log171.bin", ReplayOptions(window_s=(0.0, 227.0)))
+    rows = summary_rows(r, INTERVAL_S, (0.0, 227.0))
+    print("\n" + format_table(rows, phases_too=True))
+    roll, pitch, hdg = (find_row(rows, "EKF1", q) for q in ("roll", "pitch", "heading"))
+    assert roll and pitch and hdg
+    # THEN roll and pitch agree with the autopilot's EKF1 (which has GPS; we have none) within these
+    # bounds (measured: roll RMSE 3.3 max 11.8, pitch 2.0 / 6.0 deg; the larger excursions are
+    # sustained loiter accelerations that a GNSS-less AHRS reads as tilt)
+    assert roll.rmse < 5.0 and roll.max_abs < 16.0
+    assert pitch.rmse < 3.5 and pitch.max_abs < 10.0
+    # AND heading within these (measured: RMSE 7.9, max 14.1 deg)
+    assert hdg.rmse < 11.0 and hdg.max_abs < 20.0
+    assert roll.coverage > 0.95 and hdg.coverage > 0.95
+    # AND the height follows the barometric altitude the autopilot logged (measured RMSE 0.5 m)
+    baro = find_row(rows, "BARO[0].Alt", "altitude")
+    assert baro and baro.rmse < 1.0
+
+
+@needs_real
+def test_px4_ulog_agrees_with_vehicle_attitude() -> None:
+    r = replayed("px4_auav_x21_sample.ulg")
+    rows = summary_rows(r, INTERVAL_S)
+    print("\n" + format_table(rows, phases_too=False))
+    roll, pitch, hdg = (find_row(rows, "vehicle_attitude", q) for q in ("roll", "pitch", "heading"))
+    assert roll and pitch and hdg
+    # measured: roll 0.23 / 1.21, pitch 0.28 / 0.59, heading 0.72 / 1.54 deg (RMSE / max)
+    assert roll.rmse < 0.6 and roll.max_abs < 2.5
+    assert pitch.rmse < 0.6 and pitch.max_abs < 2.0
+    assert hdg.rmse < 1.5 and hdg.max_abs < 3.0
+    # no baro in this log: altitude is never claimed valid
+    assert not any(s.name == "baro" and s.count for s in r.rates)
+    assert find_row(rows, "vehicle_local_position.z", "altitude").n == 0  # type: ignore[union-attr]
+
+
+@needs_real
+def test_ardusub_bin_imu_frame_matches_xkq_and_trim_is_explained() -> None:
+    r = replayed("ardusub_bluerov2_small.BIN")
+    rows = summary_rows(r, INTERVAL_S)
+    xkq_roll, att_roll = find_row(rows, "XKQ[0]", "roll"), find_row(rows, "ATT", "roll")
+    assert xkq_roll and att_roll
+    assert xkq_roll.rmse < 0.3  # the EKF's own (untrimmed) quaternion
+    assert 1.2 < att_roll.bias < 1.9  # ATT carries AHRS_TRIM_X = 1.54 deg
+    assert any("AHRS_TRIM_X/Y = 1.54 / 1.55" in n for n in r.notes)
+
+
+def test_sitl_tlog_replays_to_the_offline_evaluation_figures(tmp_path: Path) -> None:
+    from mav_ahrs.evaluation import params_for_site, run_scenario, score
+    from sitl import simulate
+
+    # GIVEN a SITL-written tlog with its truth file
+    tlog = tmp_path / "maneuver.tlog"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sitl",
+            "--scenario",
+            "maneuver",
+            "--duration",
+            "60",
+            "--tlog",
+            str(tlog),
+            "--quiet",
+        ],
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    # WHEN it is replayed, recording after every IMU sample
+    r = replay_log(tlog, ReplayOptions(rate_hz=0))
+    assert "truth" in {s.name for s in r.references} and "truth file" in r.site
+    replayed_metrics = sitl_metrics(r, tmp_path / "maneuver.truth.csv")
+    # AND the same scenario is evaluated offline, arrays straight into the estimator
+    run = simulate("maneuver", seed=1, duration_s=60.0)
+    offline = score(run, run_scenario(run, params_for_site(run)))
+    print(f"\nreplay : {replayed_metrics}\noffline: {offline}")
+    # THEN the figures agree (the tlog's RAW_IMU is quantised to mg / mrad/s / mgauss on the wire)
+    assert replayed_metrics.time_to_valid_s == pytest.approx(offline.time_to_valid_s, abs=0.011)
+    assert replayed_metrics.roll_pitch_rmse_deg == pytest.approx(offline.roll_pitch_rmse_deg, rel=0.05)
+    assert replayed_metrics.heading_rmse_deg == pytest.approx(offline.heading_rmse_deg, rel=0.10)
+    assert replayed_metrics.altitude_rmse_m == pytest.approx(offline.altitude_rmse_m, rel=0.05)
+    assert replayed_metrics.consistency_2sigma == pytest.approx(offline.consistency_2sigma, abs=0.03)
+    # AND our own summary table tells the same story
+    rows = summary_rows(r, 0.005)
+    truth_roll = find_row(rows, "truth", "roll")
+    assert truth_roll and truth_roll.rmse < 2 * offline.roll_pitch_rmse_deg
+
+
+@needs_real
+def test_corrupt_tlog_is_counted_not_fatal(tmp_path: Path) -> None:
+    # GIVEN a real tlog with 20 stretches of garbage and a torn tail
+    data = bytearray((REAL / "apm_copter_2013-10-13_18-50-10.tlog").read_bytes())
+    rng = random.Random(1)
+    for _ in range(20):
+        i = rng.randrange(len(data) - 40)
+        data[i : i + 30] = bytes(rng.randrange(256) for _ in range(30))
+    bad = tmp_path / "corrupt.tlog"
+    bad.write_bytes(bytes(data[:-1234]))
+    # WHEN it is read
+    reader = TlogReader(bad)
+    n = sum(1 for _ in reader)
+    st = reader.stats
+    # THEN the damage is skipped and counted, and the rest is read
+    assert st.bad["bad_frame"] >= 10 and st.bytes_skipped > 300
+    assert n > 0.98 * 19359
+    # AND a replay of it still finishes with its references
+    r = replay_log(bad)
+    assert "ATTITUDE" in {s.name for s in r.references} and r.stats.skipped == st.skipped
+
+
+@needs_real
+def test_report_renders(tmp_path: Path) -> None:
+    from mav_ahrs.replay.report import PLOTS, write_all
+
+    r = replayed("ardusub_bluerov2_small.BIN")
+    rows = summary_rows(r, INTERVAL_S)
+    files = write_all(r, rows, tmp_path, INTERVAL_S, None)
+    page = files["report"].read_text()
+    for name in PLOTS:
+        png = tmp_path / name
+        assert png.stat().st_size > 15_000, name  # a real picture, not an empty canvas
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f'src="{name}"' in page
+    assert "XKQ[0]" in page and "<table>" in page
+    est = (tmp_path / "estimate.csv").read_text().splitlines()
+    assert est[0].startswith("t_s,qw,qx,qy,qz,roll_deg") and len(est) > 500
+    assert math.isfinite(float(est[-1].split(",")[5]))
+
+
+@needs_real
+def test_sparse_report_says_so(tmp_path: Path) -> None:
+    from mav_ahrs.replay.report import write_all
+
+    r = replayed("ardusub_bluerov2_small.tlog")
+    page = write_all(r, summary_rows(r, INTERVAL_S), tmp_path, INTERVAL_S, None, plots=False)[
+        "report"
+    ].read_text()
+    assert "No solution." in page and "insufficient IMU rate" in page and "2.0 Hz" in page
+
+
+@needs_real
+def test_dataflash_reader_counts_match_dfreader() -> None:
+    from pymavlink import DFReader  # type: ignore[import-untyped]
+
+    from mav_ahrs.io.logs.dataflash import DataflashReader
+
+    for name in ("pixhawk_copter33_log171.bin", "ardusub_bluerov2_small.BIN"):
+        ours = DataflashReader(REAL / name, wanted=())
+        assert sum(1 for _ in ours) == 0 or True
+        theirs = DFReader.DFReader_binary(str(REAL / name))
+        assert ours.stats.records == theirs._count
+        for t, n in ours.stats.by_type.items():
+            assert theirs.counts[theirs.name_to_id[t]] == n, t
+
+
+@needs_real
+def test_cli_single_log_quiet(tmp_path: Path) -> None:
+    from mav_ahrs.cli import main
+
+    assert (
+        main(
+            [
+                "replay",
+                str(REAL / "ardusub_bluerov2_small.BIN"),
+                "--out",
+                str(tmp_path),
+                "--quiet",
+                "--no-plots",
+            ]
+        )
+        == 0
+    )
+    out = tmp_path / "ardusub_bluerov2_small_BIN"
+    assert (
+        (out / "report.html").exists() and (out / "estimate.csv").exists() and (out / "summary.csv").exists()
+    )
+
+
+@needs_real
+def test_realtime_rebroadcast_on_loopback_udp() -> None:
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped]
+
+    from mav_ahrs.replay.fleet import Settings
+    from mav_ahrs.replay.realtime import rebroadcast
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.05)
+    port = rx.getsockname()[1]
+    # GIVEN the ArduSub .BIN (23.7 s) re-broadcast at 40x
+    t0 = __import__("time").monotonic()
+    stats = rebroadcast(
+        str(REAL / "ardusub_bluerov2_small.BIN"), f"127.0.0.1:{port}", 40.0, Settings(rate_hz=10)
+    )
+    wall = __import__("time").monotonic() - t0
+    # THEN it is paced (about 0.6 s) and a ground station hears our attitude from component 200
+    assert 0.4 < wall < 5.0 and stats.sent_estimates > 100
+    parser = mavlink2.MAVLink(None)
+    types: dict[str, int] = {}
+    try:
+        while True:
+            for m in parser.parse_buffer(rx.recv(4096)) or []:
+                types[m.get_type()] = types.get(m.get_type(), 0) + 1
+                if m.get_type() == "ATTITUDE_QUATERNION":
+                    assert m.get_srcComponent() == 200
+    except TimeoutError:
+        pass
+    rx.close()
+    assert types.get("ATTITUDE_QUATERNION", 0) > 100 and types.get("HEARTBEAT", 0) >= 1
