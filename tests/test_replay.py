@@ -304,3 +304,39 @@ def test_realtime_rebroadcast_on_loopback_udp() -> None:
         pass
     rx.close()
     assert types.get("ATTITUDE_QUATERNION", 0) > 100 and types.get("HEARTBEAT", 0) >= 1
+
+
+def test_service_stream_replayed_reproduces_its_live_outputs_exactly(tmp_path: Path) -> None:
+    import dataclasses
+
+    from mav_ahrs.config import load_config
+    from mav_ahrs.core.estimator import EstimatorOutput
+    from mav_ahrs.io.logs.tlog import survey_tlog
+    from mav_ahrs.service import Service
+
+    # GIVEN the stream an autopilot sends (SITL, with jitter, drops and duplicates), recorded as a tlog
+    tlog = tmp_path / "hover.tlog"
+    subprocess.run(
+        [sys.executable, "-m", "sitl", "--scenario", "hover", "--duration", "30", "--tlog", str(tlog),
+         "--jitter-ms", "2", "--drop-prob", "0.01", "--dup-prob", "0.01", "--quiet"],
+        check=True, cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    # WHEN the replay runs it, recording at the service's attitude rate
+    replay_out: list[EstimatorOutput] = []
+    r = replay_log(tlog, ReplayOptions(rate_hz=50.0), on_output=replay_out.append)
+    assert r.params is not None and len(replay_out) > 1000
+    # AND the live service is fed the same bytes, with the same estimator and ingest configuration
+    ingest = survey_tlog(tlog).ingest_config()
+    cfg = dataclasses.replace(load_config(None, []), estimator=r.params, ingest=ingest)
+    live: list[EstimatorOutput] = []
+    svc = Service(cfg, on_output=live.append)
+    for _, msg in TlogReader(tlog):
+        svc.feed_bytes(bytes(msg.get_msgbuf()))
+    # THEN every replayed output equals the live output at the same sample, bit for bit
+    by_time = {o.time_s: o for o in live}
+    assert all(o.time_s in by_time for o in replay_out)
+    for o in replay_out:
+        s = by_time[o.time_s]
+        assert (o.quaternion_wxyz, o.altitude_amsl_m, o.sigma_roll_rad, o.flags) == (
+            s.quaternion_wxyz, s.altitude_amsl_m, s.sigma_roll_rad, s.flags,
+        )  # fmt: skip

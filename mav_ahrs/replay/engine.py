@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from array import array
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -295,18 +296,24 @@ def load_truth(path: Path) -> tuple[Series, Series, tuple[float, float, float]]:
 
 
 # ---------------------------------------------------------------------------- recorder
+# t, q(4), euler(3), alt amsl, alt rel, climb, sigma rpy(3), sigma alt, bias(3), flags, ratio(3), fused(3)
+_WIDTH = 25
+
+
 class _Recorder:
     def __init__(self, rate_hz: float) -> None:
         self.interval = 1.0 / rate_hz if rate_hz > 0 else 0.0
         self.next_due: float | None = None
-        self.rows: list[tuple[float, ...]] = []
+        self.rows = array("d")  # _WIDTH doubles per recorded output: 200 bytes, no per-row objects
 
     def due(self, t: float) -> bool:
         if self.interval == 0.0:
             return True
+        # The live service's schedule: sample-clocked, phase kept, a microsecond of slack for the
+        # float rounding of due times against integer-microsecond stamps, restarted after a gap.
         nd = self.next_due
-        if nd is None or t >= nd or t < nd - 10.0 * self.interval:
-            base = nd if nd is not None and 0.0 <= t - nd < self.interval else t
+        if nd is None or t >= nd - 1e-6 or t < nd - 10.0 * self.interval:
+            base = nd if nd is not None and -1e-6 <= t - nd < self.interval else t
             self.next_due = base + self.interval
             return True
         return False
@@ -319,7 +326,7 @@ class _Recorder:
             s = st.get(name)
             ratios.append(s.test_ratio if s is not None and s.active else math.nan)
             fused.append(1.0 if s is not None and s.fused else 0.0)
-        self.rows.append(
+        self.rows.extend(
             (
                 out.time_s, *out.quaternion_wxyz, *out.euler_rad, out.altitude_amsl_m,
                 out.altitude_relative_m,
@@ -331,7 +338,7 @@ class _Recorder:
     def solution(self) -> Solution:
         if not self.rows:
             return Solution.empty()
-        a = np.asarray(self.rows, dtype=float)
+        a = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH).copy()
         return Solution(
             t_s=a[:, 0], quat_wxyz=a[:, 1:5], euler_rad=a[:, 5:8], altitude_amsl_m=a[:, 8],
             altitude_relative_m=a[:, 9], climb_rate_m_s=a[:, 10], sigma_rpy_rad=a[:, 11:14],
@@ -342,26 +349,26 @@ class _Recorder:
 
 class _SeriesBuilder:
     def __init__(self) -> None:
-        self.att: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
-        self.alt: dict[str, list[tuple[float, float]]] = defaultdict(list)
+        self.att: dict[str, array[float]] = defaultdict(lambda: array("d"))  # t, roll, pitch, yaw
+        self.alt: dict[str, array[float]] = defaultdict(lambda: array("d"))  # t, alt
         self.alt_absolute: dict[str, bool] = {}
 
     def add(self, item: RefAttitude | RefAltitude) -> None:
         if isinstance(item, RefAttitude):
-            self.att[item.source].append((item.t_s, item.roll_rad, item.pitch_rad, item.yaw_rad))
+            self.att[item.source].extend((item.t_s, item.roll_rad, item.pitch_rad, item.yaw_rad))
         else:
-            self.alt[item.source].append((item.t_s, item.alt_m))
+            self.alt[item.source].extend((item.t_s, item.alt_m))
             self.alt_absolute[item.source] = item.absolute
 
     def series(self) -> list[Series]:
         out = []
         for name, rows in self.att.items():
-            a = _time_sorted(np.asarray(rows, dtype=float))
+            a = _time_sorted(np.frombuffer(rows, dtype=float).reshape(-1, 4))
             out.append(
                 Series(name, "attitude", a[:, 0], a[:, 1:4], truth=name in ("SIMSTATE", "SIM", "groundtruth"))
             )
         for name, alt_rows in self.alt.items():
-            a = _time_sorted(np.asarray(alt_rows, dtype=float))
+            a = _time_sorted(np.frombuffer(alt_rows, dtype=float).reshape(-1, 2))
             out.append(Series(name, "altitude", a[:, 0], a[:, 1], absolute=self.alt_absolute[name]))
         return out
 
@@ -467,9 +474,9 @@ def replay_log(
         source.messages = on_message
     refs = _SeriesBuilder()
     events: list[Event] = []
-    imu_t: list[float] = []
-    mag_t: list[float] = []
-    baro_t: list[float] = []
+    imu_t = array("d")  # 8 bytes a sample: memory grows with the log's duration, never its file size
+    mag_t = array("d")
+    baro_t = array("d")
     total = max(path.stat().st_size, 1)
     n = 0
     for item in source:
@@ -516,9 +523,9 @@ def replay_log(
             f"no usable data: {st.records} records read, {st.skipped} bad, {st.bytes_skipped} of "
             f"{st.bytes_total} bytes garbage, no sensor samples and no references"
         )
-    imu_arr = np.asarray(imu_t)
-    mag_arr = np.asarray(mag_t)
-    baro_arr = np.asarray(baro_t)
+    imu_arr = np.frombuffer(imu_t, dtype=float).copy()
+    mag_arr = np.frombuffer(mag_t, dtype=float).copy()
+    baro_arr = np.frombuffer(baro_t, dtype=float).copy()
     # The verdict again over the whole log (the survey saw only its start).
     full = _verdict(imu_label, imu_arr, params, opts.min_imu_rate_hz)
     if verdict.ok and not full.ok:

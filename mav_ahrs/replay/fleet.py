@@ -102,7 +102,7 @@ def replay_to_dir(
         r = find_row(rows, ref, q)
         return r.rmse if r is not None else math.nan
 
-    console = describe(result)
+    console = describe(result, settings.window_s)
     if rows:
         console.append(format_table(rows))
     return LogSummary(

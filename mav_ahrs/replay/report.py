@@ -14,7 +14,7 @@ import numpy as np
 
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.replay.engine import AID_NAMES, ReplayResult
-from mav_ahrs.replay.metrics import Row, errors, format_table, phases
+from mav_ahrs.replay.metrics import Row, errors, phases
 
 ESTIMATE_COLUMNS = (
     "t_s", "qw", "qx", "qy", "qz", "roll_deg", "pitch_deg", "yaw_deg", "alt_amsl_m", "alt_rel_m", "climb_m_s",
@@ -103,7 +103,7 @@ def summary_dict(result: ReplayResult, rows: list[Row]) -> dict[str, Any]:
     }
 
 
-def describe(result: ReplayResult) -> list[str]:
+def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) -> list[str]:
     """The plain-words header: what was read, what was used, and the sparse-input verdict."""
     st = result.stats
     lines = [
@@ -125,6 +125,8 @@ def describe(result: ReplayResult) -> list[str]:
         lines.append(f"input      {r.name:4s} {r.source}: {r.count} samples, {r.rate_hz:.1f} Hz median{gap}")
     refs = sorted({s.name for s in result.references})
     lines.append(f"references {', '.join(refs) if refs else 'none found'}")
+    if window_s is not None:
+        lines.append(f"metrics    over {window_s[0]:g} .. {window_s[1]:g} s from the first IMU sample")
     if result.verdict.ok:
         lines.append(
             f"verdict    inertial replay: {result.verdict.imu_source} at {result.verdict.imu_rate_hz:.0f} Hz"
@@ -377,7 +379,7 @@ table{border-collapse:collapse;font-size:0.85em} td,th{border:1px solid #ccc;pad
 th{background:#f0f0f0} td.l,th.l{text-align:left}
 .bad{background:#fdd;padding:0.6em;border-left:4px solid #c00}
 .ok{background:#dfd;padding:0.6em;border-left:4px solid #080}
-pre{background:#f8f8f8;padding:0.6em;font-size:0.8em;overflow-x:auto}
+pre{background:#f8f8f8;padding:0.6em;font-size:0.8em;white-space:pre-wrap}
 img{max-width:100%;border:1px solid #ddd}
 """
 
@@ -391,18 +393,41 @@ def _head(*names: str) -> str:
 
 
 def rows_table_html(rows: list[Row]) -> str:
-    head = _head("reference", "quantity", "phase", "N", "coverage", "RMSE", "max", "bias", "unit", "note")
-    body = "".join(
-        f"<tr><td class=l>{html.escape(r.reference)}</td><td class=l>{r.quantity}</td>"
-        f"<td class=l>{html.escape(r.phase)}</td>"
-        f"<td>{r.n}</td><td>{r.coverage:.0%}</td><td>{_fmt(r.rmse)}</td><td>{_fmt(r.max_abs)}</td><td>{_fmt(r.bias)}</td>"
-        f"<td class=l>{r.unit}</td><td class=l>{html.escape(r.note)}</td></tr>"
-        for r in rows
-    )
-    return f"<table>{head}{body}</table>"
+    """One row per reference and phase; RMSE / max / bias of each quantity (deg; altitude m)."""
+    keyed: dict[tuple[str, str], dict[str, Row]] = {}
+    for r in rows:
+        keyed.setdefault((r.reference, r.phase), {})[r.quantity] = r
+    qs = ("roll", "pitch", "heading", "altitude")
+    head1 = "<tr>" + "".join(f"<th rowspan=2>{h}</th>" for h in ("reference", "phase", "N", "coverage"))
+    head1 += "".join(f"<th colspan=3>{q}{' [m]' if q == 'altitude' else ' [deg]'}</th>" for q in qs) + "</tr>"
+    head2 = "<tr>" + "<th>RMSE</th><th>max</th><th>bias</th>" * len(qs) + "</tr>"
+    body = []
+    for (ref, phase), by_q in keyed.items():
+        first = next(iter(by_q.values()))
+        cells = []
+        for q in qs:
+            qr = by_q.get(q)
+            if qr is None or qr.n == 0:
+                cells.append("<td>–</td>" * 3)
+            else:
+                cells.append(f"<td>{_fmt(qr.rmse)}</td><td>{_fmt(qr.max_abs)}</td><td>{qr.bias:+.2f}</td>")
+        style = "" if phase == "all" else ' style="color:#555"'
+        body.append(
+            f"<tr{style}><td class=l>{html.escape(ref)}</td><td class=l>{html.escape(phase)}</td>"
+            f"<td>{first.n}</td><td>{first.coverage:.0%}</td>{''.join(cells)}</tr>"
+        )
+    notes = sorted({f"{r.reference}: {r.note}" for r in rows if r.note and r.phase == "all"})
+    foot = f"<p style='font-size:0.85em'>{html.escape('; '.join(notes))}</p>" if notes else ""
+    return f"<table>{head1}{head2}{''.join(body)}</table>{foot}"
 
 
-def write_html(result: ReplayResult, rows: list[Row], out_dir: Path, plots: list[str]) -> Path:
+def write_html(
+    result: ReplayResult,
+    rows: list[Row],
+    out_dir: Path,
+    plots: list[str],
+    window_s: tuple[float, float] | None = None,
+) -> Path:
     v = result.verdict
     verdict = (
         f"<p class=ok>Inertial replay of {html.escape(v.imu_source)} at {v.imu_rate_hz:.0f} Hz.</p>"
@@ -427,10 +452,9 @@ def write_html(result: ReplayResult, rows: list[Row], out_dir: Path, plots: list
 <style>{_CSS}</style></head><body>
 <h1>mav-ahrs replay: {html.escape(result.path.name)}</h1>
 {verdict}
-<pre>{html.escape(chr(10).join(describe(result)))}</pre>
+<pre>{html.escape(chr(10).join(describe(result, window_s)))}</pre>
 <h2>Summary: ours minus each reference (deg; altitude m)</h2>
 {rows_table_html(rows) if rows else "<p>No comparison: no solution, or no reference overlaps it.</p>"}
-<pre>{html.escape(format_table(rows)) if rows else ""}</pre>
 <h2>Input streams</h2>
 <table>{rates_head}{rates}</table>
 {imgs}
@@ -457,7 +481,7 @@ def write_all(
     write_estimate_csv(result, files["estimate"])
     write_summary(result, rows, out_dir)
     names = write_plots(result, out_dir, recording_interval_s, window_s) if plots else []
-    files["report"] = write_html(result, rows, out_dir, names)
+    files["report"] = write_html(result, rows, out_dir, names, window_s)
     for n in names:
         files[n] = out_dir / n
     return files
