@@ -34,7 +34,7 @@ def _rss_mb() -> float:
 
 def phase_decode(path: str) -> dict[str, float]:
     os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
+    from pymavlink import mavutil  # type: ignore[import-untyped]
 
     t0 = time.perf_counter()
     conn = mavutil.mavlink_connection(path, dialect="ardupilotmega")

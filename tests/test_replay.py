@@ -340,3 +340,29 @@ def test_service_stream_replayed_reproduces_its_live_outputs_exactly(tmp_path: P
         assert (o.quaternion_wxyz, o.altitude_amsl_m, o.sigma_roll_rad, o.flags) == (
             s.quaternion_wxyz, s.altitude_amsl_m, s.sigma_roll_rad, s.flags,
         )  # fmt: skip
+
+
+@needs_real
+def test_tlog_out_interleaves_our_estimate_with_the_original_stream(tmp_path: Path) -> None:
+    from mav_ahrs.replay.fleet import Settings, replay_to_dir
+
+    # GIVEN a real tlog is replayed with --tlog-out (it is sparse: no estimate, a plain copy)
+    row = replay_to_dir(
+        str(REAL / "ardusub_bluerov2_small.tlog"), str(tmp_path / "a"), Settings(plots=False, tlog_out=True)
+    )
+    assert row.status == "no solution"
+    copy = TlogReader(tmp_path / "a" / "with_estimate.tlog")
+    assert sum(1 for _ in copy) == 35912 and copy.stats.skipped == 0  # the 4 CRC failures are not copied
+    # AND a SITL tlog (inertial): our ATTITUDE_QUATERNION from component 200 is inserted in time order
+    tlog = tmp_path / "m.tlog"
+    subprocess.run(
+        [sys.executable, "-m", "sitl", "--scenario", "static", "--duration", "20", "--tlog", str(tlog),
+         "--quiet"],
+        check=True, cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    replay_to_dir(str(tlog), str(tmp_path / "b"), Settings(plots=False, tlog_out=True, rate_hz=10))
+    walls, ours = [], 0
+    for wall, msg in TlogReader(tmp_path / "b" / "with_estimate.tlog"):
+        walls.append(wall)
+        ours += msg.get_type() == "ATTITUDE_QUATERNION" and msg.get_srcComponent() == 200
+    assert ours > 150 and walls == sorted(walls)

@@ -30,6 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("logs", nargs="+", help="log files (.tlog, .bin, .ulg: recognised by content)")
     p.add_argument("--out", type=Path, default=Path("out/replay"), help="output folder (default out/replay)")
     p.add_argument("--no-plots", action="store_true", help="CSV, summary and HTML only")
+    p.add_argument(
+        "--tlog-out",
+        action="store_true",
+        help="also write with_estimate.tlog: the log's stream plus our messages",
+    )
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.add_argument("--jobs", type=int, default=1, help="replay N logs at once on local processes")
     p.add_argument(
@@ -80,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     settings = Settings(
         rate_hz=args.rate, min_imu_rate_hz=args.min_imu_rate, imu=args.imu, mag=args.mag, baro=args.baro,
-        window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots,
+        window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots, tlog_out=args.tlog_out,
     )  # fmt: skip
     if args.realtime:
         from mav_ahrs.replay.realtime import rebroadcast

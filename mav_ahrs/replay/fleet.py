@@ -42,6 +42,8 @@ class Settings:
     window_s: tuple[float, float] | None = None
     overrides: tuple[str, ...] = ()
     plots: bool = True
+    tlog_out: bool = False
+    """Also write ``with_estimate.tlog``: the original stream plus our messages (see tlog_out.py)."""
 
     def options(self, progress: Callable[[float], None] | None = None) -> ReplayOptions:
         return ReplayOptions(
@@ -84,8 +86,16 @@ def replay_to_dir(
 ) -> LogSummary:
     from mav_ahrs.replay.report import describe, write_all
 
+    writer = None
     try:
-        result = replay_log(path, settings.options(progress))
+        hooks: dict[str, Any] = {}
+        if settings.tlog_out and out_dir is not None:
+            from mav_ahrs.replay.tlog_out import TlogWriter
+
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            writer = TlogWriter(Path(out_dir) / "with_estimate.tlog")
+            hooks = {"on_message": writer.on_message, "on_output": writer.on_output}
+        result = replay_log(path, settings.options(progress), **hooks)
         rows = summary_rows(result, settings.recording_interval_s, settings.window_s)
         if out_dir is not None:
             write_all(
@@ -95,6 +105,9 @@ def replay_to_dir(
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
         return LogSummary(log=str(path), status="error", error=f"{type(exc).__name__}: {exc}{where}")
+    finally:
+        if writer is not None:
+            writer.close()
     att = _best(rows, _ATT_PRIORITY, ("roll", "pitch", "heading"))
     alt = _best(rows, _ALT_PRIORITY, ("altitude",))
 
