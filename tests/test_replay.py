@@ -240,7 +240,8 @@ def test_dataflash_reader_counts_match_dfreader() -> None:
 
     for name in ("pixhawk_copter33_log171.bin", "ardusub_bluerov2_small.BIN"):
         ours = DataflashReader(REAL / name, wanted=())
-        assert sum(1 for _ in ours) == 0 or True
+        for _ in ours:  # only FMT records come out when nothing is wanted
+            pass
         theirs = DFReader.DFReader_binary(str(REAL / name))
         assert ours.stats.records == theirs._count
         for t, n in ours.stats.by_type.items():
@@ -366,3 +367,25 @@ def test_tlog_out_interleaves_our_estimate_with_the_original_stream(tmp_path: Pa
         walls.append(wall)
         ours += msg.get_type() == "ATTITUDE_QUATERNION" and msg.get_srcComponent() == 200
     assert ours > 150 and walls == sorted(walls)
+
+
+@needs_real
+@pytest.mark.parametrize("name", ["ardusub_bluerov2_small.BIN", "px4_auav_x21_sample.ulg"])
+def test_corrupt_bin_and_ulog_are_counted_not_fatal(tmp_path: Path, name: str) -> None:
+    from mav_ahrs.replay.engine import iter_items
+
+    # GIVEN an on-board log with garbage in the middle and a torn last record
+    data = bytearray((REAL / name).read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 200] = bytes(random.Random(2).randrange(256) for _ in range(200))
+    bad = tmp_path / ("corrupt" + Path(name).suffix)
+    bad.write_bytes(bytes(data[:-7]))
+    # WHEN it is read to the end
+    items = sum(1 for _ in iter_items(bad))
+    r = replay_log(bad)
+    # THEN the garbage and the torn tail are counted, and the rest still replays
+    st = r.stats
+    assert st.bytes_skipped > 0 and st.bad["bad_frame"] >= 1
+    assert st.truncated_tail_bytes > 0
+    assert st.records > 0.95 * EXPECTED[name][1] and items > 0
+    assert r.verdict.ok and r.solution.t_s.size > 100

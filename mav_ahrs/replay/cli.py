@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(stats)
         return 0
     paths = [str(p) for p in args.logs]
-    single = len(paths) == 1
+    single = len(paths) == 1 and args.dask is None
     if single:
         show = _progress(Path(paths[0]).name) if not args.quiet and sys.stderr.isatty() else None
         from mav_ahrs.replay.fleet import out_dirs
