@@ -22,12 +22,15 @@ import ssl
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Iterator
+from collections.abc import AsyncIterator, Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
 import aiomqtt
 import pytest
+
+# The broker fixtures (make_broker, broker) live in conftest.py, shared with test_service_mqtt.py.
+from conftest import HOST, MOSQUITTO, Broker, free_port
 
 from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
 from mav_ahrs.io.mqtt import (
@@ -40,9 +43,7 @@ from mav_ahrs.io.mqtt import (
     parse_mqtt_url,
 )
 
-MOSQUITTO = "/usr/sbin/mosquitto"
 MOSQUITTO_PASSWD = "/usr/bin/mosquitto_passwd"
-HOST = "127.0.0.1"
 T = TypeVar("T")
 
 needs_mosquitto = pytest.mark.skipif(
@@ -53,84 +54,6 @@ needs_mosquitto = pytest.mark.skipif(
 
 # --------------------------------------------------------------------------------------------------
 # Helpers: broker process, subscriber, estimator output
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
-
-
-class Broker:
-    """One mosquitto process on a fixed loopback port; can be killed, stopped and restarted."""
-
-    def __init__(self, workdir: Path, port: int, extra_conf: str = "allow_anonymous true\n") -> None:
-        self.workdir = workdir
-        self.port = port
-        self.conf = workdir / "mosquitto.conf"
-        # As root, mosquitto drops to user "mosquitto", which could not read files under tmp_path.
-        stay = "user root\n" if os.geteuid() == 0 else ""
-        self.conf.write_text(f"listener {port} {HOST}\n{extra_conf}persistence false\n{stay}")
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self, timeout_s: float = 5.0) -> None:
-        log = open(self.workdir / "mosquitto.log", "ab")  # noqa: SIM115 - handed to the child
-        self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)], stdout=log, stderr=subprocess.STDOUT)
-        log.close()
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"mosquitto exited ({self.proc.returncode}): {self.log_text()}")
-            try:
-                socket.create_connection((HOST, self.port), timeout=0.2).close()
-                return
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"mosquitto not accepting on {self.port}: {self.log_text()}") from None
-                time.sleep(0.01)
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()  # SIGKILL: no goodbye to anyone
-            self.proc.wait()
-
-    def signal(self, sig: signal.Signals) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(sig)
-
-    def log_text(self) -> str:
-        path = self.workdir / "mosquitto.log"
-        return path.read_text(errors="replace")[-2000:] if path.exists() else ""
-
-    def url(self, prefix: str, scheme: str = "mqtt") -> str:
-        return f"{scheme}://{HOST}:{self.port}/{prefix}"
-
-
-@pytest.fixture
-def make_broker(tmp_path: Path) -> Iterator[Callable[..., Broker]]:
-    """Factory: ``make_broker(extra_conf=...)`` starts a broker on a free port; all are killed at the end."""
-    if not os.access(MOSQUITTO, os.X_OK):
-        pytest.skip(f"mosquitto broker not installed at {MOSQUITTO} (Debian package 'mosquitto')")
-    brokers: list[Broker] = []
-
-    def make(extra_conf: str = "allow_anonymous true\n") -> Broker:
-        workdir = tmp_path / f"broker{len(brokers)}"
-        workdir.mkdir()
-        broker = Broker(workdir, free_port(), extra_conf)
-        brokers.append(broker)
-        broker.start()
-        return broker
-
-    yield make
-    for broker in brokers:
-        with contextlib.suppress(ProcessLookupError):
-            broker.signal(signal.SIGCONT)
-        broker.kill()
-
-
-@pytest.fixture
-def broker(make_broker: Callable[..., Broker]) -> Broker:
-    return make_broker()
 
 
 def strict_json(payload: bytes | bytearray) -> Any:

@@ -1,0 +1,291 @@
+"""The service's MQTT output against a real mosquitto, with the broker killed and restarted mid-run.
+
+GIVEN the SITL feeder -> ``mav-ahrs run --mqtt mqtt://127.0.0.1:PORT/ahrs`` -> a pymavlink ground station
+on UDP and an aiomqtt subscriber on ``ahrs/#``, THEN attitude, altitude, health and the retained status
+arrive with the schema of docs/mqtt.md and agree with the MAVLink outputs. WHEN the broker is SIGKILLed
+and, seconds later, restarted on the same port, THEN the ATTITUDE_QUATERNION rate at the ground station
+holds through the outage (measured), and MQTT resumes: a new connection, telemetry flowing again, in
+order, with what was queued during the outage delivered first.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import threading
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import (
+    HOST,
+    Broker,
+    Gcs,
+    ServiceProcess,
+    free_udp_port,
+    site_overrides,
+    start_feeder,
+    stop_process,
+)
+
+from mav_ahrs import HealthFlags
+from mav_ahrs.core.rotation import quat_to_euler
+from sitl import simulate
+
+aiomqtt = pytest.importorskip("aiomqtt")
+pytestmark = pytest.mark.timeout(120)
+SEED = 5
+SPEED = 2.0
+DURATION_S = 90.0  # longer than the test: the feeder is stopped at the end
+PREFIX = "ahrs"
+OUTAGE_S = 4.0
+ATTITUDE_KEYS = {"t_s", "q", "roll_deg", "pitch_deg", "yaw_deg", "sigma_deg", "valid", "heading_valid"}
+AID_SOURCES = {"gravity", "mag_heading", "baro_height", "horizontal_constraint"}
+
+
+def strict_json(payload: bytes | bytearray) -> Any:
+    """json.loads that refuses NaN / Infinity (the stdlib accepts them by default)."""
+
+    def reject(token: str) -> Any:
+        raise AssertionError(f"non-standard JSON constant {token} in {payload!r}")
+
+    return json.loads(payload, parse_constant=reject)
+
+
+@dataclass
+class Received:
+    topic: str
+    body: Any
+    retain: bool
+    t_mono: float
+
+
+class Subscriber:
+    """aiomqtt on ``PREFIX/#``; reconnects (quickly) when the broker dies."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.messages: list[Received] = []
+        self.subscribed = asyncio.Event()
+        self.connections = 0
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with aiomqtt.Client(HOST, self.port, timeout=3) as client:
+                    await client.subscribe(f"{PREFIX}/#", qos=1)
+                    self.connections += 1
+                    self.subscribed.set()
+                    async for m in client.messages:
+                        assert isinstance(m.payload, bytes | bytearray)
+                        body = strict_json(m.payload)
+                        self.messages.append(Received(str(m.topic), body, bool(m.retain), time.monotonic()))
+            except aiomqtt.MqttError:
+                self.subscribed.clear()
+                await asyncio.sleep(0.02)
+
+    def on(self, relative: str, since: float = -1.0) -> list[Received]:
+        return [m for m in self.messages if m.topic == f"{PREFIX}/{relative}" and m.t_mono >= since]
+
+    async def wait_for(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                topics = sorted({m.topic for m in self.messages})
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; got {topics}")
+            await asyncio.sleep(0.02)
+
+
+@contextlib.asynccontextmanager
+async def subscribed(port: int) -> AsyncIterator[Subscriber]:
+    sub = Subscriber(port)
+    task = asyncio.create_task(sub.run())
+    try:
+        async with asyncio.timeout(5):
+            await sub.subscribed.wait()
+        yield sub
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+class GcsThread:
+    """The UDP ground station pumped on its own thread while the test awaits MQTT."""
+
+    def __init__(self, gcs: Gcs) -> None:
+        self.gcs = gcs
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.gcs.pump(0.1)
+
+    def __enter__(self) -> Gcs:
+        self._thread.start()
+        return self.gcs
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+def aq_rate(gcs: Gcs, a: float, b: float) -> tuple[float, float]:
+    """ATTITUDE_QUATERNION between wall times a and b: (per wall second, per second of sample time)."""
+    pairs = list(zip(gcs.received, gcs.arrival, strict=True))
+    msgs = [m for m, t in pairs if a <= t <= b and m.get_type() == "ATTITUDE_QUATERNION"]
+    assert len(msgs) >= 3, f"{len(msgs)} ATTITUDE_QUATERNION in [{a:.1f}, {b:.1f}]"
+    span = (msgs[-1].time_boot_ms - msgs[0].time_boot_ms) / 1000.0
+    return len(msgs) / (b - a), (len(msgs) - 1) / span
+
+
+def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
+    make_broker: Callable[..., Broker], start_service: Callable[..., ServiceProcess]
+) -> None:
+    broker = make_broker()
+    run = simulate("maneuver", seed=SEED, duration_s=DURATION_S)
+    p_in = free_udp_port()
+    gcs = Gcs(free_udp_port())
+    service = start_service(
+        "--input", f"udpin:{HOST}:{p_in}", "--out", f"udpout:{HOST}:{gcs.port}", "--set", "system_id=1",
+        "--mqtt", broker.url(PREFIX), *site_overrides(run),
+    )  # fmt: skip
+    feeder = start_feeder(p_in, duration_s=DURATION_S, speed=SPEED, seed=SEED)
+    marks: dict[str, float] = {}
+    retained: list[Received] = []
+
+    async def scenario() -> Subscriber:
+        async with subscribed(broker.port) as sub:
+            # GIVEN the service publishing, once aligned
+            await sub.wait_for(
+                lambda: all(sub.on(t) for t in ("attitude", "altitude", "health", "status"))
+                and sub.on("attitude")[-1].body["t_s"] > 8.0,
+                25.0,
+                "attitude, altitude, health and status",
+            )
+            marks["before"] = time.monotonic()
+            await asyncio.sleep(OUTAGE_S)
+            # WHEN the broker dies without a goodbye, stays away, and comes back on the same port
+            marks["kill"] = time.monotonic()
+            broker.kill()
+            await asyncio.sleep(OUTAGE_S)
+            marks["restart"] = time.monotonic()
+            broker.start()
+            # THEN MQTT resumes by itself (the publisher backs off to at most 10 s between attempts)
+            def resumed() -> bool:
+                return bool(sub.on("attitude", since=marks["restart"]))
+
+            await sub.wait_for(resumed, 20.0, "MQTT to resume")
+            marks["resumed"] = time.monotonic()
+            await asyncio.sleep(2.0)
+            # AND a subscriber arriving now sees the retained status of the new connection
+            async with subscribed(broker.port) as late:
+                await late.wait_for(lambda: bool(late.on("status")), 3.0, "the retained status")
+                retained.extend(late.on("status"))
+            marks["end"] = time.monotonic()
+            # AND on a clean exit the retained status says offline/shutdown
+            assert service.stop() == 0, service.log_text()[-3000:]
+            await sub.wait_for(
+                lambda: sub.on("status")[-1].body["state"] == "offline", 5.0, "the offline status on exit"
+            )
+        return sub
+
+    try:
+        with GcsThread(gcs):
+            sub = asyncio.run(asyncio.wait_for(scenario(), 90.0))
+    finally:
+        stop_process(feeder)
+        gcs.close()
+
+    # ---- the MAVLink side held its rate through the outage
+    before = aq_rate(gcs, marks["before"], marks["kill"])
+    outage = aq_rate(gcs, marks["kill"] + 0.2, marks["restart"])
+    assert before[1] == pytest.approx(50.0, rel=0.05) and outage[1] == pytest.approx(50.0, rel=0.05)
+    assert outage[0] > 0.8 * before[0] and outage[0] > 0.8 * 50.0 * SPEED, (before, outage)
+    print(f"ATTITUDE_QUATERNION/s (wall, sample): before {before}, broker down {outage}")
+
+    # ---- the schemas of docs/mqtt.md, and the same values as on MAVLink
+    aq = {m.time_boot_ms: m for m in gcs.of("ATTITUDE_QUATERNION")}
+    alt_by_t = {m.time_usec // 1000: m for m in gcs.of("ALTITUDE")}
+    attitude = [m.body for m in sub.on("attitude")]
+    assert all(not m.retain for m in sub.on("attitude"))
+    matched = 0
+    for a in attitude:
+        assert set(a) == ATTITUDE_KEYS
+        assert len(a["q"]) == 4 and math.fsum(c * c for c in a["q"]) == pytest.approx(1.0, abs=1e-6)
+        assert -180.0 <= a["roll_deg"] <= 180.0 and -180.0 <= a["yaw_deg"] <= 180.0
+        assert -90.0 <= a["pitch_deg"] <= 90.0
+        euler = np.degrees(quat_to_euler(tuple(a["q"])))
+        assert a["roll_deg"] == pytest.approx(euler[0], abs=1e-3)
+        assert a["pitch_deg"] == pytest.approx(euler[1], abs=1e-3)
+        assert set(a["sigma_deg"]) == {"roll", "pitch", "yaw"}
+        assert all(isinstance(v, float | int) and v >= 0 for v in a["sigma_deg"].values())
+        assert isinstance(a["valid"], bool) and isinstance(a["heading_valid"], bool)
+        ms = int(a["t_s"] * 1000.0 + 0.5)
+        mav = aq.get(ms) or aq.get(ms - 1)
+        if mav is not None:
+            assert a["q"] == pytest.approx([mav.q1, mav.q2, mav.q3, mav.q4], abs=1e-6)
+            matched += 1
+    assert matched > 100 and attitude[-1]["valid"] is True
+    # attitude at the MAVLink rate: 50 Hz of sample time (between the burst replays)
+    t_att = np.array([a["t_s"] for a in attitude if a["t_s"] < 6.0])
+    assert (len(t_att) - 1) / (t_att[-1] - t_att[0]) == pytest.approx(50.0, rel=0.1)
+
+    altitude = [m.body for m in sub.on("altitude")]
+    assert len(altitude) > 20
+    for h in altitude:
+        assert set(h) == {"t_s", "amsl_m", "relative_m", "climb_m_s", "sigma_m", "valid"}
+        mav = alt_by_t.get(int(h["t_s"] * 1000.0 + 0.5))
+        if mav is not None:
+            assert h["amsl_m"] == pytest.approx(mav.altitude_amsl, abs=2e-3)
+            assert h["relative_m"] == pytest.approx(mav.altitude_relative, abs=2e-3)
+        if h["t_s"] > 5.0:
+            truth = float(np.interp(h["t_s"], run.truth.t_s, run.truth.alt_m))
+            assert abs(h["amsl_m"] - truth) < 3.0, (h, truth)
+            assert h["valid"] is True and h["sigma_m"] > 0
+
+    health = [m.body for m in sub.on("health")]
+    assert len(health) >= 3
+    for h in health:
+        assert set(h) == {"t_s", "mode", "flags", "counters", "aid"}
+        assert isinstance(h["mode"], str) and h["mode"]
+        for name in h["flags"]:
+            assert isinstance(HealthFlags[name], HealthFlags)
+        assert h["counters"] and all(isinstance(v, int) for v in h["counters"].values())
+        assert set(h["aid"]) == AID_SOURCES
+        for entry in h["aid"].values():
+            assert set(entry) == {"test_ratio", "fused", "rejected", "reason"}
+            assert isinstance(entry["fused"], bool) and isinstance(entry["rejected"], bool)
+            assert entry["reason"] is None or isinstance(entry["reason"], str)
+    assert "ATTITUDE_VALID" in health[-1]["flags"]
+    assert health[-1]["counters"]["rx_messages"] > health[0]["counters"]["rx_messages"]
+
+    # ---- status: online (retained) on each connection, counted; offline on the clean exit
+    status = sub.on("status")
+    online = [m.body for m in status if m.body["state"] == "online"]
+    assert status[0].body["state"] == "online"
+    assert len(retained) == 1 and retained[0].retain, retained
+    assert retained[0].body["state"] == "online" and retained[0].body["connects"] == 2
+    assert set(online[0]) == {"state", "client_id", "t_unix_s", "connects"}
+    assert [o["connects"] for o in online] == [1, 2], online
+    assert len({o["client_id"] for o in online}) == 1  # the same client id across reconnections
+    assert status[-1].body["state"] == "offline" and status[-1].body["reason"] == "shutdown"
+
+    # ---- MQTT resumed: telemetry after the restart, in order, starting with what was queued
+    after = [m.body["t_s"] for m in sub.on("attitude", since=marks["restart"])]
+    assert len(after) > 50
+    assert np.all(np.diff(after) > 0), "telemetry after reconnection out of order"
+    last_before_kill = max(m.body["t_s"] for m in sub.on("attitude") if m.t_mono < marks["kill"])
+    outage_sample_s = SPEED * (marks["restart"] - marks["kill"])
+    assert after[0] < last_before_kill + outage_sample_s, "nothing queued during the outage was delivered"
+    assert after[-1] > last_before_kill + outage_sample_s  # and live telemetry after it
+    print(
+        f"MQTT resumed {marks['resumed'] - marks['restart']:.1f} s after the restart; "
+        f"first t_s after it {after[0]:.2f} (last before the kill {last_before_kill:.2f})"
+    )
