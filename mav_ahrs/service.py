@@ -117,13 +117,13 @@ class Service:
             self._inputs = [await stack.enter_async_context(open_link(cfg.input, cfg.input_queue))]
             for text in cfg.outputs:
                 self._outputs.append(await stack.enter_async_context(open_link(text, 64)))
-            if cfg.mqtt.url:
+            if cfg.mqtt.url is not None:
                 from mav_ahrs.io.mqtt import MqttPublisher
 
                 m = cfg.mqtt
                 self._mqtt = await stack.enter_async_context(
                     MqttPublisher(
-                        m.url,
+                        cfg.mqtt.url,
                         username=m.username,
                         password=m.password,
                         ca_file=m.ca_file,
@@ -145,11 +145,13 @@ class Service:
                 await stop.wait()
                 for task in tasks:
                     task.cancel()
+        links = {link.name: link.counters for link in (*self._inputs, *self._outputs)}
         log.info(
-            "service down: counters=%s estimator=%s ingest=%s",
+            "service down: counters=%s estimator=%s ingest=%s links=%s",
             self.stats.counters,
             self.estimator.counters,
             self.ingest.counters,
+            links,
         )
 
     # ------------------------------------------------------------------ input path
@@ -160,7 +162,10 @@ class Service:
     def feed_bytes(self, chunk: bytes, link: Link | None = None) -> None:
         """Parse one received chunk and run everything it makes due. Never raises on bad bytes."""
         try:
-            messages = self._parser_for(link).parse_buffer(chunk) or []
+            parser = self._parser_for(link)
+            if link is not None and link.datagrams:
+                _reset_parser(parser)  # a datagram holds whole frames: damage cannot spill into the next
+            messages = parser.parse_buffer(chunk) or []
         except Exception:  # pymavlink raises on some corrupt frames even when robust
             self.stats.counters["rx_bad_data"] += 1
             return
@@ -400,6 +405,14 @@ class Service:
             return int(mavlink2.MAV_RESULT_DENIED)
         self._emit(msg_id, self.estimator.output())
         return int(mavlink2.MAV_RESULT_ACCEPTED)
+
+
+def _reset_parser(parser: Any) -> None:
+    """Drop any partial frame (pymavlink's own start-of-stream state)."""
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
 
 
 def install_signal_handlers(stop: asyncio.Event) -> None:

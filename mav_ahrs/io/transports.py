@@ -57,6 +57,8 @@ def _new_counters() -> dict[str, int]:
 class Link:
     """Base: ``async with open_link(spec) as link: async for chunk in link: ...; link.send(data)``."""
 
+    datagrams = False  # True: every chunk holds whole MAVLink frames (UDP)
+
     def __init__(self, spec: ConnectionSpec, max_pending: int) -> None:
         self.spec = spec
         self.counters = _new_counters()
@@ -100,6 +102,8 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 class UdpLink(Link):
     """``udpin:HOST:PORT`` listens and replies to the last sender; ``udpout:HOST:PORT`` sends there."""
+
+    datagrams = True
 
     def __init__(self, spec: ConnectionSpec, max_pending: int) -> None:
         super().__init__(spec, max_pending)
