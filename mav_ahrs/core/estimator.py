@@ -63,6 +63,29 @@ from mav_ahrs.core.state import (
 from mav_ahrs.core.strapdown import propagate_nominal
 from mav_ahrs.core.wmm import geomagnetic_field
 
+
+class _F:
+    """HealthFlags as plain ints, for the hot path (IntFlag arithmetic is slow)."""
+
+    ALIGNING = int(HealthFlags.ALIGNING)
+    ATTITUDE_VALID = int(HealthFlags.ATTITUDE_VALID)
+    HEADING_VALID = int(HealthFlags.HEADING_VALID)
+    ALTITUDE_VALID = int(HealthFlags.ALTITUDE_VALID)
+    HEADING_MAGNETIC = int(HealthFlags.HEADING_MAGNETIC)
+    HEADING_GYRO_ONLY = int(HealthFlags.HEADING_GYRO_ONLY)
+    MAG_DISTURBED = int(HealthFlags.MAG_DISTURBED)
+    ACCEL_DYNAMIC = int(HealthFlags.ACCEL_DYNAMIC)
+    MAG_BIAS_LEARNING = int(HealthFlags.MAG_BIAS_LEARNING)
+    ALIGNED_IN_MOTION = int(HealthFlags.ALIGNED_IN_MOTION)
+    SITE_UNKNOWN = int(HealthFlags.SITE_UNKNOWN)
+    BAD_INPUT = int(HealthFlags.BAD_INPUT)
+    TIME_JUMP = int(HealthFlags.TIME_JUMP)
+    IMU_CLIPPING = int(HealthFlags.IMU_CLIPPING)
+    NO_MAG = int(HealthFlags.NO_MAG)
+    NO_BARO = int(HealthFlags.NO_BARO)
+    COVARIANCE_RESET = int(HealthFlags.COVARIANCE_RESET)
+
+
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
 AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint")
 RECENT_EVENT_S = 1.0
@@ -153,6 +176,8 @@ class EstimatorState:
     last_mag_s: float | None = None
     last_mag_fused_input_s: float | None = None
     last_constraint_s: float = -math.inf
+    sigma_cache: tuple[float, float, float] | None = None
+    sigma_cache_step: int = -1
     last_baro_s: float | None = None
     earth: earth_model.LocalEarth | None = None
     origin_lat_rad: float = 0.0
@@ -287,6 +312,7 @@ class Estimator:
             s.last_time_jump_s = t
             # Not integrated: the attitude change over the gap is unknown. Grow P for the gap.
             self._propagate_covariance(min(dt, 5.0))
+            s.sigma_cache = None
             s.prev_dtheta = s.prev_dvel = (0.0, 0.0, 0.0)
             return True
         self._propagate_nominal(gyro, accel, dt)
@@ -404,6 +430,7 @@ class Estimator:
         _set_diag(cov, ACCEL_BIAS, [p.accel_bias_initial_sigma_m_s2**2] * 3)
         _set_diag(cov, MAG_BIAS, [p.mag_bias_initial_sigma_gauss**2] * 3)
         s.filt.time_s = t
+        s.sigma_cache = None
         s.aligned = True
         s.alignment = a
         # The levelling and the heading are measurements: fusing them (residual 0 by construction)
@@ -641,55 +668,65 @@ class Estimator:
 
     # ------------------------------------------------------------------ outputs
     def flags(self) -> HealthFlags:
-        return self._flags(self._attitude_sigmas() if self._s.aligned else (math.pi,) * 3)
+        return self._flags(self._sigmas())
 
     def _flags(self, sigmas: tuple[float, float, float]) -> HealthFlags:
         s = self._s
         p = self.params
-        f = HealthFlags.NONE
+        f = 0  # plain int: IntFlag arithmetic is slow on the per-sample path
         t = s.imu_time_s if s.imu_time_s is not None else 0.0
         if not p.site_known:
-            f |= HealthFlags.SITE_UNKNOWN
+            f |= _F.SITE_UNKNOWN
         if not s.declination_known:
-            f |= HealthFlags.HEADING_MAGNETIC
+            f |= _F.HEADING_MAGNETIC
         if t - s.last_bad_input_s < RECENT_EVENT_S:
-            f |= HealthFlags.BAD_INPUT
+            f |= _F.BAD_INPUT
         if t - s.last_time_jump_s < RECENT_EVENT_S:
-            f |= HealthFlags.TIME_JUMP
+            f |= _F.TIME_JUMP
         if t - s.last_clip_s < RECENT_EVENT_S:
-            f |= HealthFlags.IMU_CLIPPING
+            f |= _F.IMU_CLIPPING
         if t - s.covariance_reset_s < RECENT_EVENT_S:
-            f |= HealthFlags.COVARIANCE_RESET
+            f |= _F.COVARIANCE_RESET
         mag_status = s.status["mag_heading"]
         if s.last_mag_s is None or t - s.last_mag_s > 2.0:
-            f |= HealthFlags.NO_MAG
+            f |= _F.NO_MAG
         if s.last_baro_s is None or t - s.last_baro_s > p.baro_timeout_s:
-            f |= HealthFlags.NO_BARO
+            f |= _F.NO_BARO
         if not s.aligned:
-            return f | HealthFlags.ALIGNING
+            return HealthFlags(f | _F.ALIGNING)
         if s.alignment is not None and not s.alignment.stationary:
-            f |= HealthFlags.ALIGNED_IN_MOTION
+            f |= _F.ALIGNED_IN_MOTION
         sig_roll, sig_pitch, sig_yaw = sigmas
         if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad:
-            f |= HealthFlags.ATTITUDE_VALID
+            f |= _F.ATTITUDE_VALID
         if sig_yaw < p.heading_valid_sigma_rad and mag_status.time_last_fused_s is not None:
-            f |= HealthFlags.HEADING_VALID
+            f |= _F.HEADING_VALID
         if mag_status.time_last_fused_s is None or t - mag_status.time_last_fused_s > 5.0:
-            f |= HealthFlags.HEADING_GYRO_ONLY
+            f |= _F.HEADING_GYRO_ONLY
         if mag_status.rejected and mag_status.reject_reason not in _NOT_A_DISTURBANCE:
-            f |= HealthFlags.MAG_DISTURBED
+            f |= _F.MAG_DISTURBED
         gravity_status = s.status["gravity"]
         if gravity_status.rejected and gravity_status.reject_reason != "disabled":
-            f |= HealthFlags.ACCEL_DYNAMIC
+            f |= _F.ACCEL_DYNAMIC
         if s.mag is not None and s.mag.bias_observable and mag_status.fused:
-            f |= HealthFlags.MAG_BIAS_LEARNING
+            f |= _F.MAG_BIAS_LEARNING
         baro_status = s.status["baro_height"]
         if (
             baro_status.time_last_fused_s is not None
             and t - baro_status.time_last_fused_s <= p.baro_timeout_s
         ):
-            f |= HealthFlags.ALTITUDE_VALID
-        return f
+            f |= _F.ALTITUDE_VALID
+        return HealthFlags(f)
+
+    def _sigmas(self) -> tuple[float, float, float]:
+        """Roll/pitch/yaw 1-sigma, cached until P changes (P changes only at filter steps)."""
+        s = self._s
+        if not s.aligned:
+            return (math.pi,) * 3
+        if s.sigma_cache_step != s.counters["filter_steps"] or s.sigma_cache is None:
+            s.sigma_cache = self._attitude_sigmas()
+            s.sigma_cache_step = s.counters["filter_steps"]
+        return s.sigma_cache
 
     def _attitude_sigmas(self) -> tuple[float, float, float]:
         cov = self._s.filt.covariance[ATT, ATT]
@@ -710,7 +747,7 @@ class Estimator:
         s = self._s
         x = s.nominal
         cov = s.filt.covariance
-        sig_roll, sig_pitch, sig_yaw = self._attitude_sigmas() if s.aligned else (math.pi,) * 3
+        sig_roll, sig_pitch, sig_yaw = self._sigmas()
         return EstimatorOutput(
             time_s=s.imu_time_s if s.imu_time_s is not None else 0.0,
             quaternion_wxyz=x.quat_wxyz,

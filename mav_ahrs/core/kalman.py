@@ -13,6 +13,9 @@ import numpy as np
 from mav_ahrs.core.rotation import FloatArray
 from mav_ahrs.core.state import ERROR_STATE_SIZE
 
+_EYE = np.eye(ERROR_STATE_SIZE)
+_DIAG = {m: np.diag_indices(m) for m in range(1, 7)}
+
 
 @dataclass(slots=True)
 class AidStatus:
@@ -51,10 +54,12 @@ def gate(obs: Observation, covariance: FloatArray, gate_sigma: float) -> tuple[F
     """
     h = obs.jacobian
     hph = h @ covariance @ h.T
-    s = hph + np.diag(obs.noise_variance)
+    hph_diag = hph.diagonal().copy()
+    s = hph
+    s[_DIAG[len(hph_diag)]] += obs.noise_variance
     gate_var = obs.noise_variance if obs.gate_noise_variance is None else obs.gate_noise_variance
-    ratios = obs.residual**2 / (gate_sigma * gate_sigma * (np.diag(hph) + gate_var))
-    return s, ratios, float(np.max(ratios))
+    ratios = obs.residual**2 / (gate_sigma * gate_sigma * (hph_diag + gate_var))
+    return s, ratios, float(ratios.max())
 
 
 def correlated_noise_variance(sigma: float, correlation_s: float, interval_s: float) -> float:
@@ -93,10 +98,13 @@ def joseph_update(
     """
     h = obs.jacobian
     ph_t = covariance @ h.T
-    gain = np.linalg.solve(s, ph_t.T).T  # K = P H^T S^-1 (S symmetric)
+    if s.shape[0] == 1:
+        gain = ph_t / s[0, 0]  # scalar: no solve (most updates)
+    else:
+        gain = np.linalg.solve(s, ph_t.T).T  # K = P H^T S^-1 (S symmetric)
     if gain_mask is not None:
         gain *= gain_mask[:, None]
-    i_kh = np.eye(ERROR_STATE_SIZE) - gain @ h
+    i_kh = _EYE - gain @ h
     new_p = i_kh @ covariance @ i_kh.T + (gain * obs.noise_variance) @ gain.T
     covariance[:, :] = 0.5 * (new_p + new_p.T)
     dx: FloatArray = gain @ obs.residual
