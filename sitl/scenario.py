@@ -33,6 +33,9 @@ SEGMENT_KEYS: dict[str, frozenset[str]] = {
     "random": frozenset(
         {"tilt_deg", "period_s", "yaw_deg", "vertical_m", "drift_m", "drift_period_s", "ramp_s"}
     ),
+    # Hand-held calibration motions (an attitude offset on top of the physics attitude, on the ground):
+    "orient": frozenset({"roll_deg", "pitch_deg"}),
+    "tumble": frozenset({"roll_rate_dps", "pitch_rate_dps", "yaw_rate_dps", "ramp_s"}),
 }
 
 MAG_DISTURBANCE_KEYS = frozenset({"start_s", "duration_s", "ramp_s", "strength_frac", "angle_deg"})

@@ -122,9 +122,37 @@ def _segment_profile(
         vel = v0 + np.outer(s7_d1(tau) / T, dp)
     elif k == "random":
         vel, psi = _random_motion(p, T, tl, v0, psi0, g, rng)
+    elif k == "tumble":
+        rate = math.radians(p.get("yaw_rate_dps", 0.0)) * window(tl, T, p.get("ramp_s", 1.0))[0]
+        psi = psi0 + _integrate_from_zero(tl, rate)
+    elif k == "orient":
+        pass
     else:  # pragma: no cover - parse_scenario rejects unknown kinds
         raise ScenarioError(f"unknown segment {k}")
     return vel, psi
+
+
+def _attitude_offset_profile(seg: Segment, tl: Array, off0: Array) -> Array:
+    """Hand-held attitude offset (roll, pitch) in rad, (n, 2), applied on top of the physics attitude.
+
+    ``orient`` moves it to ``roll_deg`` / ``pitch_deg`` (absolute, reached the short way round; missing
+    keys keep the current value) with an s7 profile; ``tumble`` turns it at constant ``roll_rate_dps`` / ``pitch_rate_dps`` with s7
+    ramps of ``ramp_s``. Every other segment keeps it.
+    """
+    p, T, n = seg.params, seg.duration_s, len(tl)
+    off = np.tile(off0, (n, 1))
+    if seg.kind == "orient":
+        delta = np.zeros(2)
+        for i, key in enumerate(("roll_deg", "pitch_deg")):
+            if key in p:
+                d = math.radians(p[key]) - off0[i]
+                delta[i] = math.atan2(math.sin(d), math.cos(d))
+        off = off0 + np.outer(s7(tl / T), delta)
+    elif seg.kind == "tumble":
+        w = window(tl, T, p.get("ramp_s", 1.0))[0]
+        off[:, 0] += _integrate_from_zero(tl, math.radians(p.get("roll_rate_dps", 0.0)) * w)
+        off[:, 1] += _integrate_from_zero(tl, math.radians(p.get("pitch_rate_dps", 0.0)) * w)
+    return off
 
 
 def _random_motion(
@@ -206,7 +234,9 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
 
     vel = np.zeros((n, 3))
     psi = np.zeros(n)
+    att_off = np.zeros((n, 2))
     v_state, psi_state = np.zeros(3), psi0
+    off_state = np.zeros(2)
     t0 = 0.0
     seg_starts: list[tuple[Segment, float, Array]] = []
     for seg in segments:
@@ -218,11 +248,15 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
         tl = np.append(t[i0:i1] - t0, seg.duration_s)
         v_seg, psi_seg = _segment_profile(seg, tl, v_state, psi_state, g_site, rng)
         vel[i0:i1], psi[i0:i1] = v_seg[:-1], psi_seg[:-1]
+        off_seg = _attitude_offset_profile(seg, tl, off_state)
+        att_off[i0:i1] = off_seg[:-1]
         seg_starts.append((seg, t0, v_state))
         v_state, psi_state = v_seg[-1].copy(), float(psi_seg[-1])
+        off_state = off_seg[-1].copy()
         t0 = t1
     if t0 <= t[-1]:  # grid end exactly on the last boundary
         vel[-1], psi[-1] = v_state, psi_state
+        att_off[-1] = off_state
 
     # Position on the ellipsoid: two passes so the radii use the integrated latitude.
     h = site.altitude_m - _cumtrapz(vel[:, 2], dt)
@@ -261,7 +295,10 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
     gw = 1.0 - s7(hagl / GROUND_BLEND_M)
     trim = math.radians(sc.trim_pitch_deg)
     q_off = rot.euler_to_quat(tilt[0] * gw, tilt[1] * gw + trim * (1.0 - gw), np.zeros(n))
-    quat = rot.make_continuous(rot.quat_normalize(rot.quat_mul(q_base, q_off)))
+    q_att = rot.quat_mul(q_base, q_off)
+    if np.any(att_off != 0.0):  # hand-held calibration motion (orient / tumble segments)
+        q_att = rot.quat_mul(q_att, rot.euler_to_quat(att_off[:, 0], att_off[:, 1], np.zeros(n)))
+    quat = rot.make_continuous(rot.quat_normalize(q_att))
     if quat[0, 0] < 0:
         quat = -quat
 
