@@ -38,6 +38,7 @@ from mav_ahrs.core.state import (
 )
 
 _I3 = np.eye(3)
+_BIAS_DIAG = np.arange(3)
 
 
 def error_dynamics(
@@ -88,8 +89,9 @@ def error_dynamics(
     f[ATT, ATT] = -skew(w_ie + w_en)
     f[ATT, GYRO_BIAS] = -c_bn
 
-    f[GYRO_BIAS, GYRO_BIAS] = -np.diag(coeffs.gyro_bias_inv_tau)
-    f[ACCEL_BIAS, ACCEL_BIAS] = -np.diag(coeffs.accel_bias_inv_tau)
+    idx = _BIAS_DIAG
+    f[GYRO_BIAS.start + idx, GYRO_BIAS.start + idx] = -np.asarray(coeffs.gyro_bias_inv_tau)
+    f[ACCEL_BIAS.start + idx, ACCEL_BIAS.start + idx] = -np.asarray(coeffs.accel_bias_inv_tau)
     return f
 
 
@@ -98,7 +100,8 @@ def transition_matrix(f: FloatArray, dt_s: float, coeffs: Coefficients) -> Float
     fdt = f * dt_s
     phi = np.eye(ERROR_STATE_SIZE) + fdt + 0.5 * (fdt @ fdt)
     for block, inv_tau in ((GYRO_BIAS, coeffs.gyro_bias_inv_tau), (ACCEL_BIAS, coeffs.accel_bias_inv_tau)):
-        phi[block, block] = np.diag(np.exp(-np.asarray(inv_tau) * dt_s))
+        phi[block, block] = 0.0
+        phi[block.start + _BIAS_DIAG, block.start + _BIAS_DIAG] = np.exp(-np.asarray(inv_tau) * dt_s)
     return phi
 
 

@@ -86,6 +86,7 @@ class _F:
     COVARIANCE_RESET = int(HealthFlags.COVARIANCE_RESET)
 
 
+_I3 = np.eye(3)
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
 AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint")
 RECENT_EVENT_S = 1.0
@@ -650,7 +651,7 @@ class Estimator:
         x.mag_bias_gauss = _add(x.mag_bias_gauss, dx[MAG_BIAS])
         # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).
         if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
-            g_att = np.eye(3) + 0.5 * skew(phi)
+            g_att = _I3 + 0.5 * skew(phi)
             cov = s.filt.covariance
             cov[ATT, :] = g_att @ cov[ATT, :]
             cov[:, ATT] = cov[:, ATT] @ g_att.T

@@ -73,8 +73,8 @@ def correlated_noise_variance(sigma: float, correlation_s: float, interval_s: fl
 
 
 def record(status: AidStatus, obs: Observation, s: FloatArray, test_ratio: float) -> None:
-    status.innovation = tuple(float(v) for v in obs.residual)
-    status.innovation_variance = tuple(float(v) for v in np.diag(s))
+    status.innovation = tuple(obs.residual.tolist())
+    status.innovation_variance = tuple(s.diagonal().tolist())
     status.test_ratio = test_ratio
 
 

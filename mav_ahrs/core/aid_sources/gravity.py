@@ -23,6 +23,8 @@ from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE
 
+_I3 = np.eye(3)
+
 
 def observe(
     quat_wxyz: Quat,
@@ -37,7 +39,7 @@ def observe(
     residual = np.asarray(mean_accel_m_s2) - np.asarray(accel_bias_m_s2) + c_bn.T @ g_n
     h = np.zeros((3, ERROR_STATE_SIZE))
     h[:, ATT] = -c_bn.T @ skew(g_n)
-    h[:, ACCEL_BIAS] = np.eye(3)
+    h[:, ACCEL_BIAS] = _I3
     return Observation(
         residual=residual,
         jacobian=h,
