@@ -1,4 +1,4 @@
-"""``mav-ahrs`` command line: demo, sitl, evaluate."""
+"""``mav-ahrs`` command line: demo, sitl, evaluate, run, replay, faults."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ def main(argv: list[str] | None = None) -> int:
         from mav_ahrs.replay.cli import main as replay_main
 
         return replay_main(args_in[1:])
+    if args_in and args_in[0] == "faults":
+        return _faults(args_in[1:])
     parser = argparse.ArgumentParser(prog="mav-ahrs", description="Error-state Kalman AHRS for MAVLink")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(
@@ -69,7 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         from sitl import scenario_names
 
         rows = []
-        for name in args.scenarios or scenario_names():
+        from mav_ahrs.evaluation import CALIBRATION_SCENARIOS
+
+        for name in args.scenarios or [n for n in scenario_names() if n not in CALIBRATION_SCENARIOS]:
             rows.append(evaluate(name, seed=args.seed)[0])
         print(format_table(rows))
         return 0
@@ -105,6 +109,45 @@ def _run_service(args: argparse.Namespace) -> int:
     from mav_ahrs.service import run_service
 
     asyncio.run(run_service(cfg))
+    return 0
+
+
+def _faults(argv: list[str]) -> int:
+    """``mav-ahrs faults [--db PATH] [--since ISO|SECONDS] [--name N] [--limit N] [--json] [--export F]``."""
+    from mav_ahrs.config import FaultsConfig
+    from mav_ahrs.faultlog import FaultLog, parse_since, rows_to_csv, rows_to_json
+
+    p = argparse.ArgumentParser(prog="mav-ahrs faults", description="query the built-in-test fault log")
+    p.add_argument("--db", default=FaultsConfig().db, help="fault-log database (default %(default)s)")
+    p.add_argument("--since", help="seconds before now, or an ISO 8601 time (naive = UTC)")
+    p.add_argument("--name", help="only this fault")
+    p.add_argument("--limit", type=int, help="only the newest N events")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--export", metavar="CSV", help="also write the events to this CSV file")
+    a = p.parse_args(argv)
+    try:
+        since = parse_since(a.since) if a.since else None
+        with FaultLog(a.db, readonly=True) as flog:
+            rows = flog.query(since, a.name, a.limit)
+    except (ValueError, OSError) as exc:
+        print(f"mav-ahrs faults: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # sqlite3.DatabaseError: not a fault log
+        print(f"mav-ahrs faults: {a.db}: {exc}", file=sys.stderr)
+        return 2
+    if a.export:
+        with open(a.export, "w", newline="") as fh:
+            rows_to_csv(rows, fh)
+    if a.json:
+        print(rows_to_json(rows))
+        return 0
+    for r in rows:
+        t = "-" if r["t_s"] is None else f"{r['t_s']:.3f}"
+        print(
+            f"{r['wall_iso']}  t={t:>10}  {r['event']:<10} sev={r['severity']}  {r['name']:<22}"
+            f" n={r['count']}"
+        )
+    print(f"{len(rows)} event(s)", file=sys.stderr)
     return 0
 
 

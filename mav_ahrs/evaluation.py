@@ -30,6 +30,9 @@ TARGETS = {
 }
 
 
+# Calibration procedures (tumbling, uncalibrated sensors), not flights: left out of the flight table.
+CALIBRATION_SCENARIOS = ("magcal", "sixpos")
+
 # What a user would configure differently for a scenario: `hardiron` flies an uncalibrated compass.
 SCENARIO_PARAMS: dict[str, dict[str, Any]] = {"hardiron": {"mag_bias_initial_sigma_gauss": 0.2}}
 

@@ -13,7 +13,7 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 
 from mav_ahrs.demo import format_table
-from mav_ahrs.evaluation import TARGETS, Metrics, evaluate
+from mav_ahrs.evaluation import CALIBRATION_SCENARIOS, TARGETS, Metrics, evaluate
 from sitl import scenario_names
 
 
@@ -29,7 +29,7 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--json", help="also write the rows as JSON")
     args = parser.parse_args()
-    names = args.scenarios or scenario_names()
+    names = args.scenarios or [n for n in scenario_names() if n not in CALIBRATION_SCENARIOS]
     jobs = [(n, args.seed, False) for n in names] + [("maneuver", args.seed, True)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(_one, jobs))
