@@ -16,6 +16,10 @@ def main(argv: list[str] | None = None) -> int:
         from mav_ahrs.replay.cli import main as replay_main
 
         return replay_main(args_in[1:])
+    if args_in and args_in[0] == "calibrate":
+        from mav_ahrs.calibration.cli import main as cal_main
+
+        return cal_main(args_in[1:])
     if args_in and args_in[0] == "faults":
         return _faults(args_in[1:])
     parser = argparse.ArgumentParser(prog="mav-ahrs", description="Error-state Kalman AHRS for MAVLink")

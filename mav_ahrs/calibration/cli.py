@@ -1,0 +1,273 @@
+"""``mav-ahrs calibrate mag|accel|thermal|gyro|show``: fit from a SITL scenario or a .tlog, print the
+report and pass/fail, and write the calibration store.
+
+Exit status: 0 the fit passed (and was written), 1 it failed (nothing written unless ``--force``),
+2 bad input (no data, unreadable file, a refused existing ``--out`` file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mav_ahrs.calibration.accel import STANDARD_GRAVITY, find_static_windows, fit_six_position
+from mav_ahrs.calibration.mag import fit_mag
+from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord, load_calibration, save_calibration
+from mav_ahrs.calibration.thermal import fit_thermal_bias, gyro_bias_at_rest
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SensorData:
+    """The streams a calibration needs, from wherever they came."""
+
+    label: str
+    imu_t_s: FloatArray
+    gyro_rad_s: FloatArray
+    accel_m_s2: FloatArray
+    temperature_c: FloatArray  # NaN where the source has none
+    mag_t_s: FloatArray
+    mag_gauss: FloatArray
+    field_strength_gauss: float | None = None
+    gravity_m_s2: float | None = None
+    gyro_reference_rad_s: FloatArray | None = None  # the true rate (SITL truth: the bench's known attitude)
+    accel_reference_m_s2: FloatArray | None = None
+
+
+def load_sitl(name: str, seed: int, duration_s: float | None = None) -> SensorData:
+    import sitl
+    from mav_ahrs.core.earth import normal_gravity
+
+    run = sitl.simulate(name, seed=seed, duration_s=duration_s)
+    return SensorData(
+        label=f"sitl:{name} seed {seed}",
+        imu_t_s=np.asarray(run.imu.t_s, dtype=float),
+        gyro_rad_s=np.asarray(run.imu.gyro_rad_s, dtype=float),
+        accel_m_s2=np.asarray(run.imu.accel_m_s2, dtype=float),
+        temperature_c=np.asarray(run.imu.temperature_c, dtype=float),
+        mag_t_s=np.asarray(run.mag.t_s, dtype=float),
+        mag_gauss=np.asarray(run.mag.field_gauss, dtype=float),
+        field_strength_gauss=float(run.site.field_strength_gauss),
+        gravity_m_s2=normal_gravity(math.radians(run.site.latitude_deg), run.site.altitude_m),
+        gyro_reference_rad_s=np.asarray(run.truth.gyro_rad_s, dtype=float),
+        accel_reference_m_s2=np.asarray(run.truth.accel_m_s2, dtype=float),
+    )
+
+
+def load_tlog(path: str | Path, imu_message: str = "RAW_IMU") -> SensorData:
+    """IMU and mag samples of a .tlog through the service's own ingest (units, dedup of stale mag)."""
+    from mav_ahrs.io.ingest import IngestConfig
+    from mav_ahrs.io.logs.tlog import TlogSource
+    from mav_ahrs.io.samples import ImuSample, MagSample
+
+    imu: list[tuple[float, float, float, float, float, float, float, float]] = []
+    mag: list[tuple[float, float, float, float]] = []
+    for item in TlogSource(path, IngestConfig(imu_message=imu_message)):
+        if isinstance(item, ImuSample):
+            temp = math.nan if item.temperature_c is None else item.temperature_c
+            imu.append((item.t_s, *item.gyro_rad_s, *item.accel_m_s2, temp))
+        elif isinstance(item, MagSample):
+            mag.append((item.t_s, *item.field_gauss))
+    a = np.array(imu, dtype=float).reshape(-1, 8)
+    m = np.array(mag, dtype=float).reshape(-1, 4)
+    return SensorData(str(path), a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], m[:, 0], m[:, 1:4])
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mav-ahrs calibrate", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    for name, hlp in (
+        ("mag", "magnetometer hard + soft iron (ellipsoid fit) from a tumble through all orientations"),
+        ("accel", "accelerometer bias, scale and misalignment from six static axis-up/down poses"),
+        ("thermal", "gyro and accel bias(T) polynomials from a stationary thermal run"),
+        ("gyro", "gyro bias at rest from a stationary stretch"),
+    ):
+        s = sub.add_parser(name, help=hlp)
+        src = s.add_mutually_exclusive_group(required=True)
+        src.add_argument("--from", dest="source", metavar="LOG_OR_SITL", help="a .tlog, or sitl:SCENARIO")
+        src.add_argument("--sitl", metavar="SCENARIO", help="a SITL scenario (name or .toml)")
+        s.add_argument("--seed", type=int, default=1, help="SITL seed (default 1)")
+        s.add_argument("--duration", type=float, help="SITL duration, s (default: the scenario's)")
+        s.add_argument("--imu-message", default="RAW_IMU", help="tlog IMU message (RAW_IMU, SCALED_IMU, ...)")
+        s.add_argument("--out", required=True, help="calibration file (created, or its section replaced)")
+        s.add_argument("--sensor-id", default="imu0", help="sensor identity stored and checked")
+        s.add_argument("--date", help="calibration date, ISO 8601 (default: today, UTC)")
+        s.add_argument("--new", action="store_true", help="start a new file instead of updating --out")
+        s.add_argument("--force", action="store_true", help="write even if the fit fails")
+        if name == "mag":
+            s.add_argument("--field-gauss", type=float, help="expected field strength (default: SITL site)")
+            s.add_argument(
+                "--location",
+                metavar="LAT,LON,ALT_M,YEAR",
+                help="expected field strength from the WMM2025 at this place and date",
+            )
+        if name == "accel":
+            s.add_argument(
+                "--gravity", type=float, help="local gravity, m/s^2 (default: SITL site, else 9.80665)"
+            )
+        if name == "thermal":
+            s.add_argument("--order", type=int, default=2, help="polynomial order (default 2)")
+    show = sub.add_parser("show", help="verify a calibration file and print it")
+    show.add_argument("file")
+    show.add_argument("--sensor-id", help="refuse the file unless it is for this sensor")
+    return p
+
+
+def _field_from_location(spec: str) -> float:
+    from mav_ahrs.core.wmm import geomagnetic_field
+
+    lat, lon, alt, year = (float(x) for x in spec.split(","))
+    return geomagnetic_field(lat, lon, alt, year).total_nt / 1e5
+
+
+def _range(t: FloatArray) -> tuple[float, float] | None:
+    ok = t[np.isfinite(t)]
+    return (float(ok.min()), float(ok.max())) if ok.size else None
+
+
+def _merge_range(a: tuple[float, float] | None, b: tuple[float, float] | None) -> tuple[float, float] | None:
+    if a is None or b is None:
+        return a or b
+    return (min(a[0], b[0]), max(a[1], b[1]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.what == "show":
+        try:
+            rec = load_calibration(args.file, expected_sensor_id=args.sensor_id)
+        except CalibrationError as exc:
+            print(f"REFUSED ({exc.reason}): {exc}", file=sys.stderr)
+            return 2
+        import json
+
+        print(json.dumps(rec.to_content(), indent=2, sort_keys=True))
+        return 0
+    try:
+        if args.sitl or (args.source and args.source.startswith("sitl:")):
+            data = load_sitl(args.sitl or args.source[5:], args.seed, args.duration)
+        else:
+            data = load_tlog(args.source, args.imu_message)
+    except (OSError, KeyError, ValueError) as exc:
+        print(f"cannot read {args.sitl or args.source}: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    date = args.date or _dt.datetime.now(_dt.UTC).date().isoformat()
+    record = CalibrationRecord(sensor_id=args.sensor_id, date=date)
+    if out.exists() and not args.new:
+        try:
+            record = replace(load_calibration(out, expected_sensor_id=args.sensor_id), date=date)
+        except CalibrationError as exc:
+            print(
+                f"existing {out} is refused ({exc.reason}): {exc}; use --new to start a new file",
+                file=sys.stderr,
+            )
+            return 2
+    print(f"source: {data.label}")
+    metrics = dict(record.metrics)
+    source = dict(record.source)
+    passed: bool
+    if args.what == "mag":
+        if len(data.mag_gauss) == 0:
+            print("no magnetometer samples in the source", file=sys.stderr)
+            return 2
+        B = args.field_gauss
+        if B is None and args.location:
+            B = _field_from_location(args.location)
+        if B is None:
+            B = data.field_strength_gauss
+        if B is None:
+            print(
+                "note: no expected field strength (--field-gauss / --location): scale normalised to det S = 1"
+            )
+        rep = fit_mag(data.mag_gauss, B)
+        print(rep.text())
+        passed = rep.passed and rep.calibration is not None
+        if rep.calibration is not None:
+            record = replace(record, mag=rep.calibration)
+        metrics["mag"] = rep.metrics()
+        source["mag"] = data.label
+    elif args.what == "accel":
+        g = args.gravity or data.gravity_m_s2 or STANDARD_GRAVITY
+        windows = find_static_windows(data.imu_t_s, data.gyro_rad_s, data.accel_m_s2, data.temperature_c)
+        arep = fit_six_position(windows, g)
+        print(arep.text())
+        passed = arep.passed and arep.calibration is not None
+        if arep.calibration is not None:
+            record = replace(record, accel=arep.calibration)
+        metrics["accel"] = arep.metrics()
+        source["accel"] = data.label
+        temps = [w.mean_temperature_c for w in arep.poses.values()]
+        record = replace(
+            record, temperature_range_c=_merge_range(record.temperature_range_c, _range(np.array(temps)))
+        )
+    elif args.what == "gyro":
+        windows = find_static_windows(data.imu_t_s, data.gyro_rad_s, data.accel_m_s2, data.temperature_c)
+        if not windows:
+            print(
+                "no stationary stretch found (gyro below 3 deg/s, accel spread below 0.15 m/s^2)",
+                file=sys.stderr,
+            )
+            return 2
+        w = max(windows, key=lambda x: x.end_s - x.start_s)
+        sel = (data.imu_t_s >= w.start_s) & (data.imu_t_s <= w.end_s)
+        ref = None if data.gyro_reference_rad_s is None else data.gyro_reference_rad_s[sel]
+        b = gyro_bias_at_rest(data.gyro_rad_s[sel], ref)
+        print(
+            f"gyro bias at rest over {w.start_s:.1f}-{w.end_s:.1f} s (deg/s): "
+            + " ".join(f"{math.degrees(x):+.4f}" for x in b)
+        )
+        print("  result               PASS")
+        passed = True
+        record = replace(record, gyro_bias_rad_s=(float(b[0]), float(b[1]), float(b[2])))
+        metrics["gyro"] = {"duration_s": w.end_s - w.start_s}
+        source["gyro"] = data.label
+    else:  # thermal
+        if not np.all(np.isfinite(data.temperature_c)):
+            print("the IMU stream has no temperature", file=sys.stderr)
+            return 2
+        g_ref = data.gyro_reference_rad_s
+        a_ref = data.accel_reference_m_s2
+        if a_ref is None:  # stationary: the true specific force is constant, of magnitude g
+            mean = data.accel_m_s2.mean(axis=0)
+            a_ref = mean / np.linalg.norm(mean) * (data.gravity_m_s2 or STANDARD_GRAVITY)
+            print(
+                "note: no reference input: earth rate ignored (<= 15 deg/h); accel reference g along the mean"
+            )
+        grep = fit_thermal_bias(data.imu_t_s, data.gyro_rad_s, data.temperature_c, g_ref, order=args.order)
+        arep2 = fit_thermal_bias(data.imu_t_s, data.accel_m_s2, data.temperature_c, a_ref, order=args.order)
+        tr = (grep.model.t_min_c, grep.model.t_max_c)
+        print(f"thermal bias fit, order {args.order}, {tr[0]:.1f}..{tr[1]:.1f} degC")
+        print(f"  gyro residual (1 s means, RMS)   {math.degrees(grep.residual_rms):.5f} deg/s")
+        print(f"  accel residual (1 s means, RMS)  {arep2.residual_rms / 9.80665e-3:.3f} mg")
+        passed = grep.passed and arep2.passed
+        print(f"  result               {'PASS' if passed else 'FAIL'}")
+        for r in (*grep.reasons, *arep2.reasons):
+            print(f"    - {r}")
+        record = replace(
+            record,
+            gyro_thermal=grep.model,
+            accel_thermal=arep2.model,
+            temperature_range_c=_merge_range(record.temperature_range_c, tr),
+        )
+        metrics["thermal"] = {**grep.metrics("gyro"), **arep2.metrics("accel")}
+        source["thermal"] = data.label
+    record = replace(record, metrics=metrics, source=source)
+    if not passed and not args.force:
+        print(f"not written: the fit failed (use --force to write it anyway); {out} unchanged")
+        return 1
+    save_calibration(out, record)
+    print(f"written: {out} (sensor {record.sensor_id}, {record.date})")
+    return 0 if passed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
