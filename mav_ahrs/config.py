@@ -1,8 +1,8 @@
 """Service configuration: one TOML file, every key overridable on the command line, validated into
 frozen dataclasses. The core gets typed params, never dicts or paths.
 
-TOML layout: the ServiceConfig scalars at the top level, then ``[rates]``, ``[mqtt]``, ``[ingest]``
-and ``[estimator]`` (every EstimatorParams field; tuples are arrays). An optional key is unset by
+TOML layout: the ServiceConfig scalars at the top level, then ``[rates]``, ``[mqtt]``, ``[faults]``,
+``[ingest]`` and ``[estimator]`` (every EstimatorParams field; tuples are arrays). An optional key is unset by
 leaving it out or by the string ``"none"``. Overrides are ``section.key=value`` (``key=value`` at the
 top level); the value is read as a TOML value, and as a bare string if it is not one, so
 ``rates.attitude_hz=25``, ``input=udpin:0.0.0.0:14551`` and ``outputs=["udpout:127.0.0.1:14550"]``
@@ -202,6 +202,24 @@ class MqttConfig:
         return parse_mqtt_url(self.url) if self.url is not None else None
 
 
+@dataclass(frozen=True)
+class FaultsConfig:
+    """Built-in test fault log (SQLite, WAL). ``db`` None: no fault log (the checks still run)."""
+
+    db: str | None = "mav-ahrs-faults.sqlite"
+    """Path of the fault-log database (relative: to the working directory)."""
+    max_rows: int = 100_000
+    """Rotation: the oldest events beyond this many rows are deleted."""
+    flush_hz: float = 5.0
+    """Batched writes per second (at most 1 / flush_hz s of events is lost on kill -9)."""
+
+    def __post_init__(self) -> None:
+        if self.max_rows < 1:
+            raise ValueError(f"max_rows: must be >= 1 (got {self.max_rows})")
+        if not (math.isfinite(self.flush_hz) and self.flush_hz > 0):
+            raise ValueError(f"flush_hz: must be > 0 (got {self.flush_hz!r})")
+
+
 def _id_ok(v: int | None, lo: int = 1) -> bool:
     return v is None or lo <= v <= 255
 
@@ -224,6 +242,7 @@ class ServiceConfig:
     """Bounded input queue (messages); the oldest is shed when the estimator falls behind."""
     rates: RatesConfig = field(default_factory=RatesConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
 
@@ -256,6 +275,7 @@ class ServiceConfig:
 SECTIONS: dict[str, type] = {
     "rates": RatesConfig,
     "mqtt": MqttConfig,
+    "faults": FaultsConfig,
     "ingest": IngestConfig,
     "estimator": EstimatorParams,
 }
@@ -475,6 +495,7 @@ def config_to_toml(cfg: ServiceConfig) -> str:
 __all__ = [
     "ConfigError",
     "ConnectionSpec",
+    "FaultsConfig",
     "MqttConfig",
     "MqttEndpoint",
     "RatesConfig",

@@ -9,6 +9,7 @@ Nothing queues without bound: links shed their oldest chunk when the loop falls 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import math
@@ -20,13 +21,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
+from mav_ahrs.bit import BitLimits, BitMonitor, FaultEvent, Severity
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample
 from mav_ahrs.io.transports import Link, open_link
 
 log = logging.getLogger("mav_ahrs.service")
@@ -49,6 +51,7 @@ _NOTICES: tuple[tuple[HealthFlags, str, str, int], ...] = (
     (HealthFlags.BAD_INPUT, "AHRS: bad sensor input rejected", "", 4),
 )
 STATUSTEXT_MIN_INTERVAL_S = 0.5
+BIT_TEXT_QUEUE = 32  # built-in-test STATUSTEXTs waiting for the rate limit; the oldest is shed beyond
 
 
 @dataclass
@@ -67,6 +70,9 @@ class ServiceStats:
                 "tx_nonfinite_skipped",
                 "statustext",
                 "statustext_suppressed",
+                "bit_events",
+                "faultlog_rows",
+                "faultlog_errors",
             ),
             0,
         )
@@ -105,15 +111,33 @@ class Service:
         self._defaults = dict(self.intervals_s)
         self._next_due_s: dict[int, float] = {}
         self._last_flags = HealthFlags.NONE
-        self._last_statustext_wall = -math.inf
         self._last_seq: dict[tuple[int, int], int] = {}
         self._started_wall = time.monotonic()
+        # Built-in test: input checks per sample, the rest at faults.flush_hz; events -> STATUSTEXT + log.
+        est = cfg.estimator
+        self.bit = BitMonitor(
+            BitLimits(
+                gyro_full_scale_rad_s=est.gyro_range_rad_s,
+                accel_full_scale_m_s2=est.accel_range_m_s2,
+                time_jump_s=est.imu_max_dt_s,
+            )
+        )
+        self.faultlog: Any = None  # mav_ahrs.faultlog.FaultLog, opened by run()
+        self._fault_batch: list[FaultEvent] = []
+        self._bit_texts: collections.deque[tuple[int, str]] = collections.deque(maxlen=BIT_TEXT_QUEUE)
+        self.bit_text_min_interval_s = STATUSTEXT_MIN_INTERVAL_S
+        self._last_text_wall: dict[str, float] = {}
 
     # ------------------------------------------------------------------ lifecycle
     async def run(self, stop: asyncio.Event | None = None) -> None:
         stop = stop or asyncio.Event()
         cfg = self.cfg
         async with contextlib.AsyncExitStack() as stack:
+            if cfg.faults.db is not None:
+                from mav_ahrs.faultlog import FaultLog
+
+                self.faultlog = FaultLog(cfg.faults.db, cfg.faults.max_rows)
+                stack.callback(self._close_faultlog)
             self._inputs = [await stack.enter_async_context(open_link(cfg.input, cfg.input_queue))]
             for text in cfg.outputs:
                 self._outputs.append(await stack.enter_async_context(open_link(text, 64)))
@@ -142,6 +166,7 @@ class Service:
                 ]
                 tasks.append(tg.create_task(self._heartbeat(), name="heartbeat"))
                 tasks.append(tg.create_task(self._health(), name="health"))
+                tasks.append(tg.create_task(self._bit_task(), name="bit"))
                 await stop.wait()
                 for task in tasks:
                     task.cancel()
@@ -216,15 +241,22 @@ class Service:
             self._on_command(msg, link)
             return
         for sample in self.ingest.feed(msg):
-            if isinstance(sample, ImuSample):
-                if self.estimator.push_imu(
-                    sample.t_s, sample.gyro_rad_s, sample.accel_m_s2, sample.temperature_c
-                ):
-                    self._after_imu(sample.t_s)
-            elif isinstance(sample, MagSample):
-                self.estimator.push_mag(sample.t_s, sample.field_gauss)
-            elif isinstance(sample, BaroSample):
-                self.estimator.push_baro(sample.t_s, sample.pressure_pa, sample.temperature_c)
+            self.push_sample(sample)
+
+    def push_sample(self, sample: Sample) -> None:
+        """One SI sample: the built-in test's input checks, then the estimator."""
+        if isinstance(sample, ImuSample):
+            self.bit.imu(sample)
+            if self.estimator.push_imu(
+                sample.t_s, sample.gyro_rad_s, sample.accel_m_s2, sample.temperature_c
+            ):
+                self._after_imu(sample.t_s)
+        elif isinstance(sample, MagSample):
+            self.bit.mag(sample)
+            self.estimator.push_mag(sample.t_s, sample.field_gauss)
+        elif isinstance(sample, BaroSample):
+            self.bit.baro(sample)
+            self.estimator.push_baro(sample.t_s, sample.pressure_pa, sample.temperature_c)
 
     # ------------------------------------------------------------------ outputs
     @property
@@ -279,12 +311,20 @@ class Service:
             elif msg_id == MSG_SYS_STATUS:
                 data, name = (
                     enc.sys_status(
-                        out, 0, self._drop_rate_centi_percent(), self.stats.counters["rx_bad_data"]
+                        out,
+                        0,
+                        self._drop_rate_centi_percent(),
+                        self.stats.counters["rx_bad_data"],
+                        health_clear=self.bit.sys_status_clear,
                     ),
                     "SYS_STATUS",
                 )
             elif msg_id == MSG_ESTIMATOR_STATUS:
-                data, name = enc.estimator_status(out, t_us), "ESTIMATOR_STATUS"
+                bit = self.bit
+                data = enc.estimator_status(
+                    out, t_us, bit.estimator_set, bit.estimator_clear, bit.mag_ratio_floor
+                )
+                name = "ESTIMATOR_STATUS"
             else:
                 return
         except NonFiniteOutput:
@@ -320,18 +360,79 @@ class Service:
             if text:
                 self.statustext(severity, text)
 
-    def statustext(self, severity: int, text: str) -> None:
-        """STATUSTEXT, rate-limited so a flapping flag cannot flood the link."""
+    def statustext(
+        self, severity: int, text: str, bucket: str = "notice", min_interval_s: float | None = None
+    ) -> bool:
+        """STATUSTEXT, rate-limited per bucket so a flapping flag cannot flood the link. True if sent."""
         now = time.monotonic()
-        if now - self._last_statustext_wall < STATUSTEXT_MIN_INTERVAL_S:
-            self.stats.counters["statustext_suppressed"] += 1
-            return
+        interval = STATUSTEXT_MIN_INTERVAL_S if min_interval_s is None else min_interval_s
+        if now - self._last_text_wall.get(bucket, -math.inf) < interval:
+            if bucket == "notice":
+                self.stats.counters["statustext_suppressed"] += 1
+            return False
         enc = self.encoder
         if enc is None:
-            return
-        self._last_statustext_wall = now
+            return False
+        self._last_text_wall[bucket] = now
         self.stats.counters["statustext"] += 1
         self._send(enc.statustext(severity, text), "STATUSTEXT")
+        return True
+
+    # ------------------------------------------------------------------ built-in test
+    def bit_tick(self) -> list[FaultEvent]:
+        """The low-rate checks, then route the new events: STATUSTEXT queue and the fault-log batch."""
+        est = self.estimator
+        self.bit.tick(est.output(), est.covariance, est.counters)
+        events = self.bit.drain()
+        self.stats.counters["bit_events"] += len(events)
+        for e in events:
+            if e.event == "set":
+                self._bit_texts.append((e.severity, f"AHRS BIT: {e.name} FAULT"))
+            elif e.event == "cleared":
+                self._bit_texts.append((int(Severity.INFO), f"AHRS BIT: {e.name} ok"))
+        self._fault_batch.extend(events)
+        self.send_bit_texts()
+        return events
+
+    def send_bit_texts(self) -> None:
+        """As many queued BIT STATUSTEXTs as the BIT bucket's rate limit allows (its own bucket)."""
+        while self._bit_texts:
+            severity, text = self._bit_texts[0]
+            if not self.statustext(severity, text, "bit", self.bit_text_min_interval_s):
+                return
+            self._bit_texts.popleft()
+
+    def take_fault_batch(self) -> list[FaultEvent]:
+        batch, self._fault_batch = self._fault_batch, []
+        return batch
+
+    def _write_faults(self, batch: list[FaultEvent]) -> None:
+        try:
+            self.stats.counters["faultlog_rows"] += self.faultlog.write(batch)
+        except Exception:
+            self.stats.counters["faultlog_errors"] += 1
+            log.exception("fault log write failed (%d events lost)", len(batch))
+
+    def flush_faults(self) -> None:
+        """Write the pending events now (synchronously)."""
+        batch = self.take_fault_batch()
+        if batch and self.faultlog is not None:
+            self._write_faults(batch)
+
+    def _close_faultlog(self) -> None:
+        self.bit_tick()
+        self.flush_faults()
+        self.faultlog.close()
+
+    async def _bit_task(self) -> None:
+        period = 1.0 / self.cfg.faults.flush_hz
+        while True:
+            await asyncio.sleep(period)
+            self.bit_tick()
+            batch = self.take_fault_batch()
+            if batch and self.faultlog is not None:
+                # SQLite commits off the loop: a slow disk must not stall the sample path.
+                await asyncio.to_thread(self._write_faults, batch)
 
     async def _heartbeat(self) -> None:
         period = 1.0 / self.cfg.rates.heartbeat_hz
@@ -346,15 +447,21 @@ class Service:
         while True:
             interval = self.intervals_s.get(MSG_SYS_STATUS) or 1.0
             await asyncio.sleep(interval)
-            out = self.estimator.output()
-            for msg_id in WALL_CLOCKED:
-                if self.intervals_s.get(msg_id) is not None:
-                    self._emit(msg_id, out)
-            if self._mqtt is not None:
-                from mav_ahrs.io.mqtt import health_payload
+            self.health_tick()
 
-                counters = {**self.stats.counters, **self.estimator.counters, **self.ingest.counters}
-                self._mqtt.publish_nowait("health", health_payload(out, counters, "normal"))
+    def health_tick(self) -> None:
+        """SYS_STATUS, ESTIMATOR_STATUS and the MQTT health topic, once."""
+        out = self.estimator.output()
+        for msg_id in WALL_CLOCKED:
+            if self.intervals_s.get(msg_id) is not None:
+                self._emit(msg_id, out)
+        if self._mqtt is not None:
+            from mav_ahrs.io.mqtt import health_payload
+
+            counters = {**self.stats.counters, **self.estimator.counters, **self.ingest.counters}
+            payload = health_payload(out, counters, "normal")
+            payload["faults"] = self.bit.active_summary()
+            self._mqtt.publish_nowait("health", payload)
 
     # ------------------------------------------------------------------ commands
     def _on_command(self, msg: Any, link: Link | None) -> None:

@@ -224,9 +224,16 @@ class OutputEncoder:
         )
 
     def sys_status(
-        self, out: EstimatorOutput, load_permille: int, drop_rate_comm: int, errors_comm: int
+        self,
+        out: EstimatorOutput,
+        load_permille: int,
+        drop_rate_comm: int,
+        errors_comm: int,
+        health_clear: int = 0,
     ) -> bytes:
+        """``health_clear``: further health bits to clear (the built-in test's active faults)."""
         present, enabled, health = health_bits(out.flags)
+        health &= ~health_clear
         return self._pack(
             self.mav.sys_status_encode(
                 present,
@@ -245,17 +252,25 @@ class OutputEncoder:
             )
         )
 
-    def estimator_status(self, out: EstimatorOutput, time_usec: int) -> bytes:
+    def estimator_status(
+        self,
+        out: EstimatorOutput,
+        time_usec: int,
+        flags_set: int = 0,
+        flags_clear: int = 0,
+        mag_ratio_min: float = 0.0,
+    ) -> bytes:
+        """``flags_set`` / ``flags_clear`` / ``mag_ratio_min``: the built-in test's active faults."""
         horizontal = _ratio(out, "horizontal_constraint", "vel_ratio")
         aligning = bool(out.flags & HealthFlags.ALIGNING)
         return self._pack(
             self.mav.estimator_status_encode(
                 _time_usec(time_usec),
-                estimator_flags(out.flags),
+                (estimator_flags(out.flags) | flags_set) & ~flags_clear,
                 horizontal,  # vel_ratio: the zero-velocity / position-hold pseudo-measurement
                 horizontal,  # pos_horiz_ratio: the same record (one gate for both)
                 _ratio(out, "baro_height", "pos_vert_ratio"),
-                _ratio(out, "mag_heading", "mag_ratio"),
+                max(_ratio(out, "mag_heading", "mag_ratio"), mag_ratio_min),
                 0.0,  # hagl_ratio: no range finder
                 0.0,  # tas_ratio: no airspeed
                 0.0,  # pos_horiz_accuracy: not estimated
