@@ -87,3 +87,31 @@ def test_mag_from_a_tlog(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     err = np.linalg.norm(rec.mag.offset_gauss - run.truth.mag_hard_iron_gauss) / run.site.field_strength_gauss
     assert err < 0.02
     assert np.max(np.abs(rec.mag.soft_iron - run.truth.mag_soft_iron)) < 0.02
+
+
+def test_stored_calibration_applied_at_run_time_from_the_imu_temperature(tmp_path: Path) -> None:
+    # GIVEN a thermal calibration written by the CLI on the `thermal` run (seed 1)
+    from mav_ahrs.calibration.apply import Corrector
+    from mav_ahrs.calibration.thermal import block_means
+
+    out = tmp_path / "cal.json"
+    assert cal_main(["thermal", "--sitl", "thermal", "--out", str(out), "--date", "2026-12-13"]) == 0
+    corr = Corrector.from_record(load_calibration(out))
+    # WHEN the same IMU is run cooling 55 -> 25 degC and corrected sample by sample from its temperature
+    run = sitl.simulate("thermal", seed=1, overrides={"temperature": {"knots": [[0, 55.0], [600, 25.0]]}})
+    ref = run.truth.gyro_rad_s
+    w = np.array(
+        [
+            corr.correct_gyro(g, T)
+            for g, T in zip(run.imu.gyro_rad_s[::20], run.imu.temperature_c[::20], strict=True)
+        ]
+    )
+    _, before = block_means(run.imu.t_s[::20], run.imu.gyro_rad_s[::20] - ref[::20], 10.0)
+    _, after = block_means(run.imu.t_s[::20], w - ref[::20], 10.0)
+    # THEN the residual bias is far smaller
+    assert np.sqrt(np.mean(before**2)) > 5 * np.sqrt(np.mean(after**2))
+    a = corr.correct_accel(run.imu.accel_m_s2, run.imu.temperature_c)
+    _, ab = block_means(run.imu.t_s, run.imu.accel_m_s2 - run.truth.accel_m_s2, 10.0)
+    _, aa = block_means(run.imu.t_s, a - run.truth.accel_m_s2, 10.0)
+    assert np.sqrt(np.mean(ab**2)) > 2 * np.sqrt(np.mean(aa**2))
+    assert np.array_equal(corr.correct_mag(np.ones(3)), np.ones(3))  # no mag section: unchanged

@@ -3,6 +3,7 @@
 * :mod:`.mag`: magnetometer hard + soft iron, m = S (u - h), ellipsoid fit with coverage/fitness report;
 * :mod:`.accel`: accelerometer six-position calibration, a = C (y - b);
 * :mod:`.thermal`: gyro bias at rest and temperature compensation, x = y - b(T), b polynomial in T;
+* :mod:`.apply`: the run-time corrections from a stored calibration (IMU temperature in);
 * :mod:`.store`: the versioned, checksummed, atomically written calibration file;
 * :mod:`.cli`: ``mav-ahrs calibrate mag|accel|thermal`` from a SITL scenario or a .tlog.
 
@@ -15,6 +16,7 @@ from mav_ahrs.calibration.accel import (
     find_static_windows,
     fit_six_position,
 )
+from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.mag import MagAcceptance, MagCalibration, MagFitReport, coverage, fit_mag
 from mav_ahrs.calibration.store import (
     CalibrationError,
@@ -34,6 +36,7 @@ __all__ = [
     "AccelCalibration",
     "CalibrationError",
     "CalibrationRecord",
+    "Corrector",
     "MagAcceptance",
     "MagCalibration",
     "MagFitReport",

@@ -203,9 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         passed = arep.passed and arep.calibration is not None
         if arep.calibration is not None:
             record = replace(record, accel=arep.calibration)
-        metrics["accel"] = arep.metrics()
-        source["accel"] = data.label
         temps = [w.mean_temperature_c for w in arep.poses.values()]
+        metrics["accel"] = {**arep.metrics(), "temperature_c": float(np.mean(temps)) if temps else math.nan}
+        source["accel"] = data.label
         record = replace(
             record, temperature_range_c=_merge_range(record.temperature_range_c, _range(np.array(temps)))
         )

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -79,7 +80,10 @@ class CalibrationRecord:
             "gyro_bias_rad_s": None if self.gyro_bias_rad_s is None else list(self.gyro_bias_rad_s),
             "gyro_thermal": None if self.gyro_thermal is None else self.gyro_thermal.to_dict(),
             "accel_thermal": None if self.accel_thermal is None else self.accel_thermal.to_dict(),
-            "metrics": {k: {m: float(v) for m, v in d.items()} for k, d in self.metrics.items()},
+            "metrics": {  # a metric that is not finite (a failed fit's NaN) is stored as null
+                k: {m: float(v) if math.isfinite(v) else None for m, v in d.items()}
+                for k, d in self.metrics.items()
+            },
             "source": dict(self.source),
         }
 
@@ -107,7 +111,8 @@ class CalibrationRecord:
             if c.get("accel_thermal") is None
             else ThermalBiasModel.from_dict(c["accel_thermal"]),
             metrics={
-                str(k): {str(m): float(v) for m, v in d.items()} for k, d in c.get("metrics", {}).items()
+                str(k): {str(m): math.nan if v is None else float(v) for m, v in d.items()}
+                for k, d in c.get("metrics", {}).items()
             },
             source={str(k): str(v) for k, v in c.get("source", {}).items()},
         )
