@@ -148,7 +148,9 @@ CHECKS: tuple[CheckSpec, ...] = (
     _c("baro_glitch", W, BARO, 1, 25, "|dp/dt| above limits.pressure_rate_max_pa_s (a baro glitch)"),
     _c("baro_dropout", W, BARO, 1, 25, "baro interval above limits.dropout_factor x the mean interval"),
     # --- the estimator's own rejects (tick)
-    _c("est_bad_input", W, AHRS, 1, 5, "the estimator rejected samples (non-finite, range, time)"),
+    _c("est_imu_rejected", W, IMU, 1, 5, "the estimator rejected IMU samples (non-finite, range, time)"),
+    _c("est_mag_rejected", W, MAG, 1, 5, "the estimator rejected mag samples (non-finite, range, time)"),
+    _c("est_baro_rejected", W, BARO, 1, 5, "the estimator rejected baro samples (non-finite, range, time)"),
     _c("est_time_jump", W, IMU, 1, 5, "the estimator saw an IMU time jump or reset"),
     _c("est_imu_clipping", W, IMU, 1, 5, "the estimator counted clipped IMU samples"),
     _c("est_mag_disturbed", W, MAG, 2, 5, "the estimator rejects the magnetometer (MAG_DISTURBED)"),
@@ -558,8 +560,9 @@ class BitMonitor:
             def delta(*names: str) -> int:
                 return sum(int(counters.get(n, 0)) - int(last.get(n, 0)) for n in names)
 
-            bad_in = delta(*(n for n in counters if "_rejected_" in n))
-            ev("est_bad_input", bad_in > 0, t, {"rejected": bad_in})
+            for sensor in ("imu", "mag", "baro"):
+                rejected = delta(*(n for n in counters if n.startswith(f"{sensor}_rejected_")))
+                ev(f"est_{sensor}_rejected", rejected > 0, t, {"rejected": rejected})
             jumps = delta("imu_time_jumps", "imu_time_resets")
             ev("est_time_jump", jumps > 0, t, {"jumps": jumps})
             clipped = delta("imu_clipped")

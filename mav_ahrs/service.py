@@ -136,8 +136,13 @@ class Service:
             if cfg.faults.db is not None:
                 from mav_ahrs.faultlog import FaultLog
 
-                self.faultlog = FaultLog(cfg.faults.db, cfg.faults.max_rows)
-                stack.callback(self._close_faultlog)
+                try:
+                    self.faultlog = FaultLog(cfg.faults.db, cfg.faults.max_rows)
+                except Exception:  # an unwritable log must not stop the AHRS: run, loudly, without it
+                    self.stats.counters["faultlog_errors"] += 1
+                    log.exception("fault log %s cannot be opened: running without it", cfg.faults.db)
+                else:
+                    stack.callback(self._close_faultlog)
             self._inputs = [await stack.enter_async_context(open_link(cfg.input, cfg.input_queue))]
             for text in cfg.outputs:
                 self._outputs.append(await stack.enter_async_context(open_link(text, 64)))

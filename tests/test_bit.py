@@ -203,7 +203,7 @@ _rng = np.random.default_rng(3)
 
 INJECTIONS: list[tuple[list[str], float, Transform]] = [
     (
-        ["gyro_magnitude", "est_bad_input"],
+        ["gyro_magnitude", "est_imu_rejected"],
         0.03,
         imu(lambda s, k: dataclasses.replace(s, gyro_rad_s=NAN3)),
     ),
@@ -248,9 +248,14 @@ INJECTIONS: list[tuple[list[str], float, Transform]] = [
         0.7,
         mag(lambda s, k: dataclasses.replace(s, field_gauss=freeze("mag", s, s.field_gauss))),
     ),
+    (
+        ["mag_magnitude", "est_mag_rejected"],
+        0.1,
+        mag(lambda s, k: dataclasses.replace(s, field_gauss=NAN3)),
+    ),
     (["mag_dropout"], 0.2, mag(lambda s, k: None)),
     (
-        ["baro_pressure", "est_bad_input"],
+        ["baro_pressure", "est_baro_rejected"],
         0.2,
         baro(lambda s, k: dataclasses.replace(s, pressure_pa=200000.0)),
     ),

@@ -125,7 +125,7 @@ class MqttCollector(threading.Thread):
                     msg = await asyncio.wait_for(it.__anext__(), 0.2)
                 except TimeoutError:
                     continue
-                self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type]
+                self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type, unused-ignore]
 
 
 def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(
@@ -160,7 +160,7 @@ def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(
     try:
         # WHEN the external disturbance starts (t = 50 s of flight, 5 s of wall clock at 10x)
         def fault_text(m: Any) -> bool:
-            return m.get_type() == "STATUSTEXT" and m.text == "AHRS BIT: est_mag_disturbed FAULT"
+            return bool(m.get_type() == "STATUSTEXT" and m.text == "AHRS BIT: est_mag_disturbed FAULT")
 
         assert gcs.pump(20.0, until=fault_text), [m.text for m in gcs.of("STATUSTEXT")]
         seen = time.monotonic()
