@@ -135,9 +135,9 @@ def _segment_profile(
 def _attitude_offset_profile(seg: Segment, tl: Array, off0: Array) -> Array:
     """Hand-held attitude offset (roll, pitch) in rad, (n, 2), applied on top of the physics attitude.
 
-    ``orient`` moves it to ``roll_deg`` / ``pitch_deg`` (absolute, reached the short way round; missing
-    keys keep the current value) with an s7 profile; ``tumble`` turns it at constant ``roll_rate_dps`` / ``pitch_rate_dps`` with s7
-    ramps of ``ramp_s``. Every other segment keeps it.
+    ``orient`` moves it to ``roll_deg`` / ``pitch_deg`` (absolute, reached the short way round;
+    missing keys keep the current value) with an s7 profile; ``tumble`` turns it at constant
+    ``roll_rate_dps`` / ``pitch_rate_dps`` with s7 ramps of ``ramp_s``. Every other segment keeps it.
     """
     p, T, n = seg.params, seg.duration_s, len(tl)
     off = np.tile(off0, (n, 1))
