@@ -464,8 +464,7 @@ class Service:
             from mav_ahrs.io.mqtt import health_payload
 
             counters = {**self.stats.counters, **self.estimator.counters, **self.ingest.counters}
-            payload = health_payload(out, counters, "normal")
-            payload["faults"] = self.bit.active_summary()
+            payload = health_payload(out, counters, "normal", self.bit.active_summary())
             self._mqtt.publish_nowait("health", payload)
 
     # ------------------------------------------------------------------ commands

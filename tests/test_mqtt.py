@@ -311,7 +311,7 @@ def test_messages_arrive_with_the_documented_schema(broker: Broker) -> None:
         assert alt["valid"] is out.altitude_valid
 
         hea = sub.on("health")[0].body
-        assert set(hea) == {"t_s", "mode", "flags", "counters", "aid"}
+        assert set(hea) == {"t_s", "mode", "flags", "counters", "aid", "faults"}
         assert hea["mode"] == "running" and hea["counters"] == counters
         assert hea["flags"] == flag_names(out.flags) and hea["flags"]
         rebuilt = HealthFlags.NONE

@@ -25,7 +25,7 @@ import secrets
 import ssl
 import time
 import urllib.parse
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -165,8 +165,14 @@ def flag_names(flags: HealthFlags) -> list[str]:
     return [member.name for member in HealthFlags if member.name is not None and member in flags]
 
 
-def health_payload(out: EstimatorOutput, counters: Mapping[str, int], mode: str) -> dict[str, Any]:
-    """``health``: service mode, flag names, counters as given, and each aid source's gate result."""
+def health_payload(
+    out: EstimatorOutput,
+    counters: Mapping[str, int],
+    mode: str,
+    faults: Sequence[Mapping[str, Any]] = (),
+) -> dict[str, Any]:
+    """``health``: service mode, flag names, counters as given, each aid source's gate result, and the
+    built-in test's active faults (``mav_ahrs.bit.BitMonitor.active_summary``)."""
     aid: dict[str, Any] = {}
     for name, status in out.aid_status.items():
         aid[str(name)] = {
@@ -181,6 +187,7 @@ def health_payload(out: EstimatorOutput, counters: Mapping[str, int], mode: str)
         "flags": flag_names(out.flags),
         "counters": {str(k): int(v) for k, v in counters.items()},
         "aid": aid,
+        "faults": [json_safe(dict(f)) for f in faults],
     }
 
 
