@@ -306,3 +306,32 @@ def test_gyro_bias_at_rest_matches_truth(thermal_run: Any) -> None:
     b = gyro_bias_at_rest(run.imu.gyro_rad_s[sel], run.truth.gyro_rad_s[sel])
     truth = run.truth.gyro_bias_rad_s[sel].mean(axis=0)
     assert np.max(np.abs(b - truth)) < math.radians(0.002)  # noise 0.1 deg/s / sqrt(12000)
+
+
+# ------------------------------------------------------------------ the SITL calibration motions
+def test_sixpos_poses_are_exact_axis_up_down_orientations() -> None:
+    # GIVEN the sixpos scenario (orient segments, no bench tilt), THEN in each labelled hold the true
+    # specific force is +/- g along one body axis, and the six holds cover all six
+    run = sitl.simulate("sixpos", seed=1, ideal=True)
+    g = _gravity(run)
+    seen = set()
+    for label, t0, t1 in run.windows:
+        if not label.startswith("pose_"):
+            continue
+        sel = (run.truth.t_s > t0 + 0.5) & (run.truth.t_s < t1 - 0.5)
+        f = run.truth.accel_m_s2[sel]
+        i = int(np.argmax(np.abs(f.mean(axis=0))))
+        e = np.zeros(3)
+        e[i] = np.sign(f.mean(axis=0)[i])
+        assert np.max(np.abs(f - g * e)) < 2e-3, label
+        seen.add((i, e[i]))
+    assert len(seen) == 6
+
+
+def test_magcal_tumble_is_smooth_and_returns_level() -> None:
+    run = sitl.simulate("magcal", seed=1, ideal=True)
+    rate = np.linalg.norm(run.truth.gyro_rad_s, axis=1)
+    assert rate.max() < math.radians(90.0)  # the three Euler rates combined (62 deg/s), no unwinding spike
+    assert np.max(np.abs(np.diff(rate))) < 0.01  # continuous (s7 ramps)
+    roll, pitch = run.truth.euler_rad[-1, :2]
+    assert abs(roll) < math.radians(2.0) and abs(pitch) < math.radians(2.0)  # ground tilt only
