@@ -137,6 +137,7 @@ CHECKS: tuple[CheckSpec, ...] = (
     _c("imu_dropout", W, IMU, 1, 200, "IMU interval above limits.dropout_factor x the mean interval"),
     _c("imu_jitter", N, IMU, 1, 200, "IMU interval mean deviation above limits.jitter_frac x mean"),
     _c("imu_time_jump", E, IMU, 1, 200, "IMU time backwards or forward by more than limits.time_jump_s"),
+    _c("imu_timeout", C, IMU, 1, 1, "no IMU sample for limits.imu_timeout_s of wall clock (tick)"),
     # --- inputs, per mag sample
     _c("mag_magnitude", W, MAG, 3, 50, "|mag| non-finite or outside limits.mag_min/max_gauss"),
     _c("mag_stuck", E, MAG, 1, 50, "limits.mag_stuck_n identical (non-stale) mag samples in a row"),
@@ -208,6 +209,8 @@ class BitLimits:
     """EWMA length (samples) of the interval mean and mean absolute deviation."""
     time_jump_s: float = 0.1
     """Matches the estimator's imu_max_dt_s."""
+    imu_timeout_s: float = 1.0
+    """Wall-clock silence of the IMU stream (after its first sample) that is a fault."""
     cov_asym_tol: float = 1e-6
     cov_max: float = 1e8
     gyro_bias_max_rad_s: float = math.radians(10.0)
@@ -340,6 +343,9 @@ class BitMonitor:
         self._last_pressure = math.nan
         self._baro_same = 0
         self._last_counters: dict[str, int] | None = None
+        self.imu_samples = 0
+        self._imu_samples_at_tick = 0
+        self._imu_seen_wall: float | None = None
         self.sys_status_clear = 0
         self.estimator_set = 0
         self.estimator_clear = 0
@@ -410,17 +416,25 @@ class BitMonitor:
             elif f in watch and self._pass(f, t):
                 watch.discard(f)
 
-    def evaluate(self, name: str, failing: bool, t: float, detail: dict[str, Any] | None = None) -> None:
+    def evaluate(
+        self,
+        name: str,
+        failing: bool,
+        t: float,
+        detail: dict[str, Any] | None = None,
+        wall: float | None = None,
+    ) -> None:
         """One evaluation of a tick check (or any check, by name)."""
         f = self.faults[name]
         if failing:
-            self._fail(f, t, detail)
+            self._fail(f, t, detail, wall)
         elif f.active or f.fails:
-            self._pass(f, t)
+            self._pass(f, t, wall)
 
     # ------------------------------------------------------------------ per-sample input checks
     def imu(self, s: ImuSample) -> None:
         lim = self.limits
+        self.imu_samples += 1
         t = s.t_s
         g = s.gyro_rad_s
         a = s.accel_m_s2
@@ -552,6 +566,14 @@ class BitMonitor:
         lim = self.limits
         t = out.time_s
         ev = self.evaluate
+        now = self.clock() if wall is None else wall
+        # IMU silence, on the wall clock (sample time stands still when nothing arrives).
+        if self.imu_samples != self._imu_samples_at_tick:
+            self._imu_samples_at_tick = self.imu_samples
+            self._imu_seen_wall = now
+        if self._imu_seen_wall is not None:
+            silent_s = now - self._imu_seen_wall
+            ev("imu_timeout", silent_s > lim.imu_timeout_s, t, {"silent_s": silent_s})
         # The estimator's own rejects, from its counters since the last tick and its flags.
         last = self._last_counters
         self._last_counters = dict(counters)

@@ -18,6 +18,7 @@ import io
 import json
 import math
 import sqlite3
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from datetime import datetime
@@ -75,9 +76,11 @@ class FaultLog:
             self._db.executescript(_SCHEMA)
             self._db.commit()
         self.rows_written = 0
+        self._lock = threading.Lock()  # a worker-thread write may still run while the service closes
 
     def close(self) -> None:
-        self._db.close()
+        with self._lock:
+            self._db.close()
 
     def __enter__(self) -> FaultLog:
         return self
@@ -102,7 +105,7 @@ class FaultLog:
             )
             for e in events
         ]
-        with self._db:
+        with self._lock, self._db:
             self._db.executemany(
                 "INSERT INTO fault_events (name, severity, event, t_s, wall_s, wall_iso, count, detail)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",

@@ -420,8 +420,28 @@ def test_intermediate_and_output_faults_show_on_all_four_outputs(corrupted_run: 
     assert events[:2] == ["set", "cleared"], events
 
 
+def test_imu_silence_on_the_wall_clock_is_a_fault(tmp_path: Path) -> None:
+    h = make_harness(tmp_path)
+    _, samples = clean_samples()
+    now = [1.0e6]
+    h.service.bit.clock = lambda: now[0]
+    h.feed(samples, until_s=10.0)
+    # WHEN no IMU sample arrives for 1.5 s of wall clock (sample time stands still)
+    for _ in range(8):
+        now[0] += 0.2
+        h.tick()
+    # THEN imu_timeout is set and shown, AND it clears with the next sample
+    assert_shown_everywhere(h, ["imu_timeout"])
+    h.feed(s for s in samples if 10.0 < s.t_s <= 10.5)
+    assert "imu_timeout" not in h.ticks[-1].active
+
+
 def test_every_check_is_fired_by_some_test() -> None:
-    fired = set(INPUT_AND_ESTIMATOR_CHECKS) | {n for n, _ in CORRUPTIONS} | {"est_covariance_reset"}
+    fired = (
+        set(INPUT_AND_ESTIMATOR_CHECKS)
+        | {n for n, _ in CORRUPTIONS}
+        | {"est_covariance_reset", "imu_timeout"}
+    )
     assert fired == {c.name for c in CHECKS}
 
 
