@@ -8,7 +8,7 @@ Correction (what the calibration applies)::
 
     m = S (u - h),   S = S_si^-1 (symmetric, positive definite)
 
-Fit (the classic algebraic least-squares ellipsoid fit, e.g. Vasconcelos et al., "Geometric approach
+Fit, step 1 (the classic algebraic least-squares ellipsoid fit, e.g. Vasconcelos et al., "Geometric approach
 to strapdown magnetometer calibration in sensor frame", IEEE Trans. Aerosp. Electron. Syst. 47(2),
 2011, eq. for the general quadric; and Li & Griffiths 2004 for the quadric form): the samples satisfy
 
@@ -18,6 +18,9 @@ with A symmetric (6 unknowns) and v (3 unknowns), solved by linear least squares
 and scaled for conditioning. Then
 
     h = -A^-1 v,   k = 1 + h^T A h,   (u - h)^T (A / k) (u - h) = 1,   S = B sqrtm(A / k)
+
+Step 2 refines h and S by Gauss-Newton on the geometric residual |S (u - h)| - B (the algebraic
+fit is slightly biased by noise; ArduPilot likewise refines with Levenberg-Marquardt).
 
 An ellipsoid fixes S^T S only, so S is unique only up to a rotation and a scale. We take the
 symmetric square root (the rotation-free choice: a symmetric soft iron is recovered exactly) and
@@ -196,13 +199,58 @@ def _sym_sqrt(Q: FloatArray) -> FloatArray:
     return out
 
 
+def _refine(
+    u: FloatArray, h: FloatArray, S: FloatArray, B: float, iters: int = 6
+) -> tuple[FloatArray, FloatArray]:
+    """Gauss-Newton on the geometric residual r_i = |S (u_i - h)| - B over h (3) and symmetric S (6),
+    started from the algebraic fit (which is biased by noise; this is the refinement ArduPilot does
+    with Levenberg-Marquardt). A step is kept only if it lowers the RMS and S stays positive definite."""
+
+    def rms(hh: FloatArray, SS: FloatArray) -> float:
+        return float(np.sqrt(np.mean((np.linalg.norm((u - hh) @ SS.T, axis=1) - B) ** 2)))
+
+    best = rms(h, S)
+    for _ in range(iters):
+        d = u - h
+        w = d @ S.T
+        nrm = np.linalg.norm(w, axis=1)
+        n = w / nrm[:, None]
+        J = np.column_stack(
+            [
+                -(n @ S),
+                n[:, 0] * d[:, 0],
+                n[:, 1] * d[:, 1],
+                n[:, 2] * d[:, 2],
+                n[:, 0] * d[:, 1] + n[:, 1] * d[:, 0],
+                n[:, 0] * d[:, 2] + n[:, 2] * d[:, 0],
+                n[:, 1] * d[:, 2] + n[:, 2] * d[:, 1],
+            ]
+        )
+        step, *_ = np.linalg.lstsq(J, -(nrm - B), rcond=None)
+        h_new = h + step[:3]
+        a, b, c, xy, xz, yz = step[3:]
+        S_new = S + np.array([[a, xy, xz], [xy, b, yz], [xz, yz, c]])
+        if not np.all(np.linalg.eigvalsh(S_new) > 0):
+            break
+        r_new = rms(h_new, S_new)
+        if not r_new < best:
+            break
+        h, S, best = h_new, S_new, r_new
+        if float(np.max(np.abs(step))) < 1e-10:
+            break
+    return h, S
+
+
 def fit_mag(
     raw_gauss: FloatArray,
     field_strength_gauss: float | None = None,
     acceptance: MagAcceptance | None = None,
+    *,
+    refine: bool = True,
 ) -> MagFitReport:
     """Fit m = S (u - h) to raw readings ``raw_gauss`` (N, 3) taken while turning through all
-    orientations in a uniform field of strength ``field_strength_gauss`` (None: det S = 1).
+    orientations in a uniform field of strength ``field_strength_gauss`` (None: det S = 1). With
+    ``refine`` the algebraic fit is polished by Gauss-Newton on the geometric residual.
     Returns the fit with its report; it never raises on bad data, it fails with reasons."""
     acc = acceptance or MagAcceptance()
     u = np.asarray(raw_gauss, dtype=float)
@@ -226,6 +274,11 @@ def fit_mag(
     if field_strength_gauss is None:
         B = float(np.linalg.det(S)) ** (-1.0 / 3.0)
     S = B * S
+    if refine:
+        h, S = _refine(u, h, S, B)
+        if field_strength_gauss is None:  # keep det S = 1 (B follows)
+            c = float(np.linalg.det(S)) ** (-1.0 / 3.0)
+            S, B = c * S, c * B
     cal = MagCalibration(h, S)
     m = cal.apply(u)
     r = np.linalg.norm(m, axis=1) - B
