@@ -130,6 +130,7 @@ def test_calibrated_heading_is_much_better_on_maneuver(magcal_run: Any) -> None:
     clean = sitl.simulate(
         "maneuver",
         seed=1,
+        duration_s=110.0,  # take-off, the box of four 90 deg yaw turns, the sideways moves
         overrides={
             "mag": {
                 "hard_iron_min_mgauss": 0.0,
