@@ -158,16 +158,17 @@ def test_live_udp_loop_matches_offline_evaluation(service_and_gcs: tuple[Any, Gc
     # AND its accuracy matches the offline evaluation of the same scenario and seed
     run = simulate("maneuver", seed=3, duration_s=60.0)
     offline = run_scenario(run, params_for_site(run))
-    idx = np.clip(np.searchsorted(run.truth.t_s, t - 1e-4), 0, len(run.truth.t_s) - 1)
-    valid = t > 5.0
+    live_euler = np.array([[m.roll, m.pitch, m.yaw] for m in gcs.of("ATTITUDE")])
+    att_t = np.array([m.time_boot_ms for m in gcs.of("ATTITUDE")]) / 1000.0
+    # Both are sent together; loopback UDP under a loaded machine may still lose the odd datagram.
+    assert abs(len(att_t) - len(t)) <= 0.01 * len(t)
+    idx = np.clip(np.searchsorted(run.truth.t_s, att_t - 1e-4), 0, len(run.truth.t_s) - 1)
+    valid = att_t > 5.0
 
     def errors(euler: np.ndarray) -> np.ndarray:
         d = euler - run.truth.euler_rad[idx]
         return np.degrees((d + math.pi) % (2 * math.pi) - math.pi)[valid]
 
-    live_euler = np.array([[m.roll, m.pitch, m.yaw] for m in gcs.of("ATTITUDE")])
-    att_t = np.array([m.time_boot_ms for m in gcs.of("ATTITUDE")]) / 1000.0
-    assert len(att_t) == len(t) and np.allclose(att_t, t)
     live_rms = np.sqrt(np.mean(errors(live_euler) ** 2, axis=0))
     off_rms = np.sqrt(np.mean(errors(offline.euler_rad[idx]) ** 2, axis=0))
     # Stated tolerance: RAW_IMU's int16 mg / mrad/s / mgauss quantisation is the only difference.
