@@ -148,7 +148,8 @@ def test_config_to_toml_round_trips_through_load_config(tmp_path: Path, cfg: Ser
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.text(max_size=30), st.floats(0.001, 1e6))
+# "none" / "null" (any case, any surrounding space) are the documented "unset" words of an optional key
+@given(st.text(max_size=30).filter(lambda s: s.strip().lower() not in ("none", "null")), st.floats(1e-3, 1e6))
 def test_round_trip_of_any_string_and_rate(
     tmp_path_factory: pytest.TempPathFactory, s: str, hz: float
 ) -> None:
