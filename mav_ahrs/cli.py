@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--speed", type=float, default=1.0, help="x real time (default 1; must be > 0)")
     demo.add_argument("--duration", type=float, help="seconds of flight (default: the scenario's)")
     sub.add_parser("sitl", help="run the SITL feeder (see 'mav-ahrs sitl --help')")
+    sub.add_parser("replay", help="replay .tlog / .bin / .ulg logs through the estimator (docs/replay.md)")
+    sub.add_parser("calibrate", help="mag / accel / thermal / gyro calibration (see docs/calibration.md)")
+    sub.add_parser("faults", help="query the built-in-test fault log (see docs/bit.md)")
     run = sub.add_parser("run", help="run the AHRS service: autopilot MAVLink in, attitude/altitude out")
     run.add_argument("--config", help="TOML config file")
     run.add_argument(
