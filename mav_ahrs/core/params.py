@@ -46,7 +46,7 @@ class EstimatorParams:
     """Gyro white-noise density (angle random walk). 1.5e-4 rad/s/sqrt(Hz) = 0.0086 deg/s/sqrt(Hz)."""
     accel_noise_m_s2_sqrt_hz: float = 2.5e-3
     """Accelerometer white-noise density (velocity random walk), about 250 ug/sqrt(Hz)."""
-    gyro_scale_misalignment: float = 0.002
+    gyro_scale_misalignment: float = 0.003
     """Unmodelled gyro scale-factor and axis-misalignment error (fraction; the SITL IMU has 0.3 %
     and 2 mrad). Adds attitude process noise in proportion to the rotation rate, so that long
     turns keep sigma honest."""
@@ -99,7 +99,7 @@ class EstimatorParams:
     """Unit of the values given to push_mag."""
     mag_heading_noise_rad: float = 0.05
     """1-sigma noise of the tilt-compensated magnetic heading (about 3 deg)."""
-    mag_error_correlation_s: float = 1.0
+    mag_error_correlation_s: float = 4.0
     """Time over which magnetic-heading errors (residual soft iron, tilt coupling) stay correlated."""
     mag_gate_sigma: float = 3.0
     """Innovation gate for the magnetic heading, in sigmas."""
