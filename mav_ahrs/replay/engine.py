@@ -300,11 +300,18 @@ def load_truth(path: Path) -> tuple[Series, Series, tuple[float, float, float]]:
 _WIDTH = 25
 
 
+# The kept solution is bounded: past this many rows every other row is dropped and the recording
+# interval doubles, so a day-long log costs the same memory as a three-hour one (~100 MB).
+MAX_RECORDED_ROWS = 500_000
+
+
 class _Recorder:
-    def __init__(self, rate_hz: float) -> None:
+    def __init__(self, rate_hz: float, max_rows: int | None = None) -> None:
         self.interval = 1.0 / rate_hz if rate_hz > 0 else 0.0
         self.next_due: float | None = None
         self.rows = array("d")  # _WIDTH doubles per recorded output: 200 bytes, no per-row objects
+        self.max_rows = MAX_RECORDED_ROWS if max_rows is None else max_rows
+        self.decimations = 0
 
     def due(self, t: float) -> bool:
         if self.interval == 0.0:
@@ -334,6 +341,17 @@ class _Recorder:
                 out.sigma_altitude_m, *out.gyro_bias_rad_s, float(int(out.flags)), *ratios, *fused,
             )
         )  # fmt: skip
+        if len(self.rows) > self.max_rows * _WIDTH:
+            self._decimate()
+
+    def _decimate(self) -> None:
+        kept = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH)[::2].copy()
+        self.rows = array("d", kept.tobytes())
+        self.decimations += 1
+        if self.interval > 0.0:
+            self.interval *= 2.0
+        else:
+            self.interval = float(np.median(np.diff(kept[:, 0]))) if len(kept) > 1 else 0.0
 
     def solution(self) -> Solution:
         if not self.rows:
@@ -554,6 +572,11 @@ def replay_log(
         notes.append("units: " + ", ".join(f"{k} {v}" for k, v in source.units_checked.items()))
     t0 = float(imu_arr[0]) if imu_arr.size else 0.0
     t_end = float(imu_arr[-1]) if imu_arr.size else 0.0
+    if rec.decimations:
+        notes.append(
+            f"long log: the kept solution was thinned {rec.decimations}x to bound memory; "
+            f"it is sampled every {rec.interval:.3f} s"
+        )
     return ReplayResult(
         path=path,
         format=fmt,

@@ -92,7 +92,9 @@ def errors(
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
     if sol.t_s.size < 2 or ref.t_s.size == 0:
         return out
-    max_gap = max(3.0 * recording_interval_s, 0.05)
+    # A long log's kept solution may have been thinned (engine.MAX_RECORDED_ROWS): use its real spacing.
+    spacing = float(np.median(np.diff(sol.t_s)))
+    max_gap = max(3.0 * recording_interval_s, 3.0 * spacing, 0.05)
     flags = sol.flags
     if ref.kind == "attitude":
         ours, ok = interpolate(sol, ref.t_s, _angles_unwrapped(sol.euler_rad), max_gap)
