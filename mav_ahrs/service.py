@@ -481,7 +481,13 @@ class Service:
         enc = self.encoder
         assert enc is not None
         result = mavlink2.MAV_RESULT_UNSUPPORTED
-        if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+        param1_ok = math.isfinite(msg.param1) and 0 <= msg.param1 < 1 << 24
+        if (
+            msg.command in (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE)
+            and not param1_ok
+        ):
+            result = mavlink2.MAV_RESULT_DENIED  # NaN or absurd message id: refuse, don't raise
+        elif msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(msg.param1), float(msg.param2))
         elif msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
             result = self._request_message(int(msg.param1))
