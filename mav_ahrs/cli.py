@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "--print-config", action="store_true", help="print the effective config as TOML and exit"
     )
+    run.add_argument(
+        "--factory", action="store_true", help="ask for factory mode at power-on (needs factory_key_hex)"
+    )
     run.add_argument("-v", "--verbose", action="store_true")
     ev = sub.add_parser("evaluate", help="accuracy table over SITL scenarios (scripts/evaluate.py)")
     ev.add_argument("scenarios", nargs="*")
@@ -101,6 +104,8 @@ def _run_service(args: argparse.Namespace) -> int:
         overrides.append(f"outputs={json.dumps(args.out)}")
     if args.mqtt:
         overrides.append(f"mqtt.url={json.dumps(args.mqtt)}")
+    if args.factory:
+        overrides.append("factory=true")
     try:
         cfg = load_config(args.config, overrides)
     except (ConfigError, OSError) as exc:

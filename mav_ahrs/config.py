@@ -240,6 +240,12 @@ class ServiceConfig:
     """Our MAVLink component id (MAV_COMP_ID_IMU)."""
     input_queue: int = 4096
     """Bounded input queue (messages); the oldest is shed when the estimator falls behind."""
+    factory: bool = False
+    """Ask for factory mode at power-on (``mav-ahrs run --factory``); needs factory_key_hex too."""
+    factory_key_hex: str | None = None
+    """MAVLink 2 signing key for factory mode: 32 bytes as 64 hex digits (docs/params.md)."""
+    params_file: str | None = "mav-ahrs-params.json"
+    """Pending parameter set written in factory mode, applied at the next power-on (None: no file)."""
     rates: RatesConfig = field(default_factory=RatesConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
@@ -262,6 +268,8 @@ class ServiceConfig:
             raise ValueError(f"component_id: {self.component_id} is outside 1..255")
         if self.input_queue < 1:
             raise ValueError(f"input_queue: must be >= 1 (got {self.input_queue})")
+        if self.factory_key_hex is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", self.factory_key_hex):
+            raise ValueError("factory_key_hex: expected 64 hex digits (a 32-byte key)")
 
     @property
     def input_spec(self) -> ConnectionSpec:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
 import logging
 import math
 import signal
@@ -21,6 +22,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
+from mav_ahrs import mavparams
 from mav_ahrs.bit import BitLimits, BitMonitor, FaultEvent, Severity
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
@@ -30,6 +32,7 @@ from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample
 from mav_ahrs.io.transports import Link, open_link
+from mav_ahrs.modes import Mode, ModeChange, ModeManager, parse_key_hex
 
 log = logging.getLogger("mav_ahrs.service")
 
@@ -73,6 +76,16 @@ class ServiceStats:
                 "bit_events",
                 "faultlog_rows",
                 "faultlog_errors",
+                "mode_factory_refused",
+                "param_reads",
+                "param_unknown",
+                "param_set_locked",
+                "param_set_unsigned",
+                "param_set_bad_signature",
+                "param_set_invalid",
+                "param_set_accepted",
+                "params_file_errors",
+                "calibration_denied",
             ),
             0,
         )
@@ -88,6 +101,20 @@ class Service:
         self, cfg: ServiceConfig, on_output: Callable[[EstimatorOutput], None] | None = None
     ) -> None:
         self.cfg = cfg
+        # Modes and the pending parameter set (docs/params.md): pending values apply at power-on.
+        self.modes = ModeManager(cfg.factory, parse_key_hex(cfg.factory_key_hex))
+        self.pending_params: dict[str, float] = {}
+        self._params_file_error: str | None = None
+        if cfg.params_file is not None:
+            try:
+                self.pending_params = mavparams.load(cfg.params_file, cfg.estimator)
+                cfg = dataclasses.replace(
+                    cfg, estimator=mavparams.validate(cfg.estimator, self.pending_params)
+                )
+            except mavparams.ParamStoreError as e:
+                self._params_file_error = str(e)
+                log.error("params file refused, running on the configured values: %s", e)
+        self.active_estimator_params = cfg.estimator
         self.estimator = Estimator(cfg.estimator)
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
@@ -127,6 +154,9 @@ class Service:
         self._bit_texts: collections.deque[tuple[int, str]] = collections.deque(maxlen=BIT_TEXT_QUEUE)
         self.bit_text_min_interval_s = STATUSTEXT_MIN_INTERVAL_S
         self._last_text_wall: dict[str, float] = {}
+        if self._params_file_error is not None:
+            self.stats.counters["params_file_errors"] += 1
+            self._lockout_event("params_file_refused", {"error": self._params_file_error})
 
     # ------------------------------------------------------------------ lifecycle
     async def run(self, stop: asyncio.Event | None = None) -> None:
@@ -212,6 +242,13 @@ class Service:
         if parser is None:
             parser = self._parsers[link] = mavlink2.MAVLink(None)
             parser.robust_parsing = True
+            if self.modes.key is not None:
+                # Verify signatures, but let every frame through: the service itself refuses unsigned
+                # writes (so it can answer and count them; a COMMAND_LONG's id alone does not say
+                # whether it is a calibration command). Signed frames get msg.get_signed() True.
+                parser.signing.secret_key = self.modes.key
+                parser.signing.sign_outgoing = False
+                parser.signing.allow_unsigned_callback = _accept_all
         return parser
 
     def _on_message(self, msg: Any, link: Link | None) -> None:
@@ -240,10 +277,14 @@ class Service:
                     self._system_id = src
                 if src == self._system_id:
                     self.vehicle_armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+                    self._mode_changed(self.modes.vehicle_armed(self.vehicle_armed))
             self.ingest.feed(msg)
             return
         if mtype == "COMMAND_LONG":
             self._on_command(msg, link)
+            return
+        if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            self._on_param(msg, link)
             return
         for sample in self.ingest.feed(msg):
             self.push_sample(sample)
@@ -255,6 +296,8 @@ class Service:
             if self.estimator.push_imu(
                 sample.t_s, sample.gyro_rad_s, sample.accel_m_s2, sample.temperature_c
             ):
+                if self.modes.mode is Mode.POWER_ON and self.estimator.aligned:
+                    self._mode_changed(self.modes.power_on_complete(self.vehicle_armed))
                 self._after_imu(sample.t_s)
         elif isinstance(sample, MagSample):
             self.bit.mag(sample)
@@ -444,8 +487,7 @@ class Service:
         while True:
             enc = self.encoder
             if enc is not None:
-                out = self.estimator.output(with_aid_status=False)
-                self._send(enc.heartbeat(system_status_for(out.flags)), "HEARTBEAT")
+                self._send(self._heartbeat_bytes(), "HEARTBEAT")
             await asyncio.sleep(period)
 
     async def _health(self) -> None:
@@ -464,7 +506,7 @@ class Service:
             from mav_ahrs.io.mqtt import health_payload
 
             counters = {**self.stats.counters, **self.estimator.counters, **self.ingest.counters}
-            payload = health_payload(out, counters, "normal", self.bit.active_summary())
+            payload = health_payload(out, counters, self.modes.mode.label, self.bit.active_summary())
             self._mqtt.publish_nowait("health", payload)
 
     # ------------------------------------------------------------------ commands
@@ -491,11 +533,16 @@ class Service:
             result = self._set_interval(int(msg.param1), float(msg.param2))
         elif msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
             result = self._request_message(int(msg.param1))
+        elif msg.command in CALIBRATION_COMMANDS:
+            result = self._calibration_command(msg)
         ack = enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent())
-        # Answer on the link it came from as well as the outputs: the GCS may be on either.
+        self._reply(ack, "COMMAND_ACK", link)
+
+    def _reply(self, data: bytes, name: str, link: Link | None) -> None:
+        """Answer on the link it came from as well as the outputs: the GCS may be on either."""
         if link is not None and link not in self._outputs:
-            link.send(ack)
-        self._send(ack, "COMMAND_ACK")
+            link.send(data)
+        self._send(data, name)
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
         if msg_id not in self.intervals_s:
@@ -516,12 +563,175 @@ class Service:
         if msg_id == MSG_HEARTBEAT:
             enc = self.encoder
             assert enc is not None
-            self._send(enc.heartbeat(system_status_for(self.estimator.output().flags)), "HEARTBEAT")
+            self._send(self._heartbeat_bytes(), "HEARTBEAT")
             return int(mavlink2.MAV_RESULT_ACCEPTED)
         if msg_id not in self.intervals_s:
             return int(mavlink2.MAV_RESULT_DENIED)
         self._emit(msg_id, self.estimator.output())
         return int(mavlink2.MAV_RESULT_ACCEPTED)
+
+    # ------------------------------------------------------------------ modes and parameters
+    def _heartbeat_bytes(self) -> bytes:
+        enc = self.encoder
+        assert enc is not None
+        out = self.estimator.output(with_aid_status=False)
+        return enc.heartbeat(system_status_for(out.flags), int(self.modes.mode))
+
+    def _mode_changed(self, change: ModeChange | None) -> None:
+        if change is None:
+            return
+        log.warning("mode -> %s (%s)", change.mode.label, change.reason)
+        if change.refused:
+            self.stats.counters["mode_factory_refused"] += 1
+            self._lockout_event("factory_refused", {"reason": change.reason})
+        self._text(4 if change.refused else 6, f"AHRS: {change.reason}")
+
+    def _text(self, severity: int, text: str) -> None:
+        """A mode/lockout STATUSTEXT, rate-limited per text: one refusal cannot hide another."""
+        self.statustext(severity, text, bucket=f"mode:{text}")
+
+    def _lockout_event(self, name: str, detail: dict[str, Any]) -> None:
+        """An occurrence for the fault log (written with the BIT batch)."""
+        self._fault_batch.append(
+            FaultEvent(
+                name=name,
+                severity=int(Severity.WARNING),
+                event="occurrence",
+                t_s=math.nan,
+                wall_s=time.time(),
+                count=1,
+                detail={"mode": self.modes.mode.label, **detail},
+            )
+        )
+
+    def _write_rejected(self, msg: Any, what: str) -> str | None:
+        """Why a parameter/calibration write is refused (counted, logged, texted), or None if allowed."""
+        c = self.stats.counters
+        detail = {"what": what, "src": [msg.get_srcSystem(), msg.get_srcComponent()]}
+        if not self.modes.writes_allowed:
+            key, text = ("param_set_locked", "AHRS: params locked (normal mode)")
+            if what != "PARAM_SET":
+                key, text = ("calibration_denied", "AHRS: calibration locked (normal mode)")
+            reason = "locked"
+        else:
+            signed_frame = bool(msg.get_msgbuf()[2] & mavlink2.MAVLINK_IFLAG_SIGNED) if _is_v2(msg) else False
+            if msg.get_signed() and _signature_timestamp(msg) != 0:
+                return None
+            if signed_frame:
+                key, text, reason = (
+                    "param_set_bad_signature",
+                    "AHRS: write refused (bad signature)",
+                    "bad_sig",
+                )
+            else:
+                key, text, reason = "param_set_unsigned", "AHRS: write refused (unsigned)", "unsigned"
+        c[key] += 1
+        self._lockout_event(f"lockout_{reason}", detail)
+        self._text(4, text)
+        return reason
+
+    def _calibration_command(self, msg: Any) -> int:
+        if self._write_rejected(msg, f"COMMAND_LONG {msg.command}") is not None:
+            return int(mavlink2.MAV_RESULT_DENIED)
+        return int(mavlink2.MAV_RESULT_UNSUPPORTED)  # factory calibration over MAVLink: not yet
+
+    def param_value(self, index: int) -> float:
+        """The reported value: pending if written, else the value in use."""
+        spec = mavparams.PARAMS[index]
+        if spec.name in self.pending_params:
+            return self.pending_params[spec.name]
+        return float(getattr(self.active_estimator_params, spec.field))
+
+    def _param_value_bytes(self, index: int) -> bytes:
+        enc = self.encoder
+        assert enc is not None
+        spec = mavparams.PARAMS[index]
+        m = enc.mav.param_value_encode(
+            spec.name.encode(),
+            self.param_value(index),
+            mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(mavparams.PARAMS),
+            index,
+        )
+        return enc._pack(m)
+
+    def _on_param(self, msg: Any, link: Link | None) -> None:
+        c = self.stats.counters
+        mtype = msg.get_type()
+        ours = self._system_id is not None and msg.target_system == self._system_id
+        component = msg.target_component
+        # Reads may be broadcast to every component (0); writes must name us.
+        if not ours or not (component == self.cfg.component_id or (component == 0 and mtype != "PARAM_SET")):
+            return
+        if mtype == "PARAM_REQUEST_LIST":
+            c["param_reads"] += 1
+            for i in range(len(mavparams.PARAMS)):
+                self._reply(self._param_value_bytes(i), "PARAM_VALUE", link)
+            return
+        name = _param_name(msg.param_id)
+        if mtype == "PARAM_REQUEST_READ" and msg.param_index >= 0:
+            index: int | None = msg.param_index if msg.param_index < len(mavparams.PARAMS) else None
+        else:
+            index = mavparams.BY_NAME.get(name)
+        if index is None:
+            c["param_unknown"] += 1  # the protocol's answer to an unknown parameter is silence
+            return
+        if mtype == "PARAM_SET":
+            self._param_set(msg, index)
+        else:
+            c["param_reads"] += 1
+        self._reply(self._param_value_bytes(index), "PARAM_VALUE", link)
+
+    def _param_set(self, msg: Any, index: int) -> None:
+        """Apply a PARAM_SET to the pending set if allowed; the caller answers with the PARAM_VALUE."""
+        name = mavparams.PARAMS[index].name
+        if self._write_rejected(msg, "PARAM_SET") is not None:
+            return
+        c = self.stats.counters
+        pending = {**self.pending_params, name: float(msg.param_value)}
+        try:
+            mavparams.validate(self.active_estimator_params, pending)
+            if self.cfg.params_file is not None:
+                mavparams.save(self.cfg.params_file, pending)
+        except (ValueError, OSError) as e:
+            c["param_set_invalid"] += 1
+            self._lockout_event("param_set_invalid", {"param": name, "error": str(e)})
+            self._text(4, f"AHRS: {name} not set"[:50])
+            log.warning("PARAM_SET %s refused: %s", name, e)
+            return
+        self.pending_params = pending
+        c["param_set_accepted"] += 1
+        log.info("PARAM_SET %s = %r (pending: applies at the next power-on)", name, pending[name])
+        self._text(6, f"AHRS: {name} set, applies at power-on"[:50])
+
+
+CALIBRATION_COMMANDS = frozenset(
+    (
+        mavlink2.MAV_CMD_DO_START_MAG_CAL,
+        mavlink2.MAV_CMD_DO_ACCEPT_MAG_CAL,
+        mavlink2.MAV_CMD_DO_CANCEL_MAG_CAL,
+        mavlink2.MAV_CMD_PREFLIGHT_CALIBRATION,
+    )
+)
+
+
+def _accept_all(_mav: Any, _msg_id: int) -> bool:
+    return True
+
+
+def _is_v2(msg: Any) -> bool:
+    return bool(msg.get_msgbuf()[:1] == bytes((mavlink2.PROTOCOL_MARKER_V2,)))
+
+
+def _signature_timestamp(msg: Any) -> int:
+    """The 48-bit signature timestamp of a signed frame (0 is refused: see docs/params.md)."""
+    return int.from_bytes(bytes(msg.get_msgbuf()[-12:-6]), "little")
+
+
+def _param_name(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0].strip()
 
 
 def _reset_parser(parser: Any) -> None:
