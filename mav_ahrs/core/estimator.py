@@ -336,11 +336,8 @@ class Estimator:
         norm = math.hypot(*m)  # no overflow for absurd values
         if norm > MAG_ABSURD_GAUSS or norm < 1e-4:
             return self._bad(c, "mag_rejected_range", t)
-        if s.last_mag_s is not None and t <= s.last_mag_s:
-            if t < s.last_mag_s - TIME_RESET_S:
-                s.last_mag_s = None
-            else:
-                return self._bad(c, "mag_rejected_time", t)
+        if _repeats_or_steps_back(s.last_mag_s, t):
+            return self._bad(c, "mag_rejected_time", t)
         s.last_mag_s = t
         c["mag_accepted"] += 1
         if not s.aligned:
@@ -364,11 +361,8 @@ class Estimator:
             return self._bad(c, "baro_rejected_nonfinite", t)
         if not BARO_MIN_PA < pressure < BARO_MAX_PA:
             return self._bad(c, "baro_rejected_range", t)
-        if s.last_baro_s is not None and t <= s.last_baro_s:
-            if t < s.last_baro_s - TIME_RESET_S:
-                s.last_baro_s = None
-            else:
-                return self._bad(c, "baro_rejected_time", t)
+        if _repeats_or_steps_back(s.last_baro_s, t):
+            return self._bad(c, "baro_rejected_time", t)
         s.last_baro_s = t
         c["baro_accepted"] += 1
         height = baro_model.altitude_from_pressure(pressure)
@@ -782,6 +776,11 @@ def _mask(keep: list[slice]) -> FloatArray:
 # otherwise move it through its correlation with heading.
 _MASK_NO_MAG_BIAS = _mask([slice(0, MAG_BIAS.start)])
 _MASK_HORIZONTAL = _mask([horizontal_constraint.CORRECTABLE])
+
+
+def _repeats_or_steps_back(last_s: float | None, t: float) -> bool:
+    """A repeated or slightly earlier stamp is rejected; a big step back is a reboot and is taken."""
+    return last_s is not None and last_s - TIME_RESET_S <= t <= last_s
 
 
 def _sub(a: Vec3, b: Vec3) -> Vec3:
