@@ -413,8 +413,10 @@ def test_broker_killed_and_restarted_caller_never_stalls_and_mqtt_resumes(broker
             f"\npublish_nowait max {max(call_s) * 1e6:.0f} us, loop lateness max {max(late_s) * 1e3:.1f} ms,"
             f" {len(call_s)} iterations; resumed {resume_s:.2f} s after restart; counters {pub.counters}"
         )
-        assert max(call_s) < 0.005
-        assert max(late_s) < 0.1
+        assert max(call_s) < 0.05  # generous: a blocking publish would take the connect timeout
+        # Generous: a stall on the broker (connect timeout 5 s, back-off) would be seconds; a loaded
+        # 2-core CI box can delay a 50 Hz tick by ~0.1 s on its own.
+        assert max(late_s) < 0.5
         # ... the overflow of the small queue was counted (all but the newest queue_size of the outage)
         assert sent_during_outage >= 60
         assert dropped_while_down >= 1
@@ -461,7 +463,7 @@ def test_stalled_broker_never_stalls_the_caller(broker: Broker) -> None:
             f"\nstalled broker: publish_nowait (500 kB JSON) max {worst_call * 1e3:.2f} ms, loop lateness max"
             f" {worst_late * 1e3:.1f} ms, dropped {dropped} of {n} while stopped; counters {counters}"
         )
-        assert worst_call < 0.02 and worst_late < 0.1
+        assert worst_call < 0.05 and worst_late < 0.5  # generous: a real stall would be seconds
         # THEN the sender was stuck (a free sender at 50 Hz never fills a queue) and the queue shed the oldest
         assert dropped >= 10
         assert set(range(n - queue_size, n)) <= received  # the newest queue_size all got through
@@ -673,6 +675,6 @@ def test_silent_server_never_stalls_and_exit_is_prompt() -> None:
 
     worst, exit_s, counters = run(scenario())
     print(f"\nsilent server: publish_nowait max {worst * 1e6:.0f} us, exit {exit_s:.2f} s, {counters}")
-    assert worst < 0.005
-    assert exit_s < 1.5
+    assert worst < 0.05  # generous: a blocking publish would take the connect timeout
+    assert exit_s < 3.0  # the 1 s grace, not the 5 s connect timeout (generous for a loaded box)
     assert counters["connect_attempts"] == 1 and counters["connects"] == 0
