@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from mav_ahrs.io.logs.modes import ardupilot_mode_name, vehicle_type_from_text
-from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
+from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude, refill
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
 os.environ.setdefault("MAVLINK20", "1")  # DFReader imports mavutil, which picks its dialect at import
@@ -33,7 +33,6 @@ from pymavlink.DFReader import DFFormat, null_term  # type: ignore[import-untype
 
 HEAD1, HEAD2 = 0xA3, 0x95
 FMT_TYPE = 0x80
-_CHUNK = 1 << 20
 _MAX_MSG = 256
 GPS_EPOCH_UNIX_S = 315964800.0  # 1980-01-06
 # The numbered old-format names map to instances.
@@ -77,14 +76,7 @@ class DataflashReader:
         with open(self.path, "rb") as fh:
             while True:
                 if not eof and len(buf) - pos < _MAX_MSG:
-                    del buf[:pos]
-                    offset += pos
-                    pos = 0
-                    chunk = fh.read(_CHUNK)
-                    if chunk:
-                        buf += chunk
-                    else:
-                        eof = True
+                    pos, offset, eof = refill(fh, buf, pos, offset)
                     self.bytes_consumed = offset
                 remaining = len(buf) - pos
                 if remaining == 0:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
@@ -83,3 +84,20 @@ class ReadStats:
             "bytes_skipped": self.bytes_skipped,
             "truncated_tail_bytes": self.truncated_tail_bytes,
         }
+
+
+READ_CHUNK_BYTES = 1 << 20
+
+
+def refill(fh: Any, buf: bytearray, pos: int, offset: int) -> tuple[int, int, bool]:
+    """Drop the consumed bytes of ``buf`` and append one more chunk of the file.
+
+    Returns (new pos = 0, file offset of buf[0], eof). The readers stream through a bounded buffer
+    this way instead of loading whole files.
+    """
+    del buf[:pos]
+    offset += pos
+    chunk = fh.read(READ_CHUNK_BYTES)
+    if chunk:
+        buf += chunk
+    return 0, offset, not chunk

@@ -28,10 +28,9 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs.io.ingest import Ingest, IngestConfig
-from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
+from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude, refill
 
 _V1, _V2 = 0xFE, 0xFD
-_CHUNK = 1 << 20
 _PLAUSIBLE_STEP_US = 86_400 * 1_000_000  # a resync candidate's timestamp within a day of the last good one
 
 
@@ -70,14 +69,7 @@ class TlogReader:
         self._in_garbage = False
         while True:
             if not eof and len(buf) - pos < 8 + 280 + 9:
-                del buf[:pos]
-                offset += pos
-                pos = 0
-                chunk = fh.read(_CHUNK)
-                if chunk:
-                    buf += chunk
-                else:
-                    eof = True
+                pos, offset, eof = refill(fh, buf, pos, offset)
                 self.bytes_consumed = offset
             remaining = len(buf) - pos
             if remaining == 0:

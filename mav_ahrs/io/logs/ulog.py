@@ -28,12 +28,11 @@ from typing import Any, BinaryIO
 
 from mav_ahrs.io.logs.dataflash import merge_by_time
 from mav_ahrs.io.logs.modes import PX4_NAV_STATE
-from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
+from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude, refill
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
 SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
 _KNOWN_TYPES = frozenset(b"FDIMPQARSOLCB")
-_CHUNK = 1 << 20
 _INT32_MAX = 2147483647
 _STRUCT = {
     "int8_t": "b", "uint8_t": "B", "int16_t": "h", "uint16_t": "H", "int32_t": "i", "uint32_t": "I",
@@ -129,14 +128,7 @@ class UlogReader:
         in_garbage = False
         while True:
             if not eof and len(buf) - pos < 3 + 65535:
-                del buf[:pos]
-                offset += pos
-                pos = 0
-                chunk = fh.read(_CHUNK)
-                if chunk:
-                    buf += chunk
-                else:
-                    eof = True
+                pos, offset, eof = refill(fh, buf, pos, offset)
                 self.bytes_consumed = offset
             remaining = len(buf) - pos
             if remaining == 0:
