@@ -246,6 +246,14 @@ class ServiceConfig:
     """MAVLink 2 signing key for factory mode: 32 bytes as 64 hex digits (docs/params.md)."""
     params_file: str | None = "mav-ahrs-params.json"
     """Pending parameter set written in factory mode, applied at the next power-on (None: no file)."""
+    calibration_file: str | None = None
+    """Calibration store (docs/calibration.md), loaded and checked at power-on (None: run uncalibrated)."""
+    calibration_required: bool = False
+    """Refuse to start when the calibration file is missing or refused (default: run flagged uncalibrated)."""
+    sensor_id: str | None = None
+    """The IMU's identity; a calibration file made for another sensor is refused (None: not checked)."""
+    record_tlog: str | None = None
+    """Factory mode only (``--record FILE``): write every received frame to this .tlog."""
     rates: RatesConfig = field(default_factory=RatesConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)

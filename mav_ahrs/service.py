@@ -24,6 +24,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 
 from mav_ahrs import mavparams
 from mav_ahrs.bit import BitLimits, BitMonitor, FaultEvent, Severity
+from mav_ahrs.calibration.apply import Corrector
+from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord, load_calibration
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
@@ -115,6 +117,18 @@ class Service:
                 self._params_file_error = str(e)
                 log.error("params file refused, running on the configured values: %s", e)
         self.active_estimator_params = cfg.estimator
+        # The calibration store: refused files leave us uncalibrated (flagged), never on garbage.
+        self.calibration: CalibrationRecord | None = None
+        self.calibration_error: CalibrationError | None = None
+        if cfg.calibration_file is not None:
+            try:
+                self.calibration = load_calibration(cfg.calibration_file, cfg.sensor_id)
+            except CalibrationError as e:
+                self.calibration_error = e
+                log.error("calibration refused, running uncalibrated: %s", e)
+                if cfg.calibration_required:
+                    raise
+        self.corrector = Corrector() if self.calibration is None else Corrector.from_record(self.calibration)
         self.estimator = Estimator(cfg.estimator)
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
