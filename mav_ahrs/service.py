@@ -25,7 +25,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 from mav_ahrs import mavparams
 from mav_ahrs.bit import BitLimits, BitMonitor, FaultEvent, Severity
 from mav_ahrs.calibration.apply import Corrector
-from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord, load_calibration
+from mav_ahrs.calibration.store import (
+    CalibrationError,
+    CalibrationRecord,
+    load_calibration,
+    save_calibration,
+)
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
@@ -88,6 +93,7 @@ class ServiceStats:
                 "param_set_accepted",
                 "params_file_errors",
                 "calibration_denied",
+                "param_set_no_store",
             ),
             0,
         )
@@ -129,6 +135,7 @@ class Service:
                 if cfg.calibration_required:
                     raise
         self.corrector = Corrector() if self.calibration is None else Corrector.from_record(self.calibration)
+        self.pending_calibration: CalibrationRecord | None = None  # CAL_* writes, in effect at power-on
         self.estimator = Estimator(cfg.estimator)
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
@@ -650,8 +657,10 @@ class Service:
         return int(mavlink2.MAV_RESULT_UNSUPPORTED)  # factory calibration over MAVLink: not yet
 
     def param_value(self, index: int) -> float:
-        """The reported value: pending if written, else the value in use."""
-        spec = mavparams.PARAMS[index]
+        """The reported value: what will be in effect after the next power-on (pending if written)."""
+        spec = mavparams.TABLE[index]
+        if isinstance(spec, mavparams.CalParamSpec):
+            return mavparams.cal_values(self.pending_calibration or self.calibration)[spec.name]
         if spec.name in self.pending_params:
             return self.pending_params[spec.name]
         return float(getattr(self.active_estimator_params, spec.field))
@@ -659,12 +668,12 @@ class Service:
     def _param_value_bytes(self, index: int) -> bytes:
         enc = self.encoder
         assert enc is not None
-        spec = mavparams.PARAMS[index]
+        spec = mavparams.TABLE[index]
         m = enc.mav.param_value_encode(
             spec.name.encode(),
             self.param_value(index),
             mavlink2.MAV_PARAM_TYPE_REAL32,
-            len(mavparams.PARAMS),
+            len(mavparams.TABLE),
             index,
         )
         return enc._pack(m)
@@ -679,14 +688,14 @@ class Service:
             return
         if mtype == "PARAM_REQUEST_LIST":
             c["param_reads"] += 1
-            for i in range(len(mavparams.PARAMS)):
+            for i in range(len(mavparams.TABLE)):
                 self._reply(self._param_value_bytes(i), "PARAM_VALUE", link)
             return
         name = _param_name(msg.param_id)
         if mtype == "PARAM_REQUEST_READ" and msg.param_index >= 0:
-            index: int | None = msg.param_index if msg.param_index < len(mavparams.PARAMS) else None
+            index: int | None = msg.param_index if msg.param_index < len(mavparams.TABLE) else None
         else:
-            index = mavparams.BY_NAME.get(name)
+            index = mavparams.INDEX.get(name)
         if index is None:
             c["param_unknown"] += 1  # the protocol's answer to an unknown parameter is silence
             return
@@ -698,8 +707,11 @@ class Service:
 
     def _param_set(self, msg: Any, index: int) -> None:
         """Apply a PARAM_SET to the pending set if allowed; the caller answers with the PARAM_VALUE."""
-        name = mavparams.PARAMS[index].name
+        name = mavparams.TABLE[index].name
         if self._write_rejected(msg, "PARAM_SET") is not None:
+            return
+        if isinstance(mavparams.TABLE[index], mavparams.CalParamSpec):
+            self._cal_param_set(name, float(msg.param_value))
             return
         c = self.stats.counters
         pending = {**self.pending_params, name: float(msg.param_value)}
@@ -716,6 +728,39 @@ class Service:
         self.pending_params = pending
         c["param_set_accepted"] += 1
         log.info("PARAM_SET %s = %r (pending: applies at the next power-on)", name, pending[name])
+        self._text(6, f"AHRS: {name} set, applies at power-on"[:50])
+
+    def _cal_param_set(self, name: str, value: float) -> None:
+        """A CAL_* write: the changed record saved atomically to the calibration store, loaded at power-on."""
+        c = self.stats.counters
+        path, err = self.cfg.calibration_file, self.calibration_error
+        why = None
+        if path is None:
+            why = "no calibration file"
+        elif err is not None and err.reason != "missing":
+            why = f"file refused ({err.reason})"  # never overwrite it (corrupt, another sensor's)
+        if path is None or why is not None:
+            c["param_set_no_store"] += 1
+            self._lockout_event("param_set_no_store", {"param": name, "error": why})
+            self._text(4, f"AHRS: {name} not set: {why}"[:50])
+            log.warning("PARAM_SET %s refused: %s", name, why)
+            return
+        sensor_id = self.cfg.sensor_id or mavparams.DEFAULT_SENSOR_ID
+        date = time.strftime("%Y-%m-%d", time.gmtime())
+        try:
+            record = mavparams.cal_set(
+                self.pending_calibration or self.calibration, name, value, sensor_id=sensor_id, date=date
+            )
+            save_calibration(path, record)
+        except (ValueError, OSError) as e:
+            c["param_set_invalid"] += 1
+            self._lockout_event("param_set_invalid", {"param": name, "error": str(e)})
+            self._text(4, f"AHRS: {name} not set"[:50])
+            log.warning("PARAM_SET %s refused: %s", name, e)
+            return
+        self.pending_calibration = record
+        c["param_set_accepted"] += 1
+        log.info("PARAM_SET %s = %r written to %s (applies at the next power-on)", name, value, path)
         self._text(6, f"AHRS: {name} set, applies at power-on"[:50])
 
 

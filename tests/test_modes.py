@@ -203,15 +203,15 @@ def test_param_request_list_returns_every_documented_param(tmp_path: Path) -> No
     gcs = _gcs()
     _send(service, gcs, gcs.param_request_list_encode(1, 200))
     values = capture.of_type("PARAM_VALUE")
-    n = len(mavparams.PARAMS)
+    n = len(mavparams.TABLE)  # the estimator tunables first, then the calibration values (test_cal_params)
     assert [(v.param_id, v.param_index, v.param_count) for v in values] == [
-        (p.name, i, n) for i, p in enumerate(mavparams.PARAMS)
+        (p.name, i, n) for i, p in enumerate(mavparams.TABLE)
     ]
-    for v, p in zip(values, mavparams.PARAMS, strict=True):
+    for v, p in zip(values[: len(mavparams.PARAMS)], mavparams.PARAMS, strict=True):
         assert v.param_type == mavlink2.MAV_PARAM_TYPE_REAL32
         assert v.param_value == pytest.approx(getattr(service.cfg.estimator, p.field), rel=1e-6)
     doc = (Path(__file__).parents[1] / "docs" / "params.md").read_text()
-    for p in mavparams.PARAMS:
+    for p in mavparams.TABLE:
         assert len(p.name) <= 16
         assert f"`{p.name}`" in doc and f"`{p.field}`" in doc
 
