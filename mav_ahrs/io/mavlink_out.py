@@ -297,6 +297,54 @@ class OutputEncoder:
             )
         )
 
+    def mag_cal_progress(
+        self,
+        compass_id: int,
+        cal_mask: int,
+        status: int,
+        attempt: int,
+        completion_pct: int,
+        completion_mask: bytes,
+        direction: tuple[float, float, float],
+    ) -> bytes:
+        """MAG_CAL_PROGRESS; ``completion_mask`` is its 10 bytes (80 sphere-section bits)."""
+        mask = (bytes(completion_mask) + bytes(10))[:10]
+        return self._pack(
+            self.mav.mag_cal_progress_encode(
+                _clamp(compass_id, 0, 255),
+                _clamp(cal_mask, 0, 255),
+                _clamp(status, 0, 255),
+                _clamp(attempt, 0, 255),
+                _clamp(completion_pct, 0, 100),
+                list(mask),
+                _f("direction_x", direction[0]),
+                _f("direction_y", direction[1]),
+                _f("direction_z", direction[2]),
+            )
+        )
+
+    def mag_cal_report(
+        self, compass_id: int, cal_mask: int, status: int, autosaved: bool, fields: dict[str, float]
+    ) -> bytes:
+        """MAG_CAL_REPORT. ``fields``: fitness (mGauss RMS), ofs_x.. (mGauss), diag_x.., offdiag_x..,
+        scale_factor. No orientation check: confidence 0, orientations ROTATION_NONE (0)."""
+        names = ("fitness", "ofs_x", "ofs_y", "ofs_z", "diag_x", "diag_y", "diag_z")
+        names += ("offdiag_x", "offdiag_y", "offdiag_z")
+        values = [_f(n, fields[n]) for n in names]
+        return self._pack(
+            self.mav.mag_cal_report_encode(
+                _clamp(compass_id, 0, 255),
+                _clamp(cal_mask, 0, 255),
+                _clamp(status, 0, 255),
+                1 if autosaved else 0,
+                *values,
+                0.0,
+                0,
+                0,
+                _f("scale_factor", fields["scale_factor"]),
+            )
+        )
+
 
 __all__ = [
     "MAV_COMP_ID_IMU",
