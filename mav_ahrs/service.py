@@ -39,6 +39,8 @@ from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample
 from mav_ahrs.io.transports import Link, open_link
+from mav_ahrs.magcal import COUNTERS as MAGCAL_COUNTERS
+from mav_ahrs.magcal import MagCalLink
 from mav_ahrs.modes import Mode, ModeChange, ModeManager, parse_key_hex
 
 log = logging.getLogger("mav_ahrs.service")
@@ -94,6 +96,7 @@ class ServiceStats:
                 "params_file_errors",
                 "calibration_denied",
                 "param_set_no_store",
+                *MAGCAL_COUNTERS,
             ),
             0,
         )
@@ -140,6 +143,7 @@ class Service:
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
         self.on_output = on_output
+        self.magcal = MagCalLink(self)  # the MAVLink compass calibration (mav_ahrs/magcal.py)
         # One parser per link: a stream link (serial, TCP) delivers frames in pieces, and a shared parser
         # would splice another link's datagram into the middle of a half-received frame.
         self._parsers: dict[Link | None, Any] = {}
@@ -223,6 +227,7 @@ class Service:
                 tasks.append(tg.create_task(self._heartbeat(), name="heartbeat"))
                 tasks.append(tg.create_task(self._health(), name="health"))
                 tasks.append(tg.create_task(self._bit_task(), name="bit"))
+                tasks.append(tg.create_task(self.magcal.run(), name="magcal"))
                 await stop.wait()
                 for task in tasks:
                     task.cancel()
@@ -312,6 +317,8 @@ class Service:
 
     def push_sample(self, sample: Sample) -> None:
         """One SI sample: the built-in test's input checks, then the estimator."""
+        if isinstance(sample, MagSample):
+            self.magcal.raw_sample(sample)  # the compass calibration fits raw, uncorrected readings
         if isinstance(sample, ImuSample):
             self.bit.imu(sample)
             if self.estimator.push_imu(
@@ -654,7 +661,7 @@ class Service:
     def _calibration_command(self, msg: Any) -> int:
         if self._write_rejected(msg, f"COMMAND_LONG {msg.command}") is not None:
             return int(mavlink2.MAV_RESULT_DENIED)
-        return int(mavlink2.MAV_RESULT_UNSUPPORTED)  # factory calibration over MAVLink: not yet
+        return self.magcal.command(msg)  # PREFLIGHT_CALIBRATION: UNSUPPORTED there
 
     def param_value(self, index: int) -> float:
         """The reported value: what will be in effect after the next power-on (pending if written)."""

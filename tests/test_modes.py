@@ -285,7 +285,7 @@ def test_factory_calibration_commands_need_a_signature(tmp_path: Path) -> None:
         cmd = gcs.command_long_encode(1, 200, mavlink2.MAV_CMD_DO_START_MAG_CAL, 0, 0, 0, 0, 0, 0, 0, 0)
         _send(service, gcs, cmd)
     results = [a.result for a in capture.of_type("COMMAND_ACK")]
-    assert results == [mavlink2.MAV_RESULT_DENIED, mavlink2.MAV_RESULT_UNSUPPORTED]
+    assert results == [mavlink2.MAV_RESULT_DENIED, mavlink2.MAV_RESULT_ACCEPTED]  # test_magcal_mavlink.py
 
 
 def test_factory_invalid_value_is_refused(tmp_path: Path) -> None:
