@@ -312,7 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--repeats", "-n", type=int, default=3, help="best of N timed runs (default 3)")
     ap.add_argument("--seconds", type=float, default=None, help="use only the first S seconds of data")
-    ap.add_argument("--filter-rate", type=float, default=50.0, help="estimator filter_rate_hz (default 50)")
+    ap.add_argument(
+        "--filter-rate", type=float, default=EstimatorParams().filter_rate_hz, help="estimator filter_rate_hz"
+    )
     ap.add_argument("--profile", action="store_true", help="profile our loop with pyinstrument")
     ap.add_argument("--profile-lines", type=int, default=60, help="call-tree lines to print")
     ap.add_argument("--no-check", action="store_true", help="skip the untimed units/tilt check")

@@ -78,7 +78,7 @@ def test_gravity_is_rejected_while_accelerating() -> None:
     run = sim("maneuver")
     result = solve("maneuver")
     f_norm = np.linalg.norm(run.imu.accel_m_s2, axis=1)
-    # smooth over the 50 Hz filter interval, as the aid sees it
+    # smooth over the filter interval, as the aid sees it
     f_mean = np.convolve(f_norm, np.ones(4) / 4, mode="same")
     hard = np.abs(f_mean - 9.80) > 2.0
     dynamic = has(result.flags, HealthFlags.ACCEL_DYNAMIC)

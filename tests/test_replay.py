@@ -389,3 +389,40 @@ def test_corrupt_bin_and_ulog_are_counted_not_fatal(tmp_path: Path, name: str) -
     assert st.truncated_tail_bytes > 0
     assert st.records > 0.95 * EXPECTED[name][1] and items > 0
     assert r.verdict.ok and r.solution.t_s.size > 100
+
+
+@needs_real
+@pytest.mark.parametrize("name", ["pixhawk_copter33_log171.bin", "px4_auav_x21_sample.ulg", "corrupt.tlog"])
+def test_two_process_replay_gives_the_same_result_as_one(tmp_path: Path, name: str) -> None:
+    # GIVEN a real log (for the tlog: the 2013 APM one with garbage in it and a torn tail)
+    path = REAL / name
+    if name == "corrupt.tlog":
+        data = bytearray((REAL / "apm_copter_2013-10-13_18-50-10.tlog").read_bytes())
+        data[5000:5040] = bytes(range(40))
+        path = tmp_path / name
+        path.write_bytes(bytes(data[:-777]))
+    # WHEN it is replayed with the decoding in a child process, and all in this one
+    two = replay_log(path, ReplayOptions(background=True))
+    one = replay_log(path, ReplayOptions(background=False))
+    # THEN everything read, counted and estimated is the same, to the bit
+    assert two.stats.as_dict() == one.stats.as_dict() and two.stats.records > 1000
+    assert two.reader_counters == one.reader_counters
+    assert two.estimator_counters == one.estimator_counters
+    assert two.notes == one.notes and two.site == one.site and two.verdict == one.verdict
+    np.testing.assert_array_equal(two.solution.quat_wxyz, one.solution.quat_wxyz)
+    np.testing.assert_array_equal(two.imu_times_s, one.imu_times_s)
+    assert [s.name for s in two.references] == [s.name for s in one.references]
+    for a, b in zip(two.references, one.references, strict=True):
+        np.testing.assert_array_equal(a.values, b.values)
+
+
+def test_reader_process_error_reaches_the_caller(tmp_path: Path) -> None:
+    # GIVEN a file that the reader cannot open once the replay has started (a directory by that name)
+    from mav_ahrs.replay.background import BackgroundSource
+
+    missing = tmp_path / "gone.bin"
+    # WHEN its items are read through the child process
+    src = BackgroundSource(missing, "bin", None)
+    # THEN the child's exception is raised here, not a silently empty replay
+    with pytest.raises(Exception, match="gone.bin|No such file"):
+        list(src)

@@ -11,9 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mav_ahrs.core.rotation import FloatArray
-from mav_ahrs.core.state import ERROR_STATE_SIZE
 
-_EYE = np.eye(ERROR_STATE_SIZE)
 _DIAG = {m: np.diag_indices(m) for m in range(1, 7)}
 
 
@@ -104,8 +102,11 @@ def joseph_update(
         gain = np.linalg.solve(s, ph_t.T).T  # K = P H^T S^-1 (S symmetric)
     if gain_mask is not None:
         gain *= gain_mask[:, None]
-    i_kh = _EYE - gain @ h
-    new_p = i_kh @ covariance @ i_kh.T + (gain * obs.noise_variance) @ gain.T
+    # (I - K H) P (I - K H)^T + K R K^T multiplied out, with P H^T and S = H P H^T + R already at
+    # hand: P - K (P H^T)^T - (P H^T) K^T + K S K^T. The same for any gain (masked too), and two
+    # rank-m products instead of two n x n x n ones.
+    k_b = gain @ ph_t.T
+    new_p = covariance - k_b - k_b.T + (gain @ s) @ gain.T
     covariance[:, :] = 0.5 * (new_p + new_p.T)
     dx: FloatArray = gain @ obs.residual
     return dx

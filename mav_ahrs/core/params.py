@@ -67,9 +67,11 @@ class EstimatorParams:
     """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
 
     # --- Multi-rate -------------------------------------------------------------------------
-    filter_rate_hz: float = 50.0
+    filter_rate_hz: float = 25.0
     """Covariance propagation and measurement-update rate. The nominal state propagates on
-    every IMU sample; a lower rate costs less CPU and loses little on a MEMS IMU."""
+    every IMU sample. The paper's multi-rate design: acquisition fastest, outputs (50 Hz) in between,
+    Kalman updates slowest. On SITL 25 Hz scores as 50 Hz did (maneuver roll/pitch 0.32 deg, heading
+    1.38 deg; magdisturb max 2.0 deg) for 2/3 of the CPU; 10 Hz starts to cost accuracy."""
 
     # --- Power-on alignment -----------------------------------------------------------------
     alignment_duration_s: float = 2.0
@@ -132,7 +134,7 @@ class EstimatorParams:
     horizontal_velocity_sigma_m_s: float = 5.0
     """Weak zero-horizontal-velocity pseudo-measurement: bounds the velocity covariance."""
     horizontal_constraint_rate_hz: float = 1.0
-    """How often the pseudo-measurement is fused. It only bounds P; fused at the 50 Hz filter rate
+    """How often the pseudo-measurement is fused. It only bounds P; fused at a 50 Hz filter rate
     it becomes strong enough to bend the tilt through its velocity correlations (measured on
     SITL: roll/pitch RMSE on fixedwing 1.0 deg at 50 Hz, 0.3 deg at 1 Hz)."""
     horizontal_position_sigma_m: float = 500.0

@@ -1,13 +1,18 @@
 """One recorded log -> the same Estimator the live service runs -> arrays, references and input rates.
 
-Two passes over the file, both streaming:
+One streaming pass over the file (for a .tlog, after a look at its first seconds to choose which
+messages carry the sensors):
 
-1. **Survey** (the start of the log only: until a 3-D fix and a minute of IMU data, or 64 MB): which
-   messages or instances carry the sensors, the site (first 3-D GNSS fix; else a SITL truth file's
-   first row; else unknown), the date for the magnetic model, and the IMU rate.
+1. **Survey** (the start of the stream: until a 3-D fix and a minute of IMU data, two minutes
+   without a fix, or 64 MB): which instances carry the sensors, the site (first 3-D GNSS fix; else a
+   SITL truth file's first row; else unknown), the date for the magnetic model, and the IMU rate.
+   Its items are kept, so nothing is decoded twice.
 2. **Replay**: every sample in time order into :class:`~mav_ahrs.Estimator` (for a .tlog through
    :class:`~mav_ahrs.io.ingest.Ingest`, the same sequence as ``Service._on_message``), the solution
    recorded at ``rate_hz`` of sample time, the references kept as they come.
+
+With two cores the decoding runs in a child process (:mod:`mav_ahrs.replay.background`) while this
+one fuses.
 
 Sparse input: when the chosen IMU stream's median interval is longer than the estimator's
 ``imu_max_dt_s`` or its rate is under ``min_imu_rate_hz`` (default 20 Hz), every interval would be
@@ -20,6 +25,7 @@ reported (see docs/replay.md).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from array import array
@@ -38,10 +44,12 @@ from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format
 from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.replay import background
 
 MIN_IMU_RATE_HZ = 20.0
 SURVEY_MAX_BYTES = 64 << 20
-SURVEY_IMU_SPAN_S = 60.0
+SURVEY_IMU_SPAN_S = 60.0  # and twice that without a 3-D fix
+SURVEY_MAX_ITEMS = 250_000  # items kept from the survey for the replay (~50 MB at most)
 AID_NAMES = ("gravity", "mag_heading", "baro_height")
 FloatArray = np.ndarray
 
@@ -67,6 +75,9 @@ class ReplayOptions:
     """Use ``NAME.truth.csv`` beside a SITL ``NAME.tlog`` as a reference (and its site)."""
     progress: Callable[[float], None] | None = None
     """Called with the fraction of the file read, now and then."""
+    background: bool | None = None
+    """Decode in a second process while this one fuses (mav_ahrs.replay.background). None: when there
+    are two cores, no per-message hook, and this is not a daemonic worker (a fleet's)."""
 
 
 # ---------------------------------------------------------------------------- results
@@ -206,11 +217,24 @@ class Survey:
     notes: list[str] = field(default_factory=list)
 
 
-def survey(source: Any, max_bytes: int = SURVEY_MAX_BYTES, imu_span_s: float = SURVEY_IMU_SPAN_S) -> Survey:
+def survey(
+    items: Iterator[Item],
+    bytes_consumed: Callable[[], int],
+    keep: list[Item] | None = None,
+    max_bytes: int = SURVEY_MAX_BYTES,
+    imu_span_s: float = SURVEY_IMU_SPAN_S,
+    max_items: int = SURVEY_MAX_ITEMS,
+) -> Survey:
+    """Survey the start of a log's item stream. With ``keep``, the items read are appended to it, so
+    that the replay goes on from the same iterator without decoding them twice."""
     sv = Survey()
     t_first: float | None = None
     t_last = 0.0
-    for item in source:
+    for item in items:
+        if keep is not None:
+            keep.append(item)
+            if len(keep) >= max_items:
+                break
         if isinstance(item, ImuSample):
             sv.imu_times[item.source].append(item.t_s)
             t_first = item.t_s if t_first is None else t_first
@@ -224,9 +248,9 @@ def survey(source: Any, max_bytes: int = SURVEY_MAX_BYTES, imu_span_s: float = S
             if item.unix_time_s is not None:
                 sv.unix_time_s = item.unix_time_s - item.t_s
         span = t_last - t_first if t_first is not None else 0.0
-        if span >= imu_span_s and (sv.position is not None or span >= 5 * imu_span_s):
+        if span >= imu_span_s and (sv.position is not None or span >= 2 * imu_span_s):
             break
-        if source.bytes_consumed > max_bytes:
+        if bytes_consumed() > max_bytes:
             break
     return sv
 
@@ -413,17 +437,17 @@ def replay_log(
     """
     opts = opts or ReplayOptions()
     path = Path(path)
-    wall0, cpu0 = time.perf_counter(), time.process_time()
+    wall0, cpu0 = time.perf_counter(), _cpu_s()
     fmt = detect_format(path)
-    user_params, user_ingest, user_keys = _configs(opts.overrides)
-    notes: list[str] = []
+    _, user_ingest, user_keys = _configs(opts.overrides)
 
     ingest_cfg: IngestConfig | None = None
     tlog_unix: float | None = None
     if fmt == "tlog":
         from mav_ahrs.io.logs.tlog import survey_tlog
 
-        tsv = survey_tlog(path, SURVEY_MAX_BYTES)
+        # Which messages carry the sensors shows in seconds; the site is the item survey's job.
+        tsv = survey_tlog(path, SURVEY_MAX_BYTES, imu_span_s=10.0)
         ingest_over = {
             k.split(".", 1)[1]: getattr(user_ingest, k.split(".", 1)[1])
             for k in user_keys
@@ -434,17 +458,61 @@ def replay_log(
             tlog_unix = tsv.first_wall_us * 1e-6
         if tsv.unix_time_s:
             tlog_unix = tsv.unix_time_s
-    source = open_source(path, fmt, ingest_cfg)
-    sv = survey(source)
+    use_background = opts.background
+    if use_background is None:
+        use_background = tap is None and on_message is None and background.available()
+    # Started before the survey so that the child decodes while this process surveys.
+    replay_source = background.BackgroundSource(path, fmt, ingest_cfg) if use_background else None
+    try:
+        result = _replay(path, fmt, opts, tap, on_output, on_message, ingest_cfg, tlog_unix, replay_source)
+    finally:
+        if replay_source is not None:
+            replay_source.close()
+    result.cpu_s = _cpu_s() - cpu0
+    result.wall_s = time.perf_counter() - wall0
+    return result
+
+
+def _cpu_s() -> float:
+    """CPU of this process and of its finished children (the background reader)."""
+    import resource
+
+    child = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + child.ru_utime + child.ru_stime
+
+
+def _replay(
+    path: Path,
+    fmt: str,
+    opts: ReplayOptions,
+    tap: Callable[[Item], None] | None,
+    on_output: Callable[[EstimatorOutput], None] | None,
+    on_message: Callable[[int, Any], None] | None,
+    ingest_cfg: IngestConfig | None,
+    tlog_unix: float | None,
+    replay_source: Any,
+) -> ReplayResult:
+    user_params, _, user_keys = _configs(opts.overrides)
+    notes: list[str] = []
+    # One pass: the survey's items are kept and the replay goes on from the same stream. Only a
+    # per-message hook (re-broadcast, tlog copy), called as messages are decoded, needs the survey
+    # to read the start of the log on its own first, so that it sees the messages in step with us.
+    kept: list[Item] = []
+    if replay_source is None:
+        replay_source = open_source(path, fmt, ingest_cfg)
+    source = replay_source
+    if on_message is not None and fmt == "tlog":
+        first = open_source(path, fmt, ingest_cfg)
+        sv = survey(iter(first), lambda: first.bytes_consumed)
+        source.messages = on_message
+        stream = iter(source)
+    else:
+        stream = iter(source)
+        sv = survey(stream, lambda: source.bytes_consumed, keep=kept)
 
     imu_label = _pick(opts.imu, sv.imu_times, "IMU")
     mag_label = _pick(opts.mag, sv.mag_sources, "magnetometer")
     baro_label = _pick(opts.baro, sv.baro_sources, "barometer")
-    if fmt == "bin" and getattr(source, "params", {}).get("BARO_PRIMARY") and opts.baro is None:
-        notes.append(
-            f"BARO_PRIMARY={source.params['BARO_PRIMARY']:g}: the autopilot's primary baro is another "
-            f"instance (ArduSub: the water-depth sensor); {baro_label} (air pressure) is used here."
-        )
 
     # Site and date.
     truth_file = truth_path_for(path) if opts.truth and fmt == "tlog" else None
@@ -488,8 +556,6 @@ def replay_log(
     # Replay pass.
     est = Estimator(params) if verdict.ok else None
     rec = _Recorder(opts.rate_hz)
-    if on_message is not None and fmt == "tlog":
-        source.messages = on_message
     refs = _SeriesBuilder()
     events: list[Event] = []
     imu_t = array("d")  # 8 bytes a sample: memory grows with the log's duration, never its file size
@@ -497,7 +563,7 @@ def replay_log(
     baro_t = array("d")
     total = max(path.stat().st_size, 1)
     n = 0
-    for item in source:
+    for item in itertools.chain(kept, stream):
         n += 1
         if tap is not None:
             tap(item)
@@ -555,6 +621,11 @@ def replay_log(
         StreamRates.of("mag", mag_label or "-", mag_arr, 1.0),
         StreamRates.of("baro", baro_label or "-", baro_arr, params.baro_timeout_s),
     ]
+    if fmt == "bin" and getattr(source, "params", {}).get("BARO_PRIMARY") and opts.baro is None:
+        notes.append(
+            f"BARO_PRIMARY={source.params['BARO_PRIMARY']:g}: the autopilot's primary baro is another "
+            f"instance (ArduSub: the water-depth sensor); {baro_label} (air pressure) is used here."
+        )
     trim = getattr(source, "params", {})
     if trim.get("AHRS_TRIM_X") or trim.get("AHRS_TRIM_Y"):
         notes.append(
@@ -598,8 +669,6 @@ def replay_log(
         baro_times_s=baro_arr,
         notes=notes,
         streams={"imu": imu_label or "-", "mag": mag_label or "-", "baro": baro_label or "-"},
-        cpu_s=time.process_time() - cpu0,
-        wall_s=time.perf_counter() - wall0,
     )
 
 

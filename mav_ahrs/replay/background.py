@@ -1,0 +1,122 @@
+"""Decode a log in a second process while this one fuses: replay on two cores.
+
+Decoding (pymavlink / DFReader / pyulog, then Ingest) and fusion are each single-threaded Python, and
+the GIL makes threads useless for either. A child process runs the same reader the in-process replay
+would use and sends its items in batches over a pipe; the parent sees an object with the reader's
+interface (iteration, ``stats``, ``counters()``, ``params``, ``units_checked``, ``bytes_consumed``), so
+the replay loop is the same code either way, and so are its results (tested).
+
+The pipe bounds how far the reader runs ahead (a few batches), so memory stays flat. A reader error in
+the child is re-raised in the parent; a child that dies is an error, never a silently short replay.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import multiprocessing.connection
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.logs.records import Item, ReadStats
+
+BATCH_ITEMS = 2048
+
+
+def available() -> bool:
+    """Two processes help only with two cores, and a daemonic worker (Dask, multiprocessing.Pool) may
+    not start children: those replay in-process, as fleets already run one log per core."""
+    if (os.cpu_count() or 1) < 2:
+        return False
+    return not multiprocessing.current_process().daemon
+
+
+def _reader_main(conn: Any, path: str, fmt: str, ingest_cfg: IngestConfig | None) -> None:
+    from mav_ahrs.replay.engine import open_source
+
+    try:
+        source = open_source(Path(path), fmt, ingest_cfg)
+        batch: list[Item] = []
+        for item in source:
+            batch.append(item)
+            if len(batch) >= BATCH_ITEMS:
+                conn.send(("items", batch, source.bytes_consumed))
+                batch = []
+        conn.send(("items", batch, source.bytes_consumed))
+        conn.send(
+            (
+                "end",
+                {
+                    "stats": source.stats,
+                    "counters": source.counters(),
+                    "params": dict(getattr(source, "params", {}) or {}),
+                    "units_checked": dict(getattr(source, "units_checked", {}) or {}),
+                },
+            )
+        )
+    except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent
+        try:
+            conn.send(("error", exc))
+        except Exception:  # an exception that does not pickle: send its text
+            conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
+
+
+class BackgroundSource:
+    """Iterate a log's items decoded by a child process. Iterable once."""
+
+    def __init__(self, path: Path, fmt: str, ingest_cfg: IngestConfig | None) -> None:
+        ctx = multiprocessing.get_context("spawn" if os.name != "posix" else "fork")
+        self._conn, child_conn = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(
+            target=_reader_main,
+            args=(child_conn, str(path), fmt, ingest_cfg),
+            name=f"mav-ahrs reader {path.name}",
+            daemon=True,
+        )
+        self._proc.start()
+        child_conn.close()
+        self.format = fmt
+        self.bytes_consumed = 0
+        self.stats = ReadStats()
+        self.params: dict[str, float] = {}
+        self.units_checked: dict[str, str] = {}
+        self._counters: dict[str, int] = {}
+
+    def counters(self) -> dict[str, int]:
+        return dict(self._counters)
+
+    def __iter__(self) -> Iterator[Item]:
+        try:
+            while True:
+                try:
+                    kind, *payload = self._conn.recv()
+                except EOFError:
+                    self._proc.join(5.0)
+                    raise RuntimeError(
+                        f"the log reader process ended without finishing (exit code {self._proc.exitcode})"
+                    ) from None
+                if kind == "items":
+                    items, self.bytes_consumed = payload
+                    yield from items
+                elif kind == "end":
+                    end = payload[0]
+                    self.stats = end["stats"]
+                    self._counters = end["counters"]
+                    self.params = end["params"]
+                    self.units_checked = end["units_checked"]
+                    return
+                else:
+                    raise payload[0]
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._conn.close()
+        self._proc.join(1.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
