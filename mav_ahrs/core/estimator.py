@@ -179,6 +179,9 @@ class EstimatorState:
     last_constraint_s: float = -math.inf
     sigma_cache: tuple[float, float, float] | None = None
     sigma_cache_step: int = -1
+    # Aid records change only in a filter step: one copy per step serves every output until the next.
+    aid_status_cache: dict[str, AidStatus] | None = None
+    aid_status_cache_step: int = -1
     last_baro_s: float | None = None
     earth: earth_model.LocalEarth | None = None
     origin_lat_rad: float = 0.0
@@ -761,8 +764,16 @@ class Estimator:
             sigma_altitude_m=math.sqrt(max(float(cov[POS_D, POS_D]), 0.0)) if s.aligned else math.inf,
             sigma_climb_rate_m_s=math.sqrt(max(float(cov[VEL_D, VEL_D]), 0.0)) if s.aligned else math.inf,
             flags=self._flags((sig_roll, sig_pitch, sig_yaw)),
-            aid_status={k: copy.copy(v) for k, v in s.status.items()} if with_aid_status else {},
+            aid_status=self._aid_status_copy() if with_aid_status else {},
         )
+
+    def _aid_status_copy(self) -> dict[str, AidStatus]:
+        s = self._s
+        step = s.counters["filter_steps"]
+        if s.aid_status_cache is None or s.aid_status_cache_step != step:
+            s.aid_status_cache = {k: copy.copy(v) for k, v in s.status.items()}
+            s.aid_status_cache_step = step
+        return dict(s.aid_status_cache)
 
 
 def _mask(keep: list[slice]) -> FloatArray:
