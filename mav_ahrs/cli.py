@@ -57,6 +57,15 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "--factory", action="store_true", help="ask for factory mode at power-on (needs factory_key_hex)"
     )
+    run.add_argument("--calibration", metavar="FILE", help="calibration store to apply (docs/calibration.md)")
+    run.add_argument(
+        "--require-calibration",
+        action="store_true",
+        help="refuse to start if the calibration file is missing or refused",
+    )
+    run.add_argument(
+        "--record", metavar="FILE", help="factory mode only: write every received frame to this .tlog"
+    )
     run.add_argument("-v", "--verbose", action="store_true")
     ev = sub.add_parser("evaluate", help="accuracy table over SITL scenarios (scripts/evaluate.py)")
     ev.add_argument("scenarios", nargs="*")
@@ -106,6 +115,12 @@ def _run_service(args: argparse.Namespace) -> int:
         overrides.append(f"mqtt.url={json.dumps(args.mqtt)}")
     if args.factory:
         overrides.append("factory=true")
+    if args.calibration:
+        overrides.append(f"calibration_file={json.dumps(args.calibration)}")
+    if args.require_calibration:
+        overrides.append("calibration_required=true")
+    if args.record:
+        overrides.append(f"record_tlog={json.dumps(args.record)}")
     try:
         cfg = load_config(args.config, overrides)
     except (ConfigError, OSError) as exc:
@@ -118,9 +133,14 @@ def _run_service(args: argparse.Namespace) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    from mav_ahrs.calibration.store import CalibrationError
     from mav_ahrs.service import run_service
 
-    asyncio.run(run_service(cfg))
+    try:
+        asyncio.run(run_service(cfg))
+    except CalibrationError as exc:  # calibration_required: one line, no traceback
+        print(f"mav-ahrs: calibration required, refusing to start ({exc.reason}): {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

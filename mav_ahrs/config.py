@@ -2,11 +2,12 @@
 frozen dataclasses. The core gets typed params, never dicts or paths.
 
 TOML layout: the ServiceConfig scalars at the top level, then ``[rates]``, ``[mqtt]``, ``[faults]``,
-``[ingest]`` and ``[estimator]`` (every EstimatorParams field; tuples are arrays). An optional key is unset by
-leaving it out or by the string ``"none"``. Overrides are ``section.key=value`` (``key=value`` at the
-top level); the value is read as a TOML value, and as a bare string if it is not one, so
-``rates.attitude_hz=25``, ``input=udpin:0.0.0.0:14551`` and ``outputs=["udpout:127.0.0.1:14550"]``
-all work. Every error is a :class:`ConfigError` whose message starts with the offending key.
+``[selftest]``, ``[ingest]`` and ``[estimator]`` (every EstimatorParams field; tuples are arrays). An
+optional key is unset by leaving it out or by the string ``"none"``. Overrides are
+``section.key=value`` (``key=value`` at the top level); the value is read as a TOML value, and as a
+bare string if it is not one, so ``rates.attitude_hz=25``, ``input=udpin:0.0.0.0:14551`` and
+``outputs=["udpout:127.0.0.1:14550"]`` all work. Every error is a :class:`ConfigError` whose message
+starts with the offending key.
 """
 
 from __future__ import annotations
@@ -220,6 +221,36 @@ class FaultsConfig:
             raise ValueError(f"flush_hz: must be > 0 (got {self.flush_hz!r})")
 
 
+@dataclass(frozen=True)
+class SelftestConfig:
+    """Power-on self-test (mav_ahrs/selftest.py): inputs present at their rates, values in range,
+    calibration file valid, fault log writable. Rates are distinct samples per second of sample time."""
+
+    enabled: bool = True
+    window_s: float = 5.0
+    """Wall-clock seconds of input judged, from the first sample (waited for at most this long too)."""
+    imu_rate_hz: float = 50.0
+    """Lowest expected IMU rate (a ground station's 1-10 Hz stream is far below: it fails)."""
+    mag_rate_hz: float = 10.0
+    """Lowest expected rate of new magnetometer values (ArduPilot's compass: 10 Hz and up)."""
+    baro_rate_hz: float = 10.0
+    """Lowest expected rate of new barometer values."""
+    rate_tolerance: float = 0.2
+    """A stream passes at >= (1 - rate_tolerance) x its expected rate (timing jitter, a lost packet)."""
+    max_out_of_range: float = 0.01
+    """Fraction of a stream's samples allowed outside the built-in test's limits (docs/bit.md)."""
+
+    def __post_init__(self) -> None:
+        for name in ("window_s", "imu_rate_hz", "mag_rate_hz", "baro_rate_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be > 0 (got {v!r})")
+        for name in ("rate_tolerance", "max_out_of_range"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v < 1):
+                raise ValueError(f"{name}: must be in [0, 1) (got {v!r})")
+
+
 def _id_ok(v: int | None, lo: int = 1) -> bool:
     return v is None or lo <= v <= 255
 
@@ -254,9 +285,12 @@ class ServiceConfig:
     """The IMU's identity; a calibration file made for another sensor is refused (None: not checked)."""
     record_tlog: str | None = None
     """Factory mode only (``--record FILE``): write every received frame to this .tlog."""
+    record_max_mb: float = 2048.0
+    """Recording stops (with a fault event) when the .tlog reaches this size."""
     rates: RatesConfig = field(default_factory=RatesConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
+    selftest: SelftestConfig = field(default_factory=SelftestConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
 
@@ -278,6 +312,10 @@ class ServiceConfig:
             raise ValueError(f"input_queue: must be >= 1 (got {self.input_queue})")
         if self.factory_key_hex is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", self.factory_key_hex):
             raise ValueError("factory_key_hex: expected 64 hex digits (a 32-byte key)")
+        if self.calibration_required and self.calibration_file is None:
+            raise ValueError("calibration_required: true, but no calibration_file is configured")
+        if not (math.isfinite(self.record_max_mb) and self.record_max_mb > 0):
+            raise ValueError(f"record_max_mb: must be > 0 (got {self.record_max_mb!r})")
 
     @property
     def input_spec(self) -> ConnectionSpec:
@@ -292,6 +330,7 @@ SECTIONS: dict[str, type] = {
     "rates": RatesConfig,
     "mqtt": MqttConfig,
     "faults": FaultsConfig,
+    "selftest": SelftestConfig,
     "ingest": IngestConfig,
     "estimator": EstimatorParams,
 }
@@ -515,6 +554,7 @@ __all__ = [
     "MqttConfig",
     "MqttEndpoint",
     "RatesConfig",
+    "SelftestConfig",
     "ServiceConfig",
     "config_to_toml",
     "load_config",

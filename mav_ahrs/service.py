@@ -25,6 +25,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 from mav_ahrs import mavparams
 from mav_ahrs.bit import BitLimits, BitMonitor, FaultEvent, Severity
 from mav_ahrs.calibration.apply import Corrector
+from mav_ahrs.calibration.status import (
+    NOT_CONFIGURED,
+    CalibrationStatus,
+    calibration_status,
+    corrected_imu,
+    corrected_mag,
+    corrects_imu,
+)
 from mav_ahrs.calibration.store import (
     CalibrationError,
     CalibrationRecord,
@@ -34,6 +42,7 @@ from mav_ahrs.calibration.store import (
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.core.wmm import geomagnetic_field
 from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
@@ -42,6 +51,10 @@ from mav_ahrs.io.transports import Link, open_link
 from mav_ahrs.magcal import COUNTERS as MAGCAL_COUNTERS
 from mav_ahrs.magcal import MagCalLink
 from mav_ahrs.modes import Mode, ModeChange, ModeManager, parse_key_hex
+from mav_ahrs.recorder import TlogRecorder
+from mav_ahrs.selftest import SEVERITY as SELFTEST_SEVERITY
+from mav_ahrs.selftest import ItemResult, SelfTest
+from mav_ahrs.survey import SiteLearner
 
 log = logging.getLogger("mav_ahrs.service")
 
@@ -95,6 +108,13 @@ class ServiceStats:
                 "param_set_accepted",
                 "params_file_errors",
                 "calibration_denied",
+                "calibration_refused",
+                "uncalibrated",
+                "selftest_failed",
+                "site_learned",
+                "record_refused",
+                "record_errors",
+                "record_frames",
                 "param_set_no_store",
                 *MAGCAL_COUNTERS,
             ),
@@ -134,9 +154,9 @@ class Service:
                 self.calibration = load_calibration(cfg.calibration_file, cfg.sensor_id)
             except CalibrationError as e:
                 self.calibration_error = e
-                log.error("calibration refused, running uncalibrated: %s", e)
                 if cfg.calibration_required:
                     raise
+                log.error("calibration refused, running uncalibrated: %s", e)
         self.corrector = Corrector() if self.calibration is None else Corrector.from_record(self.calibration)
         self.pending_calibration: CalibrationRecord | None = None  # CAL_* writes, in effect at power-on
         self.estimator = Estimator(cfg.estimator)
@@ -182,11 +202,22 @@ class Service:
         if self._params_file_error is not None:
             self.stats.counters["params_file_errors"] += 1
             self._lockout_event("params_file_refused", {"error": self._params_file_error})
+        # Power-on (docs/calibration.md "At power-on"): the calibration state is announced and stays
+        # visible; the self-test starts with run(); the site may come from the autopilot's GPS; a
+        # recording waits for the mode decision.
+        self._announce_calibration()
+        self.selftest = SelfTest(cfg.selftest, self.bit.limits)
+        self.site = SiteLearner(cfg.estimator)
+        self.recorder: TlogRecorder | None = None
+        self._record_failure_reported = False
+        if cfg.record_tlog is not None:
+            self.recorder = TlogRecorder(cfg.record_tlog, int(cfg.record_max_mb * 1e6))
 
     # ------------------------------------------------------------------ lifecycle
     async def run(self, stop: asyncio.Event | None = None) -> None:
         stop = stop or asyncio.Event()
         cfg = self.cfg
+        self.selftest.start()
         async with contextlib.AsyncExitStack() as stack:
             if cfg.faults.db is not None:
                 from mav_ahrs.faultlog import FaultLog
@@ -198,6 +229,8 @@ class Service:
                     log.exception("fault log %s cannot be opened: running without it", cfg.faults.db)
                 else:
                     stack.callback(self._close_faultlog)
+            if self.recorder is not None:
+                stack.callback(self._stop_recording)  # before the fault log closes: its events get written
             self._inputs = [await stack.enter_async_context(open_link(cfg.input, cfg.input_queue))]
             for text in cfg.outputs:
                 self._outputs.append(await stack.enter_async_context(open_link(text, 64)))
@@ -255,7 +288,11 @@ class Service:
         except Exception:  # pymavlink raises on some corrupt frames even when robust
             self.stats.counters["rx_bad_data"] += 1
             return
+        rec = self.recorder
         for msg in messages:
+            if rec is not None and rec.active and (link is None or link in self._inputs):
+                if msg.get_type() != "BAD_DATA":
+                    rec.frame(bytes(msg.get_msgbuf()))
             try:
                 self._on_message(msg, link)
             except Exception:
@@ -312,6 +349,8 @@ class Service:
         if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             self._on_param(msg, link)
             return
+        if mtype in SURVEY_MESSAGES:
+            self._survey(msg, src)
         for sample in self.ingest.feed(msg):
             self.push_sample(sample)
 
@@ -319,19 +358,30 @@ class Service:
         """One SI sample: the built-in test's input checks, then the estimator."""
         if isinstance(sample, MagSample):
             self.magcal.raw_sample(sample)  # the compass calibration fits raw, uncorrected readings
+        # The BIT and the self-test judge the raw sample (saturation is a property of the sensor's
+        # output); the estimator gets it calibrated. ``sample`` itself stays raw.
+        cal = self.corrector
         if isinstance(sample, ImuSample):
             self.bit.imu(sample)
-            if self.estimator.push_imu(
-                sample.t_s, sample.gyro_rad_s, sample.accel_m_s2, sample.temperature_c
-            ):
+            if self.selftest.collecting:
+                self.selftest.imu(sample)
+            gyro, accel = sample.gyro_rad_s, sample.accel_m_s2
+            if corrects_imu(cal):
+                gyro, accel = corrected_imu(cal, sample)
+            if self.estimator.push_imu(sample.t_s, gyro, accel, sample.temperature_c):
                 if self.modes.mode is Mode.POWER_ON and self.estimator.aligned:
                     self._mode_changed(self.modes.power_on_complete(self.vehicle_armed))
                 self._after_imu(sample.t_s)
         elif isinstance(sample, MagSample):
             self.bit.mag(sample)
-            self.estimator.push_mag(sample.t_s, sample.field_gauss)
+            if self.selftest.collecting:
+                self.selftest.mag(sample)
+            field = sample.field_gauss if cal.mag is None else corrected_mag(cal, sample)
+            self.estimator.push_mag(sample.t_s, field)
         elif isinstance(sample, BaroSample):
             self.bit.baro(sample)
+            if self.selftest.collecting:
+                self.selftest.baro(sample)
             self.estimator.push_baro(sample.t_s, sample.pressure_pa, sample.temperature_c)
 
     # ------------------------------------------------------------------ outputs
@@ -391,7 +441,7 @@ class Service:
                         0,
                         self._drop_rate_centi_percent(),
                         self.stats.counters["rx_bad_data"],
-                        health_clear=self.bit.sys_status_clear,
+                        health_clear=self.bit.sys_status_clear | self.calibration_state.sys_status_clear,
                     ),
                     "SYS_STATUS",
                 )
@@ -505,6 +555,7 @@ class Service:
         while True:
             await asyncio.sleep(period)
             self.bit_tick()
+            self.power_on_tick()
             batch = self.take_fault_batch()
             if batch and self.faultlog is not None:
                 # SQLite commits off the loop: a slow disk must not stall the sample path.
@@ -534,8 +585,182 @@ class Service:
             from mav_ahrs.io.mqtt import health_payload
 
             counters = {**self.stats.counters, **self.estimator.counters, **self.ingest.counters}
-            payload = health_payload(out, counters, self.modes.mode.label, self.bit.active_summary())
+            payload = health_payload(
+                out,
+                counters,
+                self.modes.mode.label,
+                self.bit.active_summary() + self.selftest.active_faults(),
+                calibration=self.calibration_state.as_dict(),
+                selftest=self.selftest.summary(),
+            )
             self._mqtt.publish_nowait("health", payload)
+
+    # ------------------------------------------------------------------ power-on: calibration, self-test, GPS
+    @property
+    def calibration_state(self) -> CalibrationStatus:
+        """Computed on use: a calibration replaced at run time shows at once."""
+        return calibration_status(self.cfg.calibration_file, self.calibration, self.calibration_error)
+
+    def _queue_text(self, severity: int, text: str) -> None:
+        """A STATUSTEXT that must not be lost: queued until a ground station can be addressed."""
+        self._bit_texts.append((severity, text))
+        self.send_bit_texts()
+
+    def _announce_calibration(self) -> None:
+        st = self.calibration_state
+        c = self.stats.counters
+        self._queue_text(*st.statustext())
+        if st.uncalibrated:
+            c["uncalibrated"] += 1
+        if not st.ok and st.reason != NOT_CONFIGURED:
+            c["calibration_refused"] += 1
+            self._lockout_event(
+                "calibration_refused", {"reason": st.reason, "file": st.file, "error": st.message}
+            )
+        elif st.uncalibrated:
+            self._lockout_event("uncalibrated", {"reason": st.reason, "sensors": list(st.uncalibrated)})
+        if st.ok:
+            log.info("%s; uncalibrated: %s", st.message, ", ".join(st.uncalibrated) or "none")
+        else:
+            log.warning("running uncalibrated (%s): %s", st.reason, st.message)
+
+    def power_on_tick(self) -> None:
+        """The self-test verdict when due, and the recording's flush (from the bit task, 5 Hz)."""
+        results = self.selftest.poll(self._selftest_calibration(), self._selftest_faultlog())
+        if results is not None:
+            self._report_selftest(results)
+        rec = self.recorder
+        if rec is not None:
+            rec.tick()
+            self.stats.counters["record_frames"] = rec.records
+            if rec.state == "failed" and not self._record_failure_reported:
+                self._record_failed()
+
+    def _selftest_calibration(self) -> tuple[bool | None, str]:
+        st = self.calibration_state
+        if st.reason == NOT_CONFIGURED:
+            return None, "not configured"
+        return (True, "loaded") if st.ok else (False, f"refused: {st.reason}")
+
+    def _selftest_faultlog(self) -> tuple[bool | None, str]:
+        if self.cfg.faults.db is None:
+            return None, "disabled"
+        if self.faultlog is None:
+            return False, "cannot be opened"
+        if self.stats.counters["faultlog_errors"]:
+            return False, "write errors"
+        return True, "writable"
+
+    def _report_selftest(self, results: list[ItemResult]) -> None:
+        t = self.estimator.output(with_aid_status=False).time_s
+        now = time.time()
+        failed = [r for r in results if r.ok is False]
+        for r in failed:
+            self.stats.counters["selftest_failed"] += 1
+            sev = int(SELFTEST_SEVERITY[r.name])
+            detail = {"reason": r.reason, **r.detail}
+            self._fault_batch.append(FaultEvent(r.fault_name, sev, "set", t, now, 1, detail))
+            self._queue_text(sev, f"AHRS: selftest {r.name} FAIL: {r.reason}"[:50])
+            log.warning("self-test %s FAILED: %s %s", r.name, r.reason, r.detail)
+        summary = self.selftest.summary()
+        sev = int(Severity.WARNING if failed else Severity.INFO)
+        self._fault_batch.append(FaultEvent("selftest", sev, "occurrence", t, now, len(failed), summary))
+        if failed:
+            self._queue_text(sev, f"AHRS: selftest FAIL: {' '.join(r.name for r in failed)}"[:50])
+        else:
+            self._queue_text(sev, "AHRS: selftest pass")
+        log.info("self-test %s: %s", self.selftest.state, {r.name: r.reason for r in results})
+
+    def _survey(self, msg: Any, src: int) -> None:
+        """Survey parameters from the autopilot's GPS (mav_ahrs/survey.py): only its own system's."""
+        learner = self.site
+        if not learner.enabled or src != self._system_id:
+            return
+        mtype = msg.get_type()
+        if mtype == "SYSTEM_TIME":
+            learner.system_time(int(msg.time_unix_usec))
+            return
+        if mtype == "GPS_RAW_INT" and msg.fix_type < 3:
+            return
+        site = learner.position(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, mtype, time.time())
+        if site is None:
+            return
+        try:
+            self.estimator.set_site(site.latitude_deg, site.longitude_deg, site.altitude_m, site.decimal_year)
+        except ValueError as e:
+            log.warning("site from %s not used: %s", mtype, e)
+            return
+        self.stats.counters["site_learned"] += 1
+        p = self.estimator.params
+        decl = p.declination_deg
+        if decl is None:  # the same WMM call as set_site's, for the text and the log
+            fm = geomagnetic_field(site.latitude_deg, site.longitude_deg, site.altitude_m, site.decimal_year)
+            decl = fm.declination_deg
+        log.info(
+            "site from %s: lat %.5f lon %.5f alt %.0f m, %.3f: declination %+.2f deg",
+            mtype,
+            site.latitude_deg,
+            site.longitude_deg,
+            site.altitude_m,
+            site.decimal_year,
+            decl,
+        )
+        self._queue_text(
+            6, f"AHRS: site from GPS {site.latitude_deg:.2f} {site.longitude_deg:.2f} decl {decl:+.1f}"
+        )
+
+    def _recording_for_mode(self) -> None:
+        """Factory mode starts the recording (with what power-on held); any other mode refuses or ends it."""
+        rec = self.recorder
+        if rec is None or not rec.active:
+            return
+        if self.modes.mode is Mode.FACTORY and rec.state == "pending":
+            if rec.start():
+                log.info("recording every received frame to %s", rec.path)
+                self._queue_text(6, "AHRS: recording tlog (factory mode)")
+            return
+        if self.modes.mode is Mode.FACTORY:
+            return
+        if rec.state == "pending":
+            rec.refuse(f"{self.modes.mode.label} mode")
+            self.stats.counters["record_refused"] += 1
+            self._lockout_event("record_refused", {"file": rec.path, "reason": rec.reason})
+            self._queue_text(4, f"AHRS: record refused ({self.modes.mode.label} mode)")
+            log.warning("recording to %s refused: factory mode only (mode is %s)", rec.path, rec.reason)
+        else:
+            rec.stop("factory mode left")
+            self._queue_text(4, "AHRS: recording stopped: factory mode left")
+            log.warning("recording to %s stopped: factory mode left (%d frames)", rec.path, rec.records)
+
+    def _record_failed(self) -> None:
+        rec = self.recorder
+        assert rec is not None
+        self._record_failure_reported = True
+        self.stats.counters["record_errors"] += 1
+        self._fault_batch.append(
+            FaultEvent(
+                "record_io_error",
+                int(Severity.ERROR),
+                "occurrence",
+                math.nan,
+                time.time(),
+                1,
+                {"file": rec.path, "reason": rec.reason, "frames": rec.records},
+            )
+        )
+        self._queue_text(3, "AHRS: recording stopped: I/O error")
+
+    def _stop_recording(self) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        rec.stop("shutdown")
+        self.stats.counters["record_frames"] = rec.records
+        if rec.state == "failed" and not self._record_failure_reported:
+            self._record_failed()
+        log.info(
+            "recording %s: %s (%d frames, %d bytes)", rec.path, rec.state, rec.records, rec.bytes_written
+        )
 
     # ------------------------------------------------------------------ commands
     def _on_command(self, msg: Any, link: Link | None) -> None:
@@ -609,6 +834,8 @@ class Service:
         if change is None:
             return
         log.warning("mode -> %s (%s)", change.mode.label, change.reason)
+        if self.recorder is not None:
+            self._recording_for_mode()
         if change.refused:
             self.stats.counters["mode_factory_refused"] += 1
             self._lockout_event("factory_refused", {"reason": change.reason})
@@ -771,6 +998,7 @@ class Service:
         self._text(6, f"AHRS: {name} set, applies at power-on"[:50])
 
 
+SURVEY_MESSAGES = frozenset(("GLOBAL_POSITION_INT", "GPS_RAW_INT", "SYSTEM_TIME"))
 CALIBRATION_COMMANDS = frozenset(
     (
         mavlink2.MAV_CMD_DO_START_MAG_CAL,

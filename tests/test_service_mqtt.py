@@ -253,7 +253,8 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
     health = [m.body for m in sub.on("health")]
     assert len(health) >= 3
     for h in health:
-        assert set(h) == {"t_s", "mode", "flags", "counters", "aid", "faults"}
+        assert set(h) == {"t_s", "mode", "flags", "counters", "aid", "faults", "calibration", "selftest"}
+        assert h["calibration"]["ok"] is False and h["calibration"]["reason"] == "not_configured"
         assert h["faults"] == [] or all(isinstance(f["name"], str) for f in h["faults"])
         assert isinstance(h["mode"], str) and h["mode"]
         for name in h["flags"]:

@@ -246,6 +246,66 @@ class Estimator:
         """Restore a state from :meth:`get_state`; the output continues exactly."""
         self._s = copy.deepcopy(state)
 
+    def set_site(
+        self, latitude_deg: float, longitude_deg: float, altitude_m: float, decimal_year: float
+    ) -> None:
+        """Learn the site after start (e.g. from a GPS fix): WMM declination, earth rate and gravity.
+
+        The declination is the WMM's unless ``params.declination_deg`` is configured (that wins).
+        Aligned, the attitude is turned about the down axis by the declination change: the heading
+        reference moves (magnetic -> true north), so yaw steps by exactly that change and roll and
+        pitch do not move; the NED velocity and the NED blocks of P (position, velocity, attitude) turn
+        with it, so heading innovations are unchanged. The position and its origin shift together to
+        the site. Earth rate (off while the site was unknown) and normal gravity take the site's
+        values at once; the gyro-bias states, which held the earth rate's body projection (<= 15 deg/h)
+        meanwhile, re-learn it through the aids. A field reference measured at alignment is kept; the
+        WMM's fills only what is unknown. SITE_UNKNOWN and HEADING_MAGNETIC clear. The site becomes
+        part of ``params`` (not of :meth:`get_state`). Raises ValueError on an invalid site.
+        """
+        from dataclasses import replace
+
+        p = replace(
+            self.params,
+            latitude_deg=float(latitude_deg),
+            longitude_deg=float(longitude_deg),
+            altitude_m=float(altitude_m),
+            decimal_year=float(decimal_year),
+        )
+        fm = geomagnetic_field(
+            p.latitude_deg or 0.0, p.longitude_deg or 0.0, p.altitude_m or 0.0, p.decimal_year
+        )
+        self.params, self.coeffs = p, Coefficients.from_params(p)
+        s = self._s
+        x = s.nominal
+        lat, lon = math.radians(float(latitude_deg)), math.radians(float(longitude_deg))
+        if s.aligned:
+            x.latitude_rad += lat - s.origin_lat_rad
+            x.longitude_rad += lon - s.origin_lon_rad
+            s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
+        else:
+            x.latitude_rad, x.longitude_rad, x.height_m = lat, lon, float(altitude_m)
+        s.origin_lat_rad, s.origin_lon_rad = lat, lon
+        if s.mag is not None:
+            if s.mag.reference_norm_gauss is None:
+                s.mag.reference_norm_gauss = fm.total_nt * 1e-5
+            if s.mag.reference_inclination_rad is None:
+                s.mag.reference_inclination_rad = math.radians(fm.inclination_deg)
+        decl = math.radians(p.declination_deg if p.declination_deg is not None else fm.declination_deg)
+        turn = math.remainder(decl - s.declination_rad, 2.0 * math.pi)
+        s.declination_rad, s.declination_known = decl, True
+        if s.aligned and turn != 0.0:
+            x.quat_wxyz = quat_normalize(quat_multiply(quat_from_rotvec(0.0, 0.0, turn), x.quat_wxyz))
+            c, sn = math.cos(turn), math.sin(turn)
+            rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+            v = rz @ np.asarray(x.velocity_ned_m_s)
+            x.velocity_ned_m_s = (float(v[0]), float(v[1]), float(v[2]))
+            t = np.eye(ERROR_STATE_SIZE)
+            for block in (POS, VEL, ATT):
+                t[block, block] = rz
+            cov = t @ s.filt.covariance @ t.T
+            s.filt.covariance = 0.5 * (cov + cov.T)
+            s.sigma_cache = None
+
     def reset(self) -> None:
         self._s = self._fresh_state()
 

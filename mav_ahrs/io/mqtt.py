@@ -170,9 +170,13 @@ def health_payload(
     counters: Mapping[str, int],
     mode: str,
     faults: Sequence[Mapping[str, Any]] = (),
+    *,
+    calibration: Mapping[str, Any] | None = None,
+    selftest: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """``health``: service mode, flag names, counters as given, each aid source's gate result, and the
-    built-in test's active faults (``mav_ahrs.bit.BitMonitor.active_summary``)."""
+    """``health``: service mode, flag names, counters as given, each aid source's gate result, the
+    built-in test's active faults (``mav_ahrs.bit.BitMonitor.active_summary``), and when given the
+    calibration in use (``ok``, ``reason``, ...) and the power-on self-test's result."""
     aid: dict[str, Any] = {}
     for name, status in out.aid_status.items():
         aid[str(name)] = {
@@ -188,6 +192,8 @@ def health_payload(
         "counters": {str(k): int(v) for k, v in counters.items()},
         "aid": aid,
         "faults": [json_safe(dict(f)) for f in faults],
+        **({} if calibration is None else {"calibration": json_safe(dict(calibration))}),
+        **({} if selftest is None else {"selftest": json_safe(dict(selftest))}),
     }
 
 
