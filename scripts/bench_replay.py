@@ -70,7 +70,7 @@ def phase_replay(path: str) -> dict[str, float]:
     rows = summary_rows(r, 0.02)
     return {
         "s": time.perf_counter() - t0,
-        "imu": int(r.imu_times_s.size),
+        "imu": r.timing["imu"].count,
         "imu_accepted": r.estimator_counters.get("imu_accepted", 0),
         "rows": len(rows),
         "rss_mb": _rss_mb(),

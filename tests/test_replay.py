@@ -410,7 +410,7 @@ def test_two_process_replay_gives_the_same_result_as_one(tmp_path: Path, name: s
     assert two.estimator_counters == one.estimator_counters
     assert two.notes == one.notes and two.site == one.site and two.verdict == one.verdict
     np.testing.assert_array_equal(two.solution.quat_wxyz, one.solution.quat_wxyz)
-    np.testing.assert_array_equal(two.imu_times_s, one.imu_times_s)
+    assert two.rates == one.rates and two.rates[0].count > 0
     assert [s.name for s in two.references] == [s.name for s in one.references]
     for a, b in zip(two.references, one.references, strict=True):
         np.testing.assert_array_equal(a.values, b.values)
@@ -426,3 +426,32 @@ def test_reader_process_error_reaches_the_caller(tmp_path: Path) -> None:
     # THEN the child's exception is raised here, not a silently empty replay
     with pytest.raises(Exception, match="gone.bin|No such file"):
         list(src)
+
+
+def test_stream_timing_matches_numpy_over_the_whole_stream_in_bounded_memory() -> None:
+    from mav_ahrs.replay import timing as tm
+
+    # GIVEN 300k stamps at a jittery 200 Hz with duplicates, dropouts and a reboot (time going back)
+    rng = np.random.default_rng(3)
+    dt = rng.choice([0.005, 0.005, 0.0049, 0.0051, 0.0, 0.25], size=300_000, p=[0.6, 0.2, 0.08, 0.08, 0.02, 0.02])
+    t = 100.0 + np.cumsum(np.round(dt * 1e6) / 1e6)
+    t[200_000:] -= t[200_000] - 1.0  # reboot
+    # WHEN they are fed one by one
+    st = tm.StreamTiming(0.1, t0_s=float(t[0]))
+    for x in t.tolist():
+        st.add(x)
+    st.finish()
+    # THEN count, median, p99, gaps and the longest interval are numpy's over positive intervals
+    d = np.diff(t)
+    d = d[d > 0]
+    assert st.count == t.size and st.intervals == d.size
+    assert st.percentile_dt_s(50) == pytest.approx(np.median(d), abs=1e-6)
+    assert st.percentile_dt_s(99) == pytest.approx(np.percentile(d, 99), abs=1e-6)
+    assert st.gaps == int((d > 0.1).sum()) and st.gap_time_s == pytest.approx(d[d > 0.1].sum())
+    assert st.max_dt_s == pytest.approx(d.max())
+    # AND the per-second counts are a histogram of the stamps (the reboot's early ones fall before t0)
+    counts, _ = st.per_second()
+    h, _ = np.histogram(t - t[0], np.arange(0.0, counts.size + 1.0))
+    np.testing.assert_array_equal(counts, h)
+    # AND the state is a few tables, not the stamps
+    assert len(st._dt_counts) < 20 and counts.size < 2000

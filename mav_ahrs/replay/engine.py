@@ -45,6 +45,7 @@ from mav_ahrs.io.logs import detect_format
 from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 from mav_ahrs.replay import background
+from mav_ahrs.replay.timing import StreamTiming
 
 MIN_IMU_RATE_HZ = 20.0
 SURVEY_MAX_BYTES = 64 << 20
@@ -97,22 +98,14 @@ class StreamRates:
     gap_time_s: float
 
     @staticmethod
-    def of(name: str, source: str, t: FloatArray, gap_threshold_s: float) -> StreamRates:
-        if t.size < 2:
-            return StreamRates(
-                name, source, int(t.size), math.nan, 0.0, math.nan, math.nan, 0, gap_threshold_s, 0.0
-            )
-        dt = np.diff(t)
-        dt = dt[dt > 0]
-        if dt.size == 0:
-            return StreamRates(
-                name, source, int(t.size), math.nan, 0.0, math.nan, math.nan, 0, gap_threshold_s, 0.0
-            )
-        med = float(np.median(dt))
-        big = dt[dt > gap_threshold_s]
+    def of(name: str, source: str, timing: StreamTiming) -> StreamRates:
+        thr = timing.gap_threshold_s
+        if timing.intervals == 0:
+            return StreamRates(name, source, timing.count, math.nan, 0.0, math.nan, math.nan, 0, thr, 0.0)
+        med = timing.percentile_dt_s(50.0)
         return StreamRates(
-            name, source, int(t.size), med, 1.0 / med, float(np.percentile(dt, 99)), float(dt.max()),
-            int(big.size), gap_threshold_s, float(big.sum()),
+            name, source, timing.count, med, 1.0 / med, timing.percentile_dt_s(99.0), timing.max_dt_s,
+            timing.gaps, thr, timing.gap_time_s,
         )  # fmt: skip
 
 
@@ -182,9 +175,7 @@ class ReplayResult:
     events: list[Event]
     t0_s: float  # first IMU sample time (window origin)
     t_end_s: float
-    imu_times_s: FloatArray
-    mag_times_s: FloatArray
-    baro_times_s: FloatArray
+    timing: dict[str, StreamTiming]  # imu / mag / baro: rates, gaps, per-second counts (bounded)
     notes: list[str] = field(default_factory=list)
     streams: dict[str, str] = field(default_factory=dict)  # imu/mag/baro -> source label
     cpu_s: float = 0.0
@@ -551,16 +542,22 @@ def _replay(
 
     # Sparse verdict from the survey.
     t_imu = np.asarray(sv.imu_times.get(imu_label, []) if imu_label else [], dtype=float)
-    verdict = _verdict(imu_label, t_imu, params, opts.min_imu_rate_hz)
+    dt_imu = np.diff(t_imu)
+    dt_imu = dt_imu[dt_imu > 0]
+    med_imu = float(np.median(dt_imu)) if dt_imu.size else math.inf
+    verdict = _verdict(imu_label, int(t_imu.size), med_imu, params, opts.min_imu_rate_hz)
 
     # Replay pass.
     est = Estimator(params) if verdict.ok else None
     rec = _Recorder(opts.rate_hz)
     refs = _SeriesBuilder()
     events: list[Event] = []
-    imu_t = array("d")  # 8 bytes a sample: memory grows with the log's duration, never its file size
-    mag_t = array("d")
-    baro_t = array("d")
+    # Bounded: per-stream interval tables and per-second bins, never every stamp.
+    imu_t = StreamTiming(params.imu_max_dt_s)
+    mag_t = StreamTiming(1.0)
+    baro_t = StreamTiming(params.baro_timeout_s)
+    t_first_imu: float | None = None
+    t_last_imu = 0.0
     total = max(path.stat().st_size, 1)
     n = 0
     for item in itertools.chain(kept, stream):
@@ -570,7 +567,10 @@ def _replay(
         if isinstance(item, ImuSample):
             if item.source != imu_label:
                 continue
-            imu_t.append(item.t_s)
+            imu_t.add(item.t_s)
+            if t_first_imu is None:
+                t_first_imu = mag_t.t0_s = baro_t.t0_s = imu_t.t0_s = item.t_s
+            t_last_imu = item.t_s
             if est is not None and est.push_imu(
                 item.t_s, item.gyro_rad_s, item.accel_m_s2, item.temperature_c
             ):
@@ -582,13 +582,13 @@ def _replay(
         elif isinstance(item, MagSample):
             if item.source != mag_label:
                 continue
-            mag_t.append(item.t_s)
+            mag_t.add(item.t_s)
             if est is not None:
                 est.push_mag(item.t_s, item.field_gauss)
         elif isinstance(item, BaroSample):
             if item.source != baro_label:
                 continue
-            baro_t.append(item.t_s)
+            baro_t.add(item.t_s)
             if est is not None:
                 est.push_baro(item.t_s, item.pressure_pa, item.temperature_c)
         elif isinstance(item, RefAttitude | RefAltitude):
@@ -601,25 +601,27 @@ def _replay(
         opts.progress(1.0)
 
     references = refs.series() + truth_series
-    if not imu_t and not mag_t and not baro_t and not references:
+    for timing in (imu_t, mag_t, baro_t):
+        timing.finish()
+    if not (imu_t.count or mag_t.count or baro_t.count or references):
         st = source.stats
         raise ValueError(
             f"no usable data: {st.records} records read, {st.skipped} bad, {st.bytes_skipped} of "
             f"{st.bytes_total} bytes garbage, no sensor samples and no references"
         )
-    imu_arr = np.frombuffer(imu_t, dtype=float).copy()
-    mag_arr = np.frombuffer(mag_t, dtype=float).copy()
-    baro_arr = np.frombuffer(baro_t, dtype=float).copy()
     # The verdict again over the whole log (the survey saw only its start).
-    full = _verdict(imu_label, imu_arr, params, opts.min_imu_rate_hz)
+    full = _verdict(
+        imu_label, imu_t.count, imu_t.percentile_dt_s(50.0) if imu_t.intervals else math.inf, params,
+        opts.min_imu_rate_hz,
+    )  # fmt: skip
     if verdict.ok and not full.ok:
         notes.append(f"over the whole log: {full.reason}")
     elif not verdict.ok:
         verdict = full if not full.ok else verdict
     rates = [
-        StreamRates.of("imu", imu_label or "-", imu_arr, params.imu_max_dt_s),
-        StreamRates.of("mag", mag_label or "-", mag_arr, 1.0),
-        StreamRates.of("baro", baro_label or "-", baro_arr, params.baro_timeout_s),
+        StreamRates.of("imu", imu_label or "-", imu_t),
+        StreamRates.of("mag", mag_label or "-", mag_t),
+        StreamRates.of("baro", baro_label or "-", baro_t),
     ]
     if fmt == "bin" and getattr(source, "params", {}).get("BARO_PRIMARY") and opts.baro is None:
         notes.append(
@@ -641,8 +643,8 @@ def _replay(
         )
     if getattr(source, "units_checked", None):
         notes.append("units: " + ", ".join(f"{k} {v}" for k, v in source.units_checked.items()))
-    t0 = float(imu_arr[0]) if imu_arr.size else 0.0
-    t_end = float(imu_arr[-1]) if imu_arr.size else 0.0
+    t0 = t_first_imu if t_first_imu is not None else 0.0
+    t_end = t_last_imu
     if rec.decimations:
         notes.append(
             f"long log: the kept solution was thinned {rec.decimations}x to bound memory; "
@@ -664,20 +666,18 @@ def _replay(
         events=events,
         t0_s=t0,
         t_end_s=t_end,
-        imu_times_s=imu_arr,
-        mag_times_s=mag_arr,
-        baro_times_s=baro_arr,
+        timing={"imu": imu_t, "mag": mag_t, "baro": baro_t},
         notes=notes,
         streams={"imu": imu_label or "-", "mag": mag_label or "-", "baro": baro_label or "-"},
     )
 
 
-def _verdict(label: str | None, t: FloatArray, params: EstimatorParams, min_rate_hz: float) -> Verdict:
-    if label is None or t.size < 10:
+def _verdict(
+    label: str | None, count: int, med: float, params: EstimatorParams, min_rate_hz: float
+) -> Verdict:
+    """``med``: the IMU stream's median interval (inf: none)."""
+    if label is None or count < 10:
         return Verdict(False, "no IMU stream in the log: nothing to propagate", label or "-", 0.0, math.nan)
-    dt = np.diff(t)
-    dt = dt[dt > 0]
-    med = float(np.median(dt)) if dt.size else math.inf
     rate = 1.0 / med if med > 0 else 0.0
     if med > params.imu_max_dt_s or rate < min_rate_hz:
         reason = (

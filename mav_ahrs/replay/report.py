@@ -306,31 +306,23 @@ def write_plots(
     plt.close(fig)
     written.append("flags.png")
 
-    # 5. input rates (1-s bins) and gaps.
+    # 5. input rates (1-s bins) and gaps: the longest interval in each second.
     fig, axes = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
-    end = max(result.t_end_s - t0, 1.0)
-    bins = np.arange(0.0, math.ceil(end) + 1.0, 1.0)
-    for t, name, color in (
-        (result.imu_times_s, "imu", "tab:blue"),
-        (result.mag_times_s, "mag", "tab:green"),
-        (result.baro_times_s, "baro", "tab:red"),
-    ):
-        if t.size == 0:
+    for name, color in (("imu", "tab:blue"), ("mag", "tab:green"), ("baro", "tab:red")):
+        timing = result.timing.get(name)
+        if timing is None or timing.count == 0 or timing.t0_s is None:
             continue
-        h, _ = np.histogram(t - t0, bins)
-        axes[0].step(
-            bins[:-1],
-            h,
-            where="post",
-            color=color,
-            label=f"{name} ({next(r.source for r in result.rates if r.name == name)})",
-        )
-        if t.size > 1:
-            axes[1].semilogy(t[1:] - t0, np.diff(t), ".", ms=1.5, color=color, label=name)
+        counts, longest = timing.per_second()
+        secs = np.arange(counts.size) + (timing.t0_s - t0)
+        source = next(r.source for r in result.rates if r.name == name)
+        axes[0].step(secs, counts, where="post", color=color, label=f"{name} ({source})")
+        has = np.isfinite(longest)
+        if has.any():
+            axes[1].semilogy(secs[has], longest[has], ".", ms=2.0, color=color, label=name)
     if result.params is not None:
         axes[1].axhline(result.params.imu_max_dt_s, color="k", ls="--", lw=0.8, label="imu_max_dt_s")
     axes[0].set_ylabel("samples per s")
-    axes[1].set_ylabel("interval [s]")
+    axes[1].set_ylabel("longest interval [s]")
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
