@@ -132,6 +132,8 @@ class MagCalLink:
         ):
             c["magcal_accept_refused"] += 1
             self._text(SEV_WARNING, f"Mag({COMPASS_ID}) accept refused: no successful fit")
+            if s is not None and mask & (1 << COMPASS_ID) and not s.status.running:
+                self.session = None  # as ArduPilot: an accepted failure stops the reports
             return int(mavlink2.MAV_RESULT_FAILED)
         if not self.saved and not self._save(result):
             c["magcal_accept_refused"] += 1

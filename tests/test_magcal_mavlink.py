@@ -338,6 +338,11 @@ def test_service_no_compass_data_fails_and_is_logged(tmp_path: Path) -> None:
     assert "Mag(0) cal failed: no compass data" in _texts(capture)
     assert service.stats.counters["magcal_failed"] == 1
     assert any(e.name == "magcal_failed" for e in service.take_fault_batch())
+    # an ACCEPT of the failure (MAVProxy sends one on every report) is FAILED and stops the reports
+    assert _command(service, capture, _signer(KEY), ACCEPT) == mavlink2.MAV_RESULT_FAILED
+    for k in range(1, 5):
+        service.magcal.tick(time.monotonic() + 10.0 + k)
+    assert len(capture.of_type("MAG_CAL_REPORT")) == 1 and service.magcal.session is None
 
 
 def test_service_accept_without_calibration_file_is_refused(tmp_path: Path) -> None:
