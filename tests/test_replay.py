@@ -433,7 +433,8 @@ def test_stream_timing_matches_numpy_over_the_whole_stream_in_bounded_memory() -
 
     # GIVEN 300k stamps at a jittery 200 Hz with duplicates, dropouts and a reboot (time going back)
     rng = np.random.default_rng(3)
-    dt = rng.choice([0.005, 0.005, 0.0049, 0.0051, 0.0, 0.25], size=300_000, p=[0.6, 0.2, 0.08, 0.08, 0.02, 0.02])
+    steps = [0.005, 0.005, 0.0049, 0.0051, 0.0, 0.25]
+    dt = rng.choice(steps, size=300_000, p=[0.6, 0.2, 0.08, 0.08, 0.02, 0.02])
     t = 100.0 + np.cumsum(np.round(dt * 1e6) / 1e6)
     t[200_000:] -= t[200_000] - 1.0  # reboot
     # WHEN they are fed one by one
