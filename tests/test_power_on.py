@@ -212,6 +212,28 @@ def test_calibration_is_applied_to_gyro_accel_and_mag(tmp_path: Path) -> None:
     assert calibrated.bit.faults["gyro_saturation"].count == 1
 
 
+def test_the_fast_per_sample_correction_is_the_correctors_own() -> None:
+    from mav_ahrs.calibration import Corrector, ThermalBiasModel
+    from mav_ahrs.calibration.status import corrected_imu, corrected_mag
+
+    rng = np.random.default_rng(5)
+    c = Corrector(
+        mag=MagCalibration(rng.normal(size=3) * 0.1, np.eye(3) + 0.05 * np.diag(rng.normal(size=3))),
+        accel=AccelCalibration(rng.normal(size=3) * 0.1, np.eye(3) + rng.normal(size=(3, 3)) * 0.01),
+        accel_cal_temperature_c=25.0,
+        gyro_thermal=ThermalBiasModel(rng.normal(size=(3, 3)) * 1e-3, 40.0, 20.0, 60.0),
+        accel_thermal=ThermalBiasModel(rng.normal(size=(3, 3)) * 1e-2, 40.0, 20.0, 60.0),
+    )
+    for temperature in (*rng.uniform(0.0, 80.0, 30), None):  # inside, outside the range, none
+        tc = None if temperature is None else float(temperature)
+        s = ImuSample(0.0, tuple(rng.normal(size=3)), tuple(rng.normal(size=3) * 9.0), tc)  # type: ignore[arg-type]
+        g, a = corrected_imu(c, s)
+        assert np.allclose(g, c.correct_gyro(np.array(s.gyro_rad_s), tc), rtol=0, atol=1e-12)
+        assert np.allclose(a, c.correct_accel(np.array(s.accel_m_s2), tc), rtol=0, atol=1e-12)
+        m = MagSample(0.0, tuple(rng.normal(size=3) * 0.5))  # type: ignore[arg-type]
+        assert np.allclose(corrected_mag(c, m), c.correct_mag(np.array(m.field_gauss)), rtol=0, atol=1e-12)
+
+
 # --------------------------------------------------------------------------------------------------
 # 2. uncalibrated and refused calibration: visible on every output
 
