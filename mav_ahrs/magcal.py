@@ -23,6 +23,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
+from mav_ahrs import mavparams
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.magcal_session import (
     MagCalOptions,
@@ -196,9 +197,9 @@ class MagCalLink:
             return self._save_failed(f"calibration file refused ({err.reason})", str(err))
         path = Path(cfg.calibration_file)
         # The store's newest content: pending CAL_* parameter writes stay in it (and stay pending).
-        pending: CalibrationRecord | None = getattr(svc, "pending_calibration", None)
+        pending: CalibrationRecord | None = svc.pending_calibration
         base: CalibrationRecord | None = pending or svc.calibration
-        sensor_id = base.sensor_id if base is not None else (cfg.sensor_id or "unknown")
+        sensor_id = base.sensor_id if base is not None else (cfg.sensor_id or mavparams.DEFAULT_SENSOR_ID)
         date = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         record = mag_record(base, result, sensor_id, date)
         try:
