@@ -260,3 +260,21 @@ def test_horizontal_constraint_keeps_covariance_bounded() -> None:
     assert variances[True][3] < 30.0  # velocity variance (m/s)^2
     assert variances[True][0] < 1e6  # position variance m^2
     assert variances[False][0] > 100 * variances[True][0]
+
+
+def test_aid_status_snapshot_copies_every_field() -> None:
+    import dataclasses
+
+    from mav_ahrs.core.kalman import AidStatus
+
+    # GIVEN a status with every field away from its default
+    values = {"name": "x", "innovation": (1.0,), "innovation_variance": (2.0,), "test_ratio": 0.5,
+              "fused": True, "rejected": True, "reject_reason": "r", "time_last_fused_s": 3.0,
+              "fused_count": 4, "rejected_count": 5, "active": True}  # fmt: skip
+    assert set(values) == {f.name for f in dataclasses.fields(AidStatus)}  # a new field must be added here
+    status = AidStatus(**values)
+    # WHEN it is snapshot, THEN the copy is equal and separate
+    snap = status.snapshot()
+    assert dataclasses.asdict(snap) == values and snap is not status
+    status.fused_count += 1
+    assert snap.fused_count == 4

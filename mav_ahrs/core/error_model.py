@@ -25,7 +25,7 @@ import numpy as np
 
 from mav_ahrs.core.earth import EARTH_RATE_RAD_S, LocalEarth
 from mav_ahrs.core.params import Coefficients, EstimatorParams
-from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_dcm, skew
+from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_dcm
 from mav_ahrs.core.state import (
     ACCEL_BIAS,
     ATT,
@@ -39,12 +39,18 @@ from mav_ahrs.core.state import (
 
 _I3 = np.eye(3)
 _BIAS_DIAG = np.arange(3)
+_F_TEMPLATE = np.zeros((ERROR_STATE_SIZE, ERROR_STATE_SIZE))
+_F_TEMPLATE[POS, VEL] = _I3
 
 
 def error_dynamics(
     x: NominalState, earth: LocalEarth, specific_force_ned: Vec3, coeffs: Coefficients
 ) -> FloatArray:
-    """Continuous-time F (18 x 18) at the nominal state."""
+    """Continuous-time F (18 x 18) at the nominal state.
+
+    Written out element by element (the products of the skew matrices with the sparse rate
+    Jacobians below): numpy on 3 x 3 blocks is overhead-bound, and this runs at the filter rate.
+    """
     lat = x.latitude_rad
     h = x.height_m
     vn, ve, vd = x.velocity_ned_m_s
@@ -52,43 +58,76 @@ def error_dynamics(
     rn_h = earth.transverse_radius_m + h
     tan_lat = earth.tan_latitude
     sec2_lat = 1.0 + tan_lat * tan_lat
-    c_bn = quat_to_dcm(x.quat_wxyz)
-    v = np.array([vn, ve, vd])
-    w_ie = np.array(earth.earth_rate_ned)
-    w_en = np.array([ve / rn_h, -vn / rm_h, -ve * tan_lat / rn_h])
-
-    # d w_ie / d dr and d w_en / d dr: columns are (dN, dE, dD); dN = (R_M + h) dlat, dD = -dh.
+    wie_n, wie_e, wie_d = earth.earth_rate_ned
+    wen_n, wen_e, wen_d = ve / rn_h, -vn / rm_h, -ve * tan_lat / rn_h
     omega = EARTH_RATE_RAD_S if coeffs.earth_rate_enabled else 0.0
-    d_wie_dr = np.zeros((3, 3))
-    d_wie_dr[:, 0] = np.array([-omega * math.sin(lat), 0.0, -omega * math.cos(lat)]) / rm_h
-    d_wen_dr = np.zeros((3, 3))
-    d_wen_dr[2, 0] = -ve * sec2_lat / (rn_h * rm_h)
-    d_wen_dr[:, 2] = [ve / rn_h**2, -vn / rm_h**2, -ve * tan_lat / rn_h**2]
-    # d w_en / d dv.
-    d_wen_dv = np.array([[0.0, 1.0 / rn_h, 0.0], [-1.0 / rm_h, 0.0, 0.0], [0.0, -tan_lat / rn_h, 0.0]])
 
-    f = np.zeros((ERROR_STATE_SIZE, ERROR_STATE_SIZE))
-    # Position (NED metres, from the curvilinear lat/lon/h rates).
-    f_rr = f[POS, POS]
-    f_rr[0, 0] = -vd / rm_h
-    f_rr[0, 2] = vn / rm_h
-    f_rr[1, 0] = ve * tan_lat / rm_h
-    f_rr[1, 1] = -vd / rn_h - vn * tan_lat / rm_h
-    f_rr[1, 2] = ve / rn_h
-    f[POS, VEL] = _I3
+    # d w_ie / d dr (columns dN, dE, dD; dN = (R_M + h) dlat, dD = -dh): only the dN column.
+    ie_n0 = -omega * math.sin(lat) / rm_h
+    ie_d0 = -omega * math.cos(lat) / rm_h
+    # d w_en / d dr: (D, N) and the dD column.
+    en_d0 = -ve * sec2_lat / (rn_h * rm_h)
+    en_n2, en_e2, en_d2 = ve / rn_h**2, -vn / rm_h**2, -ve * tan_lat / rn_h**2
+    # d w_en / d dv = [[0, 1/rn_h, 0], [-1/rm_h, 0, 0], [0, -tan/rn_h, 0]].
+    inv_rm, inv_rn, tan_rn = 1.0 / rm_h, 1.0 / rn_h, tan_lat / rn_h
 
-    v_cross = skew(v)
-    f[VEL, POS] = v_cross @ (2.0 * d_wie_dr + d_wen_dr)
-    f[VEL.start + 2, POS.start + 2] += -earth.gravity_height_gradient
-    f[VEL, VEL] = -skew(2.0 * w_ie + w_en) + v_cross @ d_wen_dv
-    f[VEL, ATT] = -skew(specific_force_ned)
+    f = _F_TEMPLATE.copy()
+    p, v, a = POS.start, VEL.start, ATT.start
+    # Position (NED metres, from the curvilinear lat/lon/h rates); f[POS, VEL] = I is in the template.
+    f[p, p] = -vd / rm_h
+    f[p, p + 2] = vn / rm_h
+    f[p + 1, p] = ve * tan_lat / rm_h
+    f[p + 1, p + 1] = -vd / rn_h - vn * tan_lat / rm_h
+    f[p + 1, p + 2] = ve / rn_h
+
+    # [v x] (2 dw_ie/dr + dw_en/dr), with M = 2 dw_ie/dr + dw_en/dr (columns 0 and 2 only).
+    m00, m20 = 2.0 * ie_n0, 2.0 * ie_d0 + en_d0
+    f[v, p] = ve * m20
+    f[v + 1, p] = vd * m00 - vn * m20
+    f[v + 2, p] = -ve * m00
+    f[v, p + 2] = -vd * en_e2 + ve * en_d2
+    f[v + 1, p + 2] = vd * en_n2 - vn * en_d2
+    f[v + 2, p + 2] = -ve * en_n2 + vn * en_e2 - earth.gravity_height_gradient
+    # -[(2 w_ie + w_en) x] + [v x] dw_en/dv.
+    wx, wy, wz = 2.0 * wie_n + wen_n, 2.0 * wie_e + wen_e, 2.0 * wie_d + wen_d
+    f[v, v] = vd * inv_rm
+    f[v, v + 1] = wz - ve * tan_rn
+    f[v, v + 2] = -wy
+    f[v + 1, v] = -wz
+    f[v + 1, v + 1] = (vd + vn * tan_lat) * inv_rn
+    f[v + 1, v + 2] = wx
+    f[v + 2, v] = wy - vn * inv_rm
+    f[v + 2, v + 1] = -wx - ve * inv_rn
+    # -[f^n x].
+    fn, fe, fd = specific_force_ned
+    f[v, a + 1] = fd
+    f[v, a + 2] = -fe
+    f[v + 1, a] = -fd
+    f[v + 1, a + 2] = fn
+    f[v + 2, a] = fe
+    f[v + 2, a + 1] = -fn
+
+    # Attitude: -(dw_ie/dr + dw_en/dr), -dw_en/dv, -[w_in x].
+    f[a, p] = -ie_n0
+    f[a + 2, p] = -ie_d0 - en_d0
+    f[a, p + 2] = -en_n2
+    f[a + 1, p + 2] = -en_e2
+    f[a + 2, p + 2] = -en_d2
+    f[a, v + 1] = -inv_rn
+    f[a + 1, v] = inv_rm
+    f[a + 2, v + 1] = tan_rn
+    ix, iy, iz = wie_n + wen_n, wie_e + wen_e, wie_d + wen_d
+    f[a, a + 1] = iz
+    f[a, a + 2] = -iy
+    f[a + 1, a] = -iz
+    f[a + 1, a + 2] = ix
+    f[a + 2, a] = iy
+    f[a + 2, a + 1] = -ix
+
+    # -C_b^n into the velocity (accel bias) and attitude (gyro bias) rows.
+    c_bn = quat_to_dcm(x.quat_wxyz)
     f[VEL, ACCEL_BIAS] = -c_bn
-
-    f[ATT, POS] = -(d_wie_dr + d_wen_dr)
-    f[ATT, VEL] = -d_wen_dv
-    f[ATT, ATT] = -skew(w_ie + w_en)
     f[ATT, GYRO_BIAS] = -c_bn
-
     idx = _BIAS_DIAG
     f[GYRO_BIAS.start + idx, GYRO_BIAS.start + idx] = -np.asarray(coeffs.gyro_bias_inv_tau)
     f[ACCEL_BIAS.start + idx, ACCEL_BIAS.start + idx] = -np.asarray(coeffs.accel_bias_inv_tau)

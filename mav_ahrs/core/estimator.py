@@ -717,7 +717,8 @@ class Estimator:
         """Keep P symmetric positive definite; rebuild the diagonal if it is not (flagged)."""
         cov = self._s.filt.covariance
         diag = np.diag(cov)
-        if np.all(np.isfinite(cov)) and np.all(diag > 0.0):
+        # One reduction each: a NaN or inf anywhere makes the sum non-finite.
+        if math.isfinite(float(cov.sum())) and float(diag.min()) > 0.0:
             return
         self._s.counters["covariance_resets"] += 1
         self._s.covariance_reset_s = t
@@ -831,7 +832,7 @@ class Estimator:
         s = self._s
         step = s.counters["filter_steps"]
         if s.aid_status_cache is None or s.aid_status_cache_step != step:
-            s.aid_status_cache = {k: copy.copy(v) for k, v in s.status.items()}
+            s.aid_status_cache = {k: v.snapshot() for k, v in s.status.items()}
             s.aid_status_cache_step = step
         return dict(s.aid_status_cache)
 

@@ -32,6 +32,14 @@ class AidStatus:
     active: bool = False
     """Control has started this source (data present and usable)."""
 
+    def snapshot(self) -> AidStatus:
+        """A copy (every field is immutable), field by field: copy.copy is several times slower."""
+        return AidStatus(
+            self.name, self.innovation, self.innovation_variance, self.test_ratio, self.fused,
+            self.rejected, self.reject_reason, self.time_last_fused_s, self.fused_count,
+            self.rejected_count, self.active,
+        )  # fmt: skip
+
 
 @dataclass(slots=True)
 class Observation:
