@@ -9,7 +9,8 @@ Each pass runs in its own process, so its peak RSS (ru_maxrss) is its own:
 
 * ``pymavlink decode-only``: ``mavutil.mavlink_connection(tlog).recv_msg()`` until the end, nothing else;
 * ``mav-ahrs reader``: our streaming reader alone (records decoded, nothing fused);
-* ``replay``: ``mav-ahrs replay`` without plots: survey, Ingest, Estimator, solution at 50 Hz, summary.
+* ``replay``: ``mav-ahrs replay`` without plots: survey, Ingest, Estimator, solution at 50 Hz, summary
+  (decoding in its background reader process when there are two cores: its peak RSS is printed too).
 
 Printed: IMU samples per second for each and the ratio replay / decode-only (issue target >= 0.8).
 """
@@ -74,6 +75,8 @@ def phase_replay(path: str) -> dict[str, float]:
         "imu_accepted": r.estimator_counters.get("imu_accepted", 0),
         "rows": len(rows),
         "rss_mb": _rss_mb(),
+        # The background reader process: its own peak (the two add up at worst).
+        "reader_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
         "cpu_s": r.cpu_s,
     }
 
@@ -139,9 +142,10 @@ def bench(path: Path, with_decode: bool = True) -> None:
         if name not in res:
             continue
         r = res[name]
+        reader = f" + reader process {r['reader_rss_mb']:.0f} MB" if r.get("reader_rss_mb") else ""
         print(
             f"  {label:24s} {r['s']:8.1f} s  {imu / r['s']:9.0f} IMU samples/s  "
-            f"peak RSS {r['rss_mb']:7.0f} MB"
+            f"peak RSS {r['rss_mb']:7.0f} MB{reader}"
         )
     if with_decode:
         ratio = res["decode"]["s"] / res["replay"]["s"]
