@@ -75,7 +75,8 @@ class _Stream:
 
 
 class SelfTest:
-    """Collects samples while ``collecting``; :meth:`poll` returns the results once, at the deadline."""
+    """Collects samples while ``collecting`` (from :meth:`start`); :meth:`poll` returns the results once,
+    at the deadline."""
 
     def __init__(
         self, cfg: SelftestConfig, limits: BitLimits, clock: Callable[[], float] = time.monotonic
@@ -83,7 +84,7 @@ class SelfTest:
         self.cfg = cfg
         self.lim = limits
         self.clock = clock
-        self.collecting = cfg.enabled
+        self.collecting = False  # from start(): a Service used in-process (tests, tools) pays nothing
         self.state = "pending" if cfg.enabled else "disabled"  # -> "pass" | "fail"
         self.results: list[ItemResult] = []
         self._started: float | None = None
@@ -94,8 +95,9 @@ class SelfTest:
         self._mag_min2, self._mag_max2 = limits.mag_min_gauss**2, limits.mag_max_gauss**2
 
     def start(self, now: float | None = None) -> None:
-        if self._started is None:
+        if self._started is None and self.cfg.enabled:
             self._started = self.clock() if now is None else now
+            self.collecting = True
 
     @property
     def deadline(self) -> float | None:
