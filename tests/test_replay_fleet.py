@@ -34,7 +34,10 @@ def test_jobs_and_dask_give_the_same_fleet_table(tmp_path: Path, fleet: list[str
     distributed = pytest.importorskip("distributed")
     settings = Settings(plots=False)
     # WHEN the fleet runs on 2 local processes
-    rows_jobs = run_fleet(fleet, tmp_path / "jobs", settings, jobs=2)
+    progress: list[tuple[int, int, str]] = []
+    rows_jobs = run_fleet(
+        fleet, tmp_path / "jobs", settings, jobs=2, on_done=lambda i, n, r: progress.append((i, n, r.log))
+    )
     csv_jobs, html_jobs = write_fleet(rows_jobs, tmp_path / "jobs")
     # AND on a Dask LocalCluster of 2 worker processes (loopback only)
     with distributed.LocalCluster(
@@ -42,7 +45,11 @@ def test_jobs_and_dask_give_the_same_fleet_table(tmp_path: Path, fleet: list[str
     ) as cluster:
         rows_dask = run_fleet(fleet, tmp_path / "dask", settings, dask=cluster.scheduler_address)
     csv_dask, _ = write_fleet(rows_dask, tmp_path / "dask")
-    # THEN both give the same table, a row per log
+    # THEN both give the same table, a row per log, in the order given
+    assert [r.log for r in rows_jobs] == [r.log for r in rows_dask] == list(fleet)
+    # AND progress was reported once per log as each finished
+    assert [(i, n) for i, n, _ in progress] == [(k + 1, len(fleet)) for k in range(len(fleet))]
+    assert sorted(log for *_, log in progress) == sorted(fleet)
     a, b = _table(csv_jobs), _table(csv_dask)
     assert len(a) == len(fleet)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "log"} for r in rows]  # noqa: E731

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from mav_ahrs.replay.fleet import Settings, format_fleet, replay_to_dir, run_fleet, write_fleet
+from mav_ahrs.replay.fleet import LogSummary, Settings, format_fleet, replay_to_dir, run_fleet, write_fleet
 
 
 def _window(text: str) -> tuple[float, float]:
@@ -81,6 +81,11 @@ def _progress(name: str) -> object:
     return show
 
 
+def _fleet_progress(done: int, total: int, row: LogSummary) -> None:
+    status = row.error if row.status == "error" else row.status
+    print(f"[{done}/{total}] {Path(row.log).name}: {status}", file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     settings = Settings(
@@ -103,7 +108,10 @@ def main(argv: list[str] | None = None) -> int:
 
         rows = [replay_to_dir(paths[0], out_dirs(paths, args.out)[0], settings, show)]  # type: ignore[arg-type]
     else:
-        rows = run_fleet(paths, args.out, settings, jobs=args.jobs, dask=args.dask)
+        rows = run_fleet(
+            paths, args.out, settings, jobs=args.jobs, dask=args.dask,
+            on_done=None if args.quiet else _fleet_progress,
+        )  # fmt: skip
     failed = 0
     for r in rows:
         if r.status == "error":

@@ -8,11 +8,13 @@ its error, so one bad log never sinks a batch.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import html
 import math
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import as_completed as as_completed_futures
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,11 +46,14 @@ class Settings:
     plots: bool = True
     tlog_out: bool = False
     """Also write ``with_estimate.tlog``: the original stream plus our messages (see tlog_out.py)."""
+    background: bool | None = None
+    """Decode in a second process (ReplayOptions.background); a fleet's parallel jobs set it False."""
 
     def options(self, progress: Callable[[float], None] | None = None) -> ReplayOptions:
         return ReplayOptions(
             rate_hz=self.rate_hz, min_imu_rate_hz=self.min_imu_rate_hz, imu=self.imu, mag=self.mag,
             baro=self.baro, window_s=self.window_s, overrides=self.overrides, progress=progress,
+            background=self.background,
         )  # fmt: skip
 
     @property
@@ -164,20 +169,44 @@ def run_fleet(
     jobs: int = 1,
     dask: str | None = None,
     cluster: Any = None,
+    on_done: Callable[[int, int, LogSummary], None] | None = None,
 ) -> list[LogSummary]:
-    """Replay every log: in-process (jobs 1), on ``jobs`` processes, or on a Dask scheduler address."""
-    dirs = out_dirs(paths, out)
-    if dask is not None or cluster is not None:
-        from distributed import Client  # type: ignore[import-untyped, unused-ignore]
+    """Replay every log: in-process (jobs 1), on ``jobs`` processes, or on a Dask scheduler address.
 
+    ``on_done(done, total, row)`` is called as each log finishes (in completion order); the rows
+    come back in the order of ``paths``.
+    """
+    dirs = out_dirs(paths, out)
+    rows: dict[int, LogSummary] = {}
+
+    def finished(i: int, row: LogSummary) -> None:
+        rows[i] = row
+        if on_done is not None:
+            on_done(len(rows), len(paths), row)
+
+    if dask is not None or cluster is not None:
+        from distributed import Client, as_completed  # type: ignore[import-untyped, unused-ignore]
+
+        # One log per worker core already: no second reader process inside a worker.
+        settings = dataclasses.replace(settings, background=False)
         with Client(cluster if cluster is not None else dask) as client:  # type: ignore[no-untyped-call]
             futures = client.map(replay_to_dir, list(paths), dirs, [settings] * len(paths), pure=False)
-            results: list[LogSummary] = client.gather(futures)
-        return results
-    if jobs > 1 and len(paths) > 1:
+            index = {f.key: i for i, f in enumerate(futures)}
+            for future in as_completed(futures):
+                finished(index[future.key], future.result())
+    elif jobs > 1 and len(paths) > 1:
+        settings = dataclasses.replace(settings, background=False)
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            return list(pool.map(replay_to_dir, paths, dirs, [settings] * len(paths)))
-    return [replay_to_dir(p, d, settings) for p, d in zip(paths, dirs, strict=True)]
+            pending = {
+                pool.submit(replay_to_dir, p, d, settings): i
+                for i, (p, d) in enumerate(zip(paths, dirs, strict=True))
+            }
+            for future in as_completed_futures(pending):
+                finished(pending[future], future.result())
+    else:
+        for i, (p, d) in enumerate(zip(paths, dirs, strict=True)):
+            finished(i, replay_to_dir(p, d, settings))
+    return [rows[i] for i in range(len(paths))]
 
 
 def _cell(v: Any) -> str:
