@@ -27,6 +27,7 @@ from mav_ahrs.bit import BitLimits
 from mav_ahrs.calibration import AccelCalibration, CalibrationRecord, MagCalibration
 from mav_ahrs.calibration.store import save_calibration
 from mav_ahrs.config import SelftestConfig, load_config
+from mav_ahrs.core.aid_sources.mag_heading import tilt_compensated_heading
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.wmm import geomagnetic_field
 from mav_ahrs.faultlog import FaultLog
@@ -210,6 +211,43 @@ def test_calibration_is_applied_to_gyro_accel_and_mag(tmp_path: Path) -> None:
     fs = calibrated.bit.limits.gyro_full_scale_rad_s
     calibrated.push_sample(ImuSample(4.0, (fs, 0.0, 0.0), accel))
     assert calibrated.bit.faults["gyro_saturation"].count == 1
+
+
+def test_mav_ahrs_run_applies_the_compass_calibration(
+    tmp_path: Path, start_service: Callable[..., Any]
+) -> None:
+    # GIVEN a calibration file with a hard iron of 0.05 G on x (the SITL compass has none: the
+    # "corrected" field is off by it, so the heading must move by a predictable angle)
+    h = np.array([0.05, 0.0, 0.0])
+    cal = tmp_path / "cal.json"
+    save_calibration(cal, _record(mag=MagCalibration(h, np.eye(3))))
+    run = simulate("maneuver", seed=3, duration_s=12.0)
+    still = run.mag.t_s < 10.0  # still on the ground
+    u = run.mag.field_gauss[still].mean(axis=0)
+    roll, pitch, _ = run.truth.euler_rad[run.truth.t_s < 10.0].mean(axis=0)
+    shift = tilt_compensated_heading(tuple(u - h), roll, pitch) - tilt_compensated_heading(
+        tuple(u), roll, pitch
+    )
+    shift = math.remainder(shift, 2 * math.pi)
+    assert abs(math.degrees(shift)) > 8.0
+
+    def yaw_error(*args: str) -> float:
+        _, gcs, _ = _run_e2e(start_service, tmp_path, *args)
+        errors = []
+        for m in gcs.of("ATTITUDE"):
+            t = m.time_boot_ms * 1e-3
+            if 4.0 < t < 11.0:
+                truth = float(np.interp(t, run.truth.t_s, np.unwrap(run.truth.euler_rad[:, 2])))
+                errors.append(math.remainder(m.yaw - truth, 2 * math.pi))
+        assert len(errors) > 100
+        return float(np.median(errors))
+
+    # WHEN mav-ahrs run applies it to the SITL feed, and runs without it
+    calibrated, uncalibrated = yaw_error("--calibration", str(cal)), yaw_error()
+    # THEN the yaw moves by that angle
+    assert abs(math.degrees(uncalibrated)) < 3.0
+    moved = math.degrees(calibrated - uncalibrated)
+    assert moved == pytest.approx(math.degrees(shift), abs=0.5), (moved, math.degrees(shift))
 
 
 def test_the_fast_per_sample_correction_is_the_correctors_own() -> None:
