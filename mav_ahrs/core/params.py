@@ -67,11 +67,12 @@ class EstimatorParams:
     """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
 
     # --- Multi-rate -------------------------------------------------------------------------
-    filter_rate_hz: float = 25.0
+    filter_rate_hz: float = 12.5
     """Covariance propagation and measurement-update rate. The nominal state propagates on
     every IMU sample. The paper's multi-rate design: acquisition fastest, outputs (50 Hz) in between,
-    Kalman updates slowest. On SITL 25 Hz scores as 50 Hz did (maneuver roll/pitch 0.32 deg, heading
-    1.38 deg; magdisturb max 2.0 deg) for 2/3 of the CPU; 10 Hz starts to cost accuracy."""
+    Kalman updates slowest. On SITL 12.5 Hz scores as 50 Hz does (maneuver roll/pitch 0.32 deg,
+    heading 1.41 vs 1.38 deg, altitude 0.48 m; worst 2-sigma consistency 0.95 vs 0.97) and on the real
+    logs within 0.05 deg of it, for a quarter of the covariance work; at 10 Hz accuracy starts to go."""
 
     # --- Power-on alignment -----------------------------------------------------------------
     alignment_duration_s: float = 2.0
