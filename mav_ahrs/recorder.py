@@ -111,7 +111,7 @@ class TlogRecorder:
         try:
             self._fh.write(self._buf)
             self._fh.flush()  # to the OS: a crash of ours loses nothing already flushed
-        except OSError as e:
+        except (OSError, ValueError) as e:  # ValueError: the file was closed under us
             self._buf.clear()
             self._fail(f"write failed: {e.strerror or e}")
             return

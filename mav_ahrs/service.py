@@ -626,9 +626,13 @@ class Service:
 
     def power_on_tick(self) -> None:
         """The self-test verdict when due, and the recording's flush (from the bit task, 5 Hz)."""
-        results = self.selftest.poll(self._selftest_calibration(), self._selftest_faultlog())
-        if results is not None:
-            self._report_selftest(results)
+        try:
+            results = self.selftest.poll(self._selftest_calibration(), self._selftest_faultlog())
+            if results is not None:
+                self._report_selftest(results)
+        except Exception:  # the self-test must never take the service down
+            self.stats.counters["internal_errors"] += 1
+            log.exception("self-test")
         rec = self.recorder
         if rec is not None:
             rec.tick()
