@@ -179,9 +179,6 @@ class EstimatorState:
     last_constraint_s: float = -math.inf
     sigma_cache: tuple[float, float, float] | None = None
     sigma_cache_step: int = -1
-    # Aid records change only in a filter step: one copy per step serves every output until the next.
-    aid_status_cache: dict[str, AidStatus] | None = None
-    aid_status_cache_step: int = -1
     last_baro_s: float | None = None
     earth: earth_model.LocalEarth | None = None
     origin_lat_rad: float = 0.0
@@ -829,12 +826,7 @@ class Estimator:
         )
 
     def _aid_status_copy(self) -> dict[str, AidStatus]:
-        s = self._s
-        step = s.counters["filter_steps"]
-        if s.aid_status_cache is None or s.aid_status_cache_step != step:
-            s.aid_status_cache = {k: v.snapshot() for k, v in s.status.items()}
-            s.aid_status_cache_step = step
-        return dict(s.aid_status_cache)
+        return {k: v.snapshot() for k, v in self._s.status.items()}
 
 
 def _mask(keep: list[slice]) -> FloatArray:
