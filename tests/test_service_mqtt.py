@@ -164,8 +164,10 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
         async with subscribed(broker.port) as sub:
             # GIVEN the service publishing, once aligned
             await sub.wait_for(
-                lambda: all(sub.on(t) for t in ("attitude", "altitude", "health", "status"))
-                and sub.on("attitude")[-1].body["t_s"] > 8.0,
+                lambda: (
+                    all(sub.on(t) for t in ("attitude", "altitude", "health", "status"))
+                    and sub.on("attitude")[-1].body["t_s"] > 8.0
+                ),
                 25.0,
                 "attitude, altitude, health and status",
             )
@@ -177,6 +179,7 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
             await asyncio.sleep(OUTAGE_S)
             marks["restart"] = time.monotonic()
             broker.start()
+
             # THEN MQTT resumes by itself (the publisher backs off to at most 10 s between attempts)
             def resumed() -> bool:
                 return bool(sub.on("attitude", since=marks["restart"]))

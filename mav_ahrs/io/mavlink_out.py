@@ -328,8 +328,10 @@ class OutputEncoder:
     ) -> bytes:
         """MAG_CAL_REPORT. ``fields``: fitness (mGauss RMS), ofs_x.. (mGauss), diag_x.., offdiag_x..,
         scale_factor. No orientation check: confidence 0, orientations ROTATION_NONE (0)."""
-        names = ("fitness", "ofs_x", "ofs_y", "ofs_z", "diag_x", "diag_y", "diag_z")
-        names += ("offdiag_x", "offdiag_y", "offdiag_z")
+        names = (
+            "fitness", "ofs_x", "ofs_y", "ofs_z", "diag_x", "diag_y", "diag_z",
+            "offdiag_x", "offdiag_y", "offdiag_z",
+        )  # fmt: skip
         values = [_f(n, fields[n]) for n in names]
         return self._pack(
             self.mav.mag_cal_report_encode(
