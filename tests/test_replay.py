@@ -307,9 +307,12 @@ def test_realtime_rebroadcast_on_loopback_udp() -> None:
     assert types.get("ATTITUDE_QUATERNION", 0) > 100 and types.get("HEARTBEAT", 0) >= 1
 
 
-def test_service_stream_replayed_reproduces_its_live_outputs_exactly(tmp_path: Path) -> None:
+@pytest.mark.parametrize("calibrated", [False, True], ids=["raw", "calibrated"])
+def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, calibrated: bool) -> None:
     import dataclasses
 
+    from mav_ahrs.calibration.mag import MagCalibration
+    from mav_ahrs.calibration.store import CalibrationRecord, save_calibration
     from mav_ahrs.config import load_config
     from mav_ahrs.core.estimator import EstimatorOutput
     from mav_ahrs.io.logs.tlog import survey_tlog
@@ -322,13 +325,27 @@ def test_service_stream_replayed_reproduces_its_live_outputs_exactly(tmp_path: P
          "--jitter-ms", "2", "--drop-prob", "0.01", "--dup-prob", "0.01", "--quiet"],
         check=True, cwd=Path(__file__).resolve().parents[1],
     )  # fmt: skip
+    # (and, in one case, a calibration file: gyro rest bias and a hard/soft-iron model)
+    cal_file = None
+    if calibrated:
+        cal_file = tmp_path / "cal.json"
+        soft = np.array([[1.02, 0.01, 0.0], [0.01, 0.98, 0.0], [0.0, 0.0, 1.0]])
+        mag = MagCalibration(offset_gauss=np.array([0.05, -0.02, 0.01]), matrix=soft)
+        save_calibration(
+            cal_file, CalibrationRecord("imu0", "2026-12-13", mag=mag, gyro_bias_rad_s=(0.001, -0.002, 0.0))
+        )
     # WHEN the replay runs it, recording at the service's attitude rate
     replay_out: list[EstimatorOutput] = []
-    r = replay_log(tlog, ReplayOptions(rate_hz=50.0), on_output=replay_out.append)
+    opts = ReplayOptions(rate_hz=50.0, calibration=None if cal_file is None else str(cal_file))
+    r = replay_log(tlog, opts, on_output=replay_out.append)
     assert r.params is not None and len(replay_out) > 1000
+    assert calibrated == any("calibration" in n for n in r.notes)
     # AND the live service is fed the same bytes, with the same estimator and ingest configuration
     ingest = survey_tlog(tlog).ingest_config()
-    cfg = dataclasses.replace(load_config(None, []), estimator=r.params, ingest=ingest)
+    cfg = dataclasses.replace(
+        load_config(None, []), estimator=r.params, ingest=ingest,
+        calibration_file=None if cal_file is None else str(cal_file),
+    )  # fmt: skip
     live: list[EstimatorOutput] = []
     svc = Service(cfg, on_output=live.append)
     for _, msg in TlogReader(tlog):

@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu", help="IMU stream by label, e.g. IMU[1] (default: instance 0)")
     p.add_argument("--mag", help="magnetometer stream by label, e.g. MAG[1]")
     p.add_argument("--baro", help="barometer stream by label, e.g. BARO[1]")
+    p.add_argument(
+        "--calibration", metavar="FILE", help="apply a calibration file to the samples as the service does"
+    )
     p.add_argument("--min-imu-rate", type=float, default=20.0, help="sparse-input threshold, Hz (default 20)")
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
@@ -91,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(
         rate_hz=args.rate, min_imu_rate_hz=args.min_imu_rate, imu=args.imu, mag=args.mag, baro=args.baro,
         window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots, tlog_out=args.tlog_out,
+        calibration=args.calibration,
     )  # fmt: skip
     if args.realtime:
         from mav_ahrs.replay.realtime import rebroadcast

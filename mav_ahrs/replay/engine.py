@@ -38,6 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from mav_ahrs.calibration.apply import Corrector
+from mav_ahrs.calibration.status import corrected_imu, corrected_mag, corrects_imu
+from mav_ahrs.calibration.store import CalibrationError, load_calibration
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.ingest import IngestConfig
@@ -76,6 +79,9 @@ class ReplayOptions:
     """Use ``NAME.truth.csv`` beside a SITL ``NAME.tlog`` as a reference (and its site)."""
     progress: Callable[[float], None] | None = None
     """Called with the fraction of the file read, now and then."""
+    calibration: str | None = None
+    """A calibration store file (docs/calibration.md) applied to the samples exactly as the live service
+    applies it (gyro/accel with the IMU temperature, hard/soft iron): replay a raw factory recording."""
     background: bool | None = None
     """Decode in a second process while this one fuses (mav_ahrs.replay.background). None: when there
     are two cores, no per-message hook, and this is not a daemonic worker (a fleet's)."""
@@ -485,6 +491,14 @@ def _replay(
 ) -> ReplayResult:
     user_params, _, user_keys = _configs(opts.overrides)
     notes: list[str] = []
+    cal = Corrector()
+    if opts.calibration is not None:
+        try:  # refused as the service refuses it at power-on, but here it is the caller's error
+            cal = Corrector.from_record(load_calibration(opts.calibration))
+        except CalibrationError as exc:
+            raise ValueError(str(exc)) from exc
+        notes.append(f"calibration {opts.calibration} applied to the samples (as the live service does)")
+    cal_imu, cal_mag = corrects_imu(cal), cal.mag is not None
     # One pass: the survey's items are kept and the replay goes on from the same stream. Only a
     # per-message hook (re-broadcast, tlog copy), called as messages are decoded, needs the survey
     # to read the start of the log on its own first, so that it sees the messages in step with us.
@@ -571,9 +585,8 @@ def _replay(
             if t_first_imu is None:
                 t_first_imu = mag_t.t0_s = baro_t.t0_s = imu_t.t0_s = item.t_s
             t_last_imu = item.t_s
-            if est is not None and est.push_imu(
-                item.t_s, item.gyro_rad_s, item.accel_m_s2, item.temperature_c
-            ):
+            gyro, accel = corrected_imu(cal, item) if cal_imu else (item.gyro_rad_s, item.accel_m_s2)
+            if est is not None and est.push_imu(item.t_s, gyro, accel, item.temperature_c):
                 if rec.due(item.t_s):
                     out = est.output()
                     rec.record(out)
@@ -584,7 +597,7 @@ def _replay(
                 continue
             mag_t.add(item.t_s)
             if est is not None:
-                est.push_mag(item.t_s, item.field_gauss)
+                est.push_mag(item.t_s, corrected_mag(cal, item) if cal_mag else item.field_gauss)
         elif isinstance(item, BaroSample):
             if item.source != baro_label:
                 continue

@@ -46,6 +46,8 @@ class Settings:
     plots: bool = True
     tlog_out: bool = False
     """Also write ``with_estimate.tlog``: the original stream plus our messages (see tlog_out.py)."""
+    calibration: str | None = None
+    """A calibration store file applied to the samples as the live service does (ReplayOptions)."""
     background: bool | None = None
     """Decode in a second process (ReplayOptions.background); a fleet's parallel jobs set it False."""
 
@@ -53,7 +55,7 @@ class Settings:
         return ReplayOptions(
             rate_hz=self.rate_hz, min_imu_rate_hz=self.min_imu_rate_hz, imu=self.imu, mag=self.mag,
             baro=self.baro, window_s=self.window_s, overrides=self.overrides, progress=progress,
-            background=self.background,
+            calibration=self.calibration, background=self.background,
         )  # fmt: skip
 
     @property
