@@ -219,6 +219,11 @@ def test_report_renders(tmp_path: Path) -> None:
     est = (tmp_path / "estimate.csv").read_text().splitlines()
     assert est[0].startswith("t_s,qw,qx,qy,qz,roll_deg") and len(est) > 500
     assert math.isfinite(float(est[-1].split(",")[5]))
+    # AND with pyarrow installed (the test extra has it), the same table as Parquet
+    pq = pytest.importorskip("pyarrow.parquet")
+    table = pq.read_table(tmp_path / "estimate.parquet")
+    assert table.num_rows == len(est) - 1 and table.column_names == est[0].split(",")
+    assert table.column("roll_deg")[-1].as_py() == pytest.approx(float(est[-1].split(",")[5]))
 
 
 @needs_real
