@@ -478,3 +478,28 @@ def test_stream_timing_matches_numpy_over_the_whole_stream_in_bounded_memory() -
     np.testing.assert_array_equal(counts, h)
     # AND the state is a few tables, not the stamps
     assert len(st._dt_counts) < 20 and counts.size < 2000
+
+
+def test_recorder_thins_in_place_to_every_other_row() -> None:
+    import dataclasses
+
+    from mav_ahrs.core.estimator import Estimator
+    from mav_ahrs.core.params import EstimatorParams
+    from mav_ahrs.replay.engine import _Recorder
+
+    # GIVEN a recorder bounded to 1000 rows, fed 3001 outputs (after every sample: rate 0)
+    base = Estimator(EstimatorParams()).output()
+    rec = _Recorder(0.0, max_rows=1000)
+    expected: list[float] = []
+    for i in range(3001):
+        t = i * 0.01
+        rec.record(dataclasses.replace(base, time_s=t, altitude_amsl_m=float(i)))
+        expected.append(t)
+        if len(expected) > 1000:  # the rule: past the bound, every other row is dropped
+            expected = expected[::2]
+    # THEN the kept rows are exactly the rule's, each row intact
+    sol = rec.solution()
+    np.testing.assert_array_equal(sol.t_s, expected)
+    np.testing.assert_array_equal(sol.altitude_amsl_m, np.rint(np.array(expected) / 0.01))
+    # (recording interval: from "every sample" to the kept spacing, 0.02 s, then doubled four times)
+    assert rec.decimations == 5 and rec.interval == pytest.approx(0.02 * 2**4)

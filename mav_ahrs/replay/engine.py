@@ -366,18 +366,28 @@ class _Recorder:
             self._decimate()
 
     def _decimate(self) -> None:
-        kept = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH)[::2].copy()
-        self.rows = array("d", kept.tobytes())
+        """Keep every other row, compacted in place a block at a time: no second copy of the rows."""
+        view = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH)
+        keep = (view.shape[0] + 1) // 2
+        block = 8192
+        for start in range(0, keep, block):
+            stop = min(start + block, keep)
+            # Sources (rows 2*start ...) lie at or beyond every row written so far.
+            view[start:stop] = view[2 * start : 2 * stop : 2]
+        t = view[:keep, 0].copy()
+        del view  # an array.array cannot shrink while numpy looks at its buffer
+        del self.rows[keep * _WIDTH :]
         self.decimations += 1
         if self.interval > 0.0:
             self.interval *= 2.0
         else:
-            self.interval = float(np.median(np.diff(kept[:, 0]))) if len(kept) > 1 else 0.0
+            self.interval = float(np.median(np.diff(t))) if t.size > 1 else 0.0
 
     def solution(self) -> Solution:
         if not self.rows:
             return Solution.empty()
-        a = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH).copy()
+        # A view, not a copy: the recorder is done, and a day-long log keeps ~100 MB of rows.
+        a = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH)
         return Solution(
             t_s=a[:, 0], quat_wxyz=a[:, 1:5], euler_rad=a[:, 5:8], altitude_amsl_m=a[:, 8],
             altitude_relative_m=a[:, 9], climb_rate_m_s=a[:, 10], sigma_rpy_rad=a[:, 11:14],
