@@ -503,3 +503,20 @@ def test_recorder_thins_in_place_to_every_other_row() -> None:
     np.testing.assert_array_equal(sol.altitude_amsl_m, np.rint(np.array(expected) / 0.01))
     # (recording interval: from "every sample" to the kept spacing, 0.02 s, then doubled four times)
     assert rec.decimations == 5 and rec.interval == pytest.approx(0.02 * 2**4)
+
+
+def test_samples_pickle_every_field() -> None:
+    import dataclasses
+    import pickle
+
+    from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+
+    # GIVEN one of each sample with no field at its default
+    for sample in (
+        ImuSample(1.5, (0.1, 0.2, 0.3), (1.0, 2.0, -9.8), 31.25, "RAW_IMU[1]"),
+        MagSample(2.5, (0.2, 0.0, 0.4), "MAG[1]"),
+        BaroSample(3.5, 99_000.0, 29.5, "BARO[1]"),
+    ):
+        # THEN its positional pickle names every field (a new field must be added to __reduce__)
+        assert len(sample.__reduce__()[1]) == len(dataclasses.fields(sample))
+        assert pickle.loads(pickle.dumps(sample)) == sample

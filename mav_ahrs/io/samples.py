@@ -19,12 +19,20 @@ class ImuSample:
     temperature_c: float | None = None
     source: str = ""  # e.g. "RAW_IMU[0]"
 
+    def __reduce__(self) -> tuple[type[ImuSample], tuple[object, ...]]:
+        # Positional: unpickles ~2x faster than a frozen dataclass's state dict, and the replay's
+        # reader process sends every sample (mav_ahrs.replay.background).
+        return ImuSample, (self.t_s, self.gyro_rad_s, self.accel_m_s2, self.temperature_c, self.source)
+
 
 @dataclass(frozen=True, slots=True)
 class MagSample:
     t_s: float
     field_gauss: Vec3
     source: str = ""
+
+    def __reduce__(self) -> tuple[type[MagSample], tuple[object, ...]]:
+        return MagSample, (self.t_s, self.field_gauss, self.source)
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,6 +41,9 @@ class BaroSample:
     pressure_pa: float
     temperature_c: float | None = None
     source: str = ""
+
+    def __reduce__(self) -> tuple[type[BaroSample], tuple[object, ...]]:
+        return BaroSample, (self.t_s, self.pressure_pa, self.temperature_c, self.source)
 
 
 Sample = ImuSample | MagSample | BaroSample
