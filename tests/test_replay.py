@@ -520,3 +520,46 @@ def test_samples_pickle_every_field() -> None:
         # THEN its positional pickle names every field (a new field must be added to __reduce__)
         assert len(sample.__reduce__()[1]) == len(dataclasses.fields(sample))
         assert pickle.loads(pickle.dumps(sample)) == sample
+
+
+def test_a_fix_after_the_survey_is_learned_on_the_way(tmp_path: Path) -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from mav_ahrs.replay.engine import load_truth
+
+    # GIVEN a SITL tlog (no GNSS) into which the autopilot's GLOBAL_POSITION_INT starts at 70 s,
+    # after the survey's first minute (the truth file is not used for the site)
+    tlog = tmp_path / "m.tlog"
+    subprocess.run(
+        [sys.executable, "-m", "sitl", "--scenario", "maneuver", "--duration", "90", "--tlog", str(tlog),
+         "--quiet"],
+        check=True, cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    att, _, site = load_truth(tmp_path / "m.truth.csv")
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    late = tmp_path / "late.tlog"
+    sent = -math.inf
+    with open(late, "wb") as fh:
+        for wall_us, msg in TlogReader(tlog):
+            fh.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
+            t = msg.time_usec * 1e-6 if msg.get_type() == "RAW_IMU" else -math.inf
+            if t > 70.0 and t - sent >= 1.0:
+                sent = t
+                fix = mavlink2.MAVLink_global_position_int_message(
+                    int(t * 1e3), int(site[0] * 1e7), int(site[1] * 1e7), int(site[2] * 1e3), 0, 0, 0, 0, 0
+                )
+                fh.write((wall_us + 1).to_bytes(8, "big") + fix.pack(mav))
+    # WHEN it is replayed
+    r = replay_log(late, ReplayOptions(truth=False))
+    # THEN the site is learned at the first fix, as the live service learns it
+    assert "learned at 70" in r.site and r.params is not None
+    assert r.params.latitude_deg == pytest.approx(site[0], abs=1e-6)
+    sol = r.solution
+    yaw_truth = np.interp(sol.t_s, att.t_s, np.unwrap(att.values[:, 2]))
+    err = np.abs(np.degrees(np.angle(np.exp(1j * (sol.euler_rad[:, 2] - yaw_truth)))))
+    before, after = (sol.t_s > 40) & (sol.t_s < 69), sol.t_s > 80
+    magnetic = (sol.flags & int(HealthFlags.HEADING_MAGNETIC)) != 0
+    # AND the heading goes from magnetic (off by the ~12 deg declination there) to true north
+    assert magnetic[before].all() and not magnetic[after].any()
+    print(f"\nheading error: {err[before].mean():.2f} deg before, {err[after].mean():.2f} after the fix")
+    assert err[before].mean() > 8.0 and err[after].mean() < 2.0

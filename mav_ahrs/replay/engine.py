@@ -3,10 +3,10 @@
 One streaming pass over the file (for a .tlog, after a look at its first seconds to choose which
 messages carry the sensors):
 
-1. **Survey** (the start of the stream: until a 3-D fix and a minute of IMU data, two minutes
-   without a fix, or 64 MB): which instances carry the sensors, the site (first 3-D GNSS fix; else a
-   SITL truth file's first row; else unknown), the date for the magnetic model, and the IMU rate.
-   Its items are kept, so nothing is decoded twice.
+1. **Survey** (the start of the stream: a minute of IMU data, or 64 MB): which instances carry the
+   sensors, the site (first 3-D GNSS fix; else a SITL truth file's first row; else unknown), the date
+   for the magnetic model, and the IMU rate. Its items are kept, so nothing is decoded twice. A fix
+   that comes later is learned when it comes, with ``Estimator.set_site``, as the live service does.
 2. **Replay**: every sample in time order into :class:`~mav_ahrs.Estimator` (for a .tlog through
    :class:`~mav_ahrs.io.ingest.Ingest`, the same sequence as ``Service._on_message``), the solution
    recorded at ``rate_hz`` of sample time, the references kept as they come.
@@ -245,7 +245,7 @@ def survey(
             if item.unix_time_s is not None:
                 sv.unix_time_s = item.unix_time_s - item.t_s
         span = t_last - t_first if t_first is not None else 0.0
-        if span >= imu_span_s and (sv.position is not None or span >= 2 * imu_span_s):
+        if span >= imu_span_s:
             break
         if bytes_consumed() > max_bytes:
             break
@@ -559,6 +559,7 @@ def _replay(
         base["decimal_year"] = year
     base = {k: v for k, v in base.items() if f"estimator.{k}" not in user_keys}
     params = dataclasses.replace(user_params, **base)
+    learn_site = not params.site_known  # a fix after the survey: learned when it comes
     if site is not None and any(
         k in user_keys for k in ("estimator.latitude_deg", "estimator.longitude_deg")
     ):
@@ -618,10 +619,25 @@ def _replay(
             refs.add(item)
         elif isinstance(item, Event):
             events.append(item)
+        elif isinstance(item, Position) and learn_site and item.fix_3d and est is not None:
+            learn_site = False
+            try:
+                when = params.decimal_year if year is None else year
+                est.set_site(item.lat_deg, item.lon_deg, item.alt_m, when)
+            except ValueError as exc:
+                notes.append(f"a late fix was not usable as the site: {exc}")
+                continue
+            site_note = (
+                f"{item.lat_deg:.5f}, {item.lon_deg:.5f}, {item.alt_m:.0f} m from the first 3-D fix "
+                f"({item.source}), learned at {item.t_s:.1f} s (after the first minute: before it, heading "
+                "magnetic and no earth rate)"
+            )
         if opts.progress is not None and n % 20000 == 0:
             opts.progress(source.bytes_consumed / total)
     if opts.progress is not None:
         opts.progress(1.0)
+    if est is not None:
+        params = est.params  # with a site learned on the way
 
     references = refs.series() + truth_series
     for timing in (imu_t, mag_t, baro_t):
