@@ -454,7 +454,7 @@ def replay_log(
         from mav_ahrs.io.logs.tlog import survey_tlog
 
         # Which messages carry the sensors shows in seconds; the site is the item survey's job.
-        tsv = survey_tlog(path, SURVEY_MAX_BYTES, imu_span_s=10.0)
+        tsv = survey_tlog(path, SURVEY_MAX_BYTES, imu_span_s=10.0, wait_for_fix=False)
         ingest_over = {
             k.split(".", 1)[1]: getattr(user_ingest, k.split(".", 1)[1])
             for k in user_keys

@@ -265,8 +265,11 @@ class TlogSurvey:
         return IngestConfig(**kwargs)
 
 
-def survey_tlog(path: str | Path, max_bytes: int = 64 << 20, imu_span_s: float = 60.0) -> TlogSurvey:
-    """Read the start of the log: until a 3-D fix and ``imu_span_s`` of IMU data, or ``max_bytes``."""
+def survey_tlog(
+    path: str | Path, max_bytes: int = 64 << 20, imu_span_s: float = 60.0, wait_for_fix: bool = True
+) -> TlogSurvey:
+    """Read the start of the log: until a 3-D fix and ``imu_span_s`` of IMU data, or ``max_bytes``.
+    ``wait_for_fix=False``: ``imu_span_s`` of IMU data only (enough to choose the messages)."""
     reader = TlogReader(path)
     sv = TlogSurvey()
     refs = MavlinkRefs()
@@ -295,7 +298,9 @@ def survey_tlog(path: str | Path, max_bytes: int = 64 << 20, imu_span_s: float =
         elif mtype.startswith("SCALED_PRESSURE"):
             sv.counts[mtype] += 1
         long_enough = imu_t0 is not None and imu_t1 - imu_t0 >= imu_span_s
-        if (long_enough and sv.position is not None) or reader.bytes_consumed > max_bytes:
+        if long_enough and (sv.position is not None or not wait_for_fix):
+            break
+        if reader.bytes_consumed > max_bytes:
             break
         if long_enough and imu_t1 - (imu_t0 or 0.0) >= 5 * imu_span_s:
             break
