@@ -958,15 +958,19 @@ class Service:
             if self.cfg.params_file is not None:
                 mavparams.save(self.cfg.params_file, pending)
         except (ValueError, OSError) as e:
-            c["param_set_invalid"] += 1
-            self._lockout_event("param_set_invalid", {"param": name, "error": str(e)})
-            self._text(4, f"AHRS: {name} not set"[:50])
-            log.warning("PARAM_SET %s refused: %s", name, e)
+            self._param_refused("param_set_invalid", name, str(e), f"AHRS: {name} not set")
             return
         self.pending_params = pending
         c["param_set_accepted"] += 1
         log.info("PARAM_SET %s = %r (pending: applies at the next power-on)", name, pending[name])
         self._text(6, f"AHRS: {name} set, applies at power-on"[:50])
+
+    def _param_refused(self, key: str, name: str, error: str, text: str) -> None:
+        """A PARAM_SET that is allowed but not taken: counted, fault-logged, texted, logged."""
+        self.stats.counters[key] += 1
+        self._lockout_event(key, {"param": name, "error": error})
+        self._text(4, text[:50])
+        log.warning("PARAM_SET %s refused: %s", name, error)
 
     def _cal_param_set(self, name: str, value: float) -> None:
         """A CAL_* write: the changed record saved atomically to the calibration store, loaded at power-on."""
@@ -978,10 +982,7 @@ class Service:
         elif err is not None and err.reason != "missing":
             why = f"file refused ({err.reason})"  # never overwrite it (corrupt, another sensor's)
         if path is None or why is not None:
-            c["param_set_no_store"] += 1
-            self._lockout_event("param_set_no_store", {"param": name, "error": why})
-            self._text(4, f"AHRS: {name} not set: {why}"[:50])
-            log.warning("PARAM_SET %s refused: %s", name, why)
+            self._param_refused("param_set_no_store", name, why or "", f"AHRS: {name} not set: {why}")
             return
         sensor_id = self.cfg.sensor_id or mavparams.DEFAULT_SENSOR_ID
         date = time.strftime("%Y-%m-%d", time.gmtime())
@@ -991,10 +992,7 @@ class Service:
             )
             save_calibration(path, record)
         except (ValueError, OSError) as e:
-            c["param_set_invalid"] += 1
-            self._lockout_event("param_set_invalid", {"param": name, "error": str(e)})
-            self._text(4, f"AHRS: {name} not set"[:50])
-            log.warning("PARAM_SET %s refused: %s", name, e)
+            self._param_refused("param_set_invalid", name, str(e), f"AHRS: {name} not set")
             return
         self.pending_calibration = record
         c["param_set_accepted"] += 1

@@ -8,13 +8,16 @@ silently steals the datagrams).
 from __future__ import annotations
 
 import ast
+import asyncio
 import contextlib
+import json
 import os
 import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -287,3 +290,51 @@ def make_broker(tmp_path: Path) -> Iterator[Callable[..., Broker]]:
 @pytest.fixture
 def broker(make_broker: Callable[..., Broker]) -> Broker:
     return make_broker()
+
+
+class CaptureLink:
+    """A stand-in output link for an in-process Service: parses what the service sends to it."""
+
+    name = "capture"
+
+    def __init__(self) -> None:
+        self.counters = {"rx_dropped": 0}
+        self.parser = mavlink2.MAVLink(None)
+        self.messages: list[Any] = []
+
+    def send(self, data: bytes) -> None:
+        self.messages.extend(self.parser.parse_buffer(data) or [])
+
+    def of_type(self, mtype: str) -> list[Any]:
+        return [m for m in self.messages if m.get_type() == mtype]
+
+
+class MqttCollector(threading.Thread):
+    """Subscribes to ``prefix/#`` in its own event loop; keeps every JSON payload by topic."""
+
+    def __init__(self, port: int, prefix: str) -> None:
+        super().__init__(daemon=True)
+        self.port, self.prefix = port, prefix
+        self.messages: list[tuple[str, Any]] = []
+        self.ready = threading.Event()
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        asyncio.run(self._main())
+
+    async def _main(self) -> None:
+        import aiomqtt
+
+        async with aiomqtt.Client(HOST, self.port) as client:
+            await client.subscribe(f"{self.prefix}/#")
+            self.ready.set()
+            it = client.messages.__aiter__()
+            while not self.stop.is_set():
+                try:
+                    msg = await asyncio.wait_for(it.__anext__(), 0.2)
+                except TimeoutError:
+                    continue
+                self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type, unused-ignore]
+
+    def health(self) -> list[dict[str, Any]]:
+        return [p for t, p in self.messages if t == f"{self.prefix}/health"]

@@ -11,20 +11,27 @@ list); then the service is SIGKILLed and its database still holds the ``set`` ev
 
 from __future__ import annotations
 
-import asyncio
 import csv
 import json
 import sqlite3
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import pytest
-from conftest import HOST, MAV_AHRS, Gcs, ServiceProcess, free_udp_port, site_overrides, stop_process
+from conftest import (
+    HOST,
+    MAV_AHRS,
+    Gcs,
+    MqttCollector,
+    ServiceProcess,
+    free_udp_port,
+    site_overrides,
+    stop_process,
+)
 
 from mav_ahrs.bit import SCOPE_SYS_STATUS, FaultEvent
 from mav_ahrs.faultlog import FaultLog, parse_since, rows_to_csv, rows_to_json
@@ -98,34 +105,6 @@ def test_cli_prints_json_table_and_exports_csv(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # End to end: SITL magdisturb -> mav-ahrs run (UDP, MQTT, fault log) -> SIGKILL -> the log survives
-
-
-class MqttCollector(threading.Thread):
-    """Subscribes to ``prefix/#`` in its own event loop; keeps every JSON payload by topic."""
-
-    def __init__(self, port: int, prefix: str) -> None:
-        super().__init__(daemon=True)
-        self.port, self.prefix = port, prefix
-        self.messages: list[tuple[str, Any]] = []
-        self.ready = threading.Event()
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        asyncio.run(self._main())
-
-    async def _main(self) -> None:
-        import aiomqtt
-
-        async with aiomqtt.Client(HOST, self.port) as client:
-            await client.subscribe(f"{self.prefix}/#")
-            self.ready.set()
-            it = client.messages.__aiter__()
-            while not self.stop.is_set():
-                try:
-                    msg = await asyncio.wait_for(it.__anext__(), 0.2)
-                except TimeoutError:
-                    continue
-                self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type, unused-ignore]
 
 
 def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import HOST, Gcs, ServiceProcess, free_udp_port, site_overrides
+from conftest import HOST, CaptureLink, Gcs, ServiceProcess, free_udp_port, site_overrides
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 import sitl
@@ -230,21 +230,6 @@ def test_sphere_centre_and_mag_record_merge() -> None:
 
 
 # ------------------------------------------------------------------------------------- in-process service
-class CaptureLink:
-    name = "capture"
-
-    def __init__(self) -> None:
-        self.counters = {"rx_dropped": 0}
-        self.parser = mavlink2.MAVLink(None)
-        self.messages: list[Any] = []
-
-    def send(self, data: bytes) -> None:
-        self.messages.extend(self.parser.parse_buffer(data) or [])
-
-    def of_type(self, mtype: str) -> list[Any]:
-        return [m for m in self.messages if m.get_type() == mtype]
-
-
 def _signer(key: bytes | None, component: int = 190) -> Any:
     gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=component)
     if key is not None:

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import CaptureLink
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs import mavparams
@@ -19,21 +20,6 @@ from mav_ahrs.service import Service
 KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))
 SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps: 10 us units since 2015-01-01
-
-
-class CaptureLink:
-    name = "capture"
-
-    def __init__(self) -> None:
-        self.counters = {"rx_dropped": 0}
-        self.parser = mavlink2.MAVLink(None)
-        self.messages: list[Any] = []
-
-    def send(self, data: bytes) -> None:
-        self.messages.extend(self.parser.parse_buffer(data) or [])
-
-    def of_type(self, mtype: str) -> list[Any]:
-        return [m for m in self.messages if m.get_type() == mtype]
 
 
 def _gcs(key: bytes | None = None) -> Any:

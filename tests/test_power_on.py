@@ -20,7 +20,16 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import HOST, MAV_AHRS, Gcs, free_udp_port, site_overrides, start_feeder, stop_process
+from conftest import (
+    HOST,
+    MAV_AHRS,
+    Gcs,
+    MqttCollector,
+    free_udp_port,
+    site_overrides,
+    start_feeder,
+    stop_process,
+)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.bit import BitLimits
@@ -49,37 +58,6 @@ G = 9.80665
 
 # --------------------------------------------------------------------------------------------------
 # helpers
-
-
-class MqttCollector(threading.Thread):
-    """Subscribes to ``prefix/#`` in its own event loop; keeps every JSON payload by topic."""
-
-    def __init__(self, port: int, prefix: str) -> None:
-        super().__init__(daemon=True)
-        self.port, self.prefix = port, prefix
-        self.messages: list[tuple[str, Any]] = []
-        self.ready = threading.Event()
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        asyncio.run(self._main())
-
-    async def _main(self) -> None:
-        import aiomqtt
-
-        async with aiomqtt.Client(HOST, self.port) as client:
-            await client.subscribe(f"{self.prefix}/#")
-            self.ready.set()
-            it = client.messages.__aiter__()
-            while not self.stop.is_set():
-                try:
-                    msg = await asyncio.wait_for(it.__anext__(), 0.2)
-                except TimeoutError:
-                    continue
-                self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type, unused-ignore]
-
-    def health(self) -> list[dict[str, Any]]:
-        return [p for t, p in self.messages if t == f"{self.prefix}/health"]
 
 
 def _record(**kw: Any) -> CalibrationRecord:

@@ -3,25 +3,13 @@
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import pytest
+from conftest import CaptureLink
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.config import load_config
 from mav_ahrs.service import Service
-
-
-class CaptureLink:
-    name = "capture"
-
-    def __init__(self) -> None:
-        self.counters = {"rx_dropped": 0}
-        self.parser = mavlink2.MAVLink(None)
-        self.messages: list[Any] = []
-
-    def send(self, data: bytes) -> None:
-        self.messages.extend(self.parser.parse_buffer(data) or [])
 
 
 @pytest.mark.parametrize(
