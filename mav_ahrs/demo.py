@@ -88,6 +88,14 @@ def service_overrides(run: Any, port_in: int, port_out: int) -> list[str]:
     return sets
 
 
+def service_status_line(service: Any) -> str:
+    """Mode, calibration and active built-in-test faults: what the HEARTBEAT, SYS_STATUS and MQTT say."""
+    cal = service.calibration_state
+    cal_text = "calibrated" if cal.ok else f"uncalibrated ({cal.reason})"
+    faults = [f["name"] for f in service.bit.active_summary()]
+    return f"mode {service.modes.mode.label} · {cal_text} · faults: {', '.join(faults) or 'none'}"
+
+
 def run_demo(
     scenario: str = "maneuver",
     seed: int = 1,
@@ -148,6 +156,7 @@ async def _demo(
             }.items()
             if k not in _THROUGHPUT
         },
+        service_status=lambda: service_status_line(service),
     )
     out.write(
         f"mav-ahrs demo: SITL scenario '{run.scenario}' (seed {run.seed}, {run.duration_s:.0f} s at "

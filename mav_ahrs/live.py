@@ -264,8 +264,10 @@ class LiveView:
         tx_counts: Callable[[], Mapping[str, int]],
         gcs_counts: Callable[[], Mapping[str, int]] | None = None,
         counters: Callable[[], Mapping[str, int]] | None = None,
+        service_status: Callable[[], str] | None = None,
     ) -> None:
         self.info = info
+        self._service_status = service_status
         self.log = log
         self._sources = {"in": rx_counts, "out": tx_counts}
         if gcs_counts is not None:
@@ -301,10 +303,11 @@ class LiveView:
             return f"wall {self.wall_s:5.1f}s  {self.status}  {io}"
         o, e = cur.out, cur.error
         r, p, y, alt, climb = cur.estimate
+        status = f"  {self._service_status()}" if self._service_status is not None else ""
         return (
             f"t={o.time_s:6.1f}s  roll {r:6.1f}°({e[0]:+5.2f})  pitch {p:6.1f}°({e[1]:+5.2f})  "
             f"yaw {y:7.1f}°({e[2]:+5.2f})  alt {alt:7.1f}m({e[3]:+5.2f})  climb {climb:+5.1f}m/s  "
-            f"{io}  [{','.join(flag_names(o.flags))}]"
+            f"{io}  [{','.join(flag_names(o.flags))}]{status}"
         )
 
     # -------------------------------------------------------------- rich
@@ -406,7 +409,10 @@ class LiveView:
         if not inputs and not outputs:
             rates.add_row("(nothing yet)", "", "", *([""] if has_gcs else []), "", "")
 
-        parts: list[Any] = [head, Text(""), sol, flags, Text(""), rates]
+        parts: list[Any] = [head, Text(""), sol, flags]
+        if self._service_status is not None:
+            parts.append(Text.assemble(("service ", "bold"), self._service_status()))
+        parts += [Text(""), rates]
         if self._counters is not None:
             c = {k: v for k, v in self._counters().items() if v}
             if c:

@@ -29,6 +29,8 @@ def test_demo_over_udp_prints_plain_live_lines_and_accuracy_table() -> None:
     live = [ln for ln in text.splitlines() if ln.startswith("t=")]
     assert len(live) >= 5, text
     assert all("roll " in ln and "alt " in ln and "in " in ln and "[" in ln for ln in live)
+    # AND each names the mode, the calibration and the active faults (the demo runs uncalibrated)
+    assert all("mode normal · uncalibrated (not_configured) · faults: " in ln for ln in live[1:])
     # AND it ends with the accuracy table of what came back over UDP
     assert "accuracy against SITL truth" in text
     row = next(ln for ln in text.splitlines() if ln.startswith("maneuver"))
