@@ -10,7 +10,8 @@ Each pass runs in its own process, so its peak RSS (ru_maxrss) is its own:
 * ``pymavlink decode-only``: ``mavutil.mavlink_connection(tlog).recv_msg()`` until the end, nothing else;
 * ``mav-ahrs reader``: our streaming reader alone (records decoded, nothing fused);
 * ``replay``: ``mav-ahrs replay`` without plots: survey, Ingest, Estimator, solution at 50 Hz, summary
-  (decoding in its background reader process when there are two cores: its peak RSS is printed too).
+  (decoding in its background reader process when there are two cores: its peak RSS is printed too);
+* ``replay --fast``: the same with the compiled filter kernels (numba), when numba is installed.
 
 Printed: IMU samples per second for each and the ratio replay / decode-only (issue target >= 0.8).
 """
@@ -81,16 +82,19 @@ def phase_replay(path: str) -> dict[str, float]:
     }
 
 
-PHASES = {"decode": phase_decode, "reader": phase_reader, "replay": phase_replay}
+PHASES = {"decode": phase_decode, "reader": phase_reader, "replay": phase_replay, "replay-fast": phase_replay}
 
 
 def run_phase(name: str, path: Path) -> dict[str, float]:
+    # replay-fast: the compiled filter kernels (numba; mav_ahrs/core/kernels.py), as `replay --fast`.
+    env = {**os.environ, "MAV_AHRS_KERNELS": "numba" if name == "replay-fast" else "numpy"}
     out = subprocess.run(
         [sys.executable, __file__, "--phase", name, str(path)],
         check=True,
         capture_output=True,
         text=True,
         cwd=ROOT,
+        env=env,
     ).stdout
     result: dict[str, float] = json.loads(out.strip().splitlines()[-1])
     return result
@@ -127,17 +131,20 @@ def repeated(path: Path, n: int) -> Path:
     return big
 
 
-def bench(path: Path, with_decode: bool = True) -> None:
+def bench(path: Path, with_decode: bool = True, fast: bool = False) -> None:
     size = path.stat().st_size / 1e6
     print(f"\n{path.name}: {size:.0f} MB")
     res = {"reader": run_phase("reader", path), "replay": run_phase("replay", path)}
+    if fast:
+        res["replay-fast"] = run_phase("replay-fast", path)
     if with_decode:
         res["decode"] = run_phase("decode", path)
     imu = res["replay"]["imu"]
     for name, label in (
         ("decode", "pymavlink decode-only"),
         ("reader", "mav-ahrs reader only"),
-        ("replay", "replay"),
+        ("replay", "replay (numpy kernels)"),
+        ("replay-fast", "replay --fast (numba)"),
     ):
         if name not in res:
             continue
@@ -148,13 +155,21 @@ def bench(path: Path, with_decode: bool = True) -> None:
             f"peak RSS {r['rss_mb']:7.0f} MB{reader}"
         )
     if with_decode:
-        ratio = res["decode"]["s"] / res["replay"]["s"]
-        print(f"  ratio replay / decode-only throughput: {ratio:.2f} (target >= 0.8)")
+        for name, label in (("replay", "replay"), ("replay-fast", "replay --fast")):
+            if name in res:
+                ratio = res["decode"]["s"] / res[name]["s"]
+                print(f"  ratio {label} / decode-only throughput: {ratio:.2f} (target >= 0.8)")
+
+
+def _have_numba() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--phase", choices=sorted(PHASES))
+    ap.add_argument("--phase", choices=sorted(PHASES), help="one pass alone (replay-fast: with numba)")
     ap.add_argument("path", nargs="?")
     ap.add_argument("--log", type=Path, help="benchmark this log instead of the SITL one")
     ap.add_argument("--repeat", type=int, default=0, help="also a file of N copies of the log (RSS vs size)")
@@ -166,9 +181,12 @@ def main() -> int:
     if a.log is None and not path.exists():
         make_long_tlog(path)
     is_tlog = path.suffix.lower() == ".tlog"
-    bench(path, with_decode=is_tlog)
+    fast = _have_numba()
+    if not fast:
+        print("(numba not installed: no replay --fast pass; pip install -e '.[fast]')")
+    bench(path, with_decode=is_tlog, fast=fast)
     if a.repeat > 1:
-        bench(repeated(path, a.repeat), with_decode=is_tlog)
+        bench(repeated(path, a.repeat), with_decode=is_tlog, fast=fast)
     return 0
 
 

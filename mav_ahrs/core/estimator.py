@@ -19,6 +19,7 @@ import numpy as np
 
 from mav_ahrs.core import baro as baro_model
 from mav_ahrs.core import earth as earth_model
+from mav_ahrs.core import kernels
 from mav_ahrs.core.aid_sources import baro_height, gravity, horizontal_constraint, mag_heading
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
 from mav_ahrs.core.error_model import error_dynamics, process_noise_diagonal, transition_matrix
@@ -45,7 +46,6 @@ from mav_ahrs.core.rotation import (
     quat_normalize,
     quat_rotate,
     quat_to_euler,
-    skew,
 )
 from mav_ahrs.core.state import (
     ACCEL_BIAS,
@@ -86,7 +86,6 @@ class _F:
     COVARIANCE_RESET = int(HealthFlags.COVARIANCE_RESET)
 
 
-_I3 = np.eye(3)
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
 AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint")
 RECENT_EVENT_S = 1.0
@@ -205,6 +204,7 @@ class Estimator:
         self.params = params if params is not None else EstimatorParams()
         self.coeffs = Coefficients.from_params(self.params)
         self._s = self._fresh_state()
+        kernels.load()  # compile (or load the cached kernels) now, not at the first filter step
 
     # ------------------------------------------------------------------ state handling
     def _fresh_state(self) -> EstimatorState:
@@ -705,10 +705,7 @@ class Estimator:
         x.mag_bias_gauss = _add(x.mag_bias_gauss, dx[MAG_BIAS])
         # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).
         if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
-            g_att = _I3 + 0.5 * skew(phi)
-            cov = s.filt.covariance
-            cov[ATT, :] = g_att @ cov[ATT, :]
-            cov[:, ATT] = cov[:, ATT] @ g_att.T
+            kernels.reset_attitude(s.filt.covariance, ATT.start, phi)
 
     def _check_covariance(self, t: float) -> None:
         """Keep P symmetric positive definite; rebuild the diagonal if it is not (flagged)."""

@@ -10,9 +10,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mav_ahrs.core import kernels
 from mav_ahrs.core.rotation import FloatArray
+from mav_ahrs.core.state import ERROR_STATE_SIZE
 
-_DIAG = {m: np.diag_indices(m) for m in range(1, 7)}
+_NO_MASK = np.ones(ERROR_STATE_SIZE)
 
 
 @dataclass(slots=True)
@@ -58,13 +60,10 @@ def gate(obs: Observation, covariance: FloatArray, gate_sigma: float) -> tuple[F
 
     The ratios use the per-sample noise: inflating R for correlated errors must not widen the gate.
     """
-    h = obs.jacobian
-    hph = h @ covariance @ h.T
-    hph_diag = hph.diagonal().copy()
-    s = hph
-    s[_DIAG[len(hph_diag)]] += obs.noise_variance
     gate_var = obs.noise_variance if obs.gate_noise_variance is None else obs.gate_noise_variance
-    ratios = obs.residual**2 / (gate_sigma * gate_sigma * (hph_diag + gate_var))
+    s, ratios = kernels.innovation(
+        covariance, obs.jacobian, obs.noise_variance, gate_var, obs.residual, float(gate_sigma)
+    )
     return s, ratios, float(ratios.max())
 
 
@@ -102,22 +101,8 @@ def joseph_update(
     ``gain_mask`` (0/1 per state) zeroes the gain rows of states that must not learn from this
     measurement (unobservable now). The Joseph form keeps P correct for such a suboptimal gain.
     """
-    h = obs.jacobian
-    ph_t = covariance @ h.T
-    if s.shape[0] == 1:
-        gain = ph_t / s[0, 0]  # scalar: no solve (most updates)
-    else:
-        gain = np.linalg.solve(s, ph_t.T).T  # K = P H^T S^-1 (S symmetric)
-    if gain_mask is not None:
-        gain *= gain_mask[:, None]
-    # (I - K H) P (I - K H)^T + K R K^T multiplied out, with P H^T and S = H P H^T + R already at
-    # hand: P - K (P H^T)^T - (P H^T) K^T + K S K^T. The same for any gain (masked too), and two
-    # rank-m products instead of two n x n x n ones.
-    k_b = gain @ ph_t.T
-    new_p = covariance - k_b - k_b.T + (gain @ s) @ gain.T
-    covariance[:, :] = 0.5 * (new_p + new_p.T)
-    dx: FloatArray = gain @ obs.residual
-    return dx
+    mask = _NO_MASK if gain_mask is None else gain_mask
+    return kernels.joseph(covariance, obs.jacobian, s, obs.noise_variance, obs.residual, mask)
 
 
 def accept(status: AidStatus, time_s: float) -> None:

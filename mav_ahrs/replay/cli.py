@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -36,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write with_estimate.tlog: the log's stream plus our messages",
     )
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument(
+        "--fast", action="store_true",
+        help="compiled filter kernels (numba, pip install mav-ahrs[fast]): MAV_AHRS_KERNELS=numba",
+    )  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="replay N logs at once on local processes")
     p.add_argument(
         "--dask", metavar="ADDRESS", help="run on a Dask distributed scheduler, e.g. tcp://host:8786"
@@ -91,6 +96,8 @@ def _fleet_progress(done: int, total: int, row: LogSummary) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.fast:  # before any Estimator exists; local --jobs workers inherit it
+        os.environ["MAV_AHRS_KERNELS"] = "numba"
     settings = Settings(
         rate_hz=args.rate, min_imu_rate_hz=args.min_imu_rate, imu=args.imu, mag=args.mag, baro=args.baro,
         window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots, tlog_out=args.tlog_out,
