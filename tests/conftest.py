@@ -318,6 +318,7 @@ class MqttCollector(threading.Thread):
         self.messages: list[tuple[str, Any]] = []
         self.ready = threading.Event()
         self.stop = threading.Event()
+        self.error: Exception | None = None
 
     def run(self) -> None:
         asyncio.run(self._main())
@@ -325,16 +326,19 @@ class MqttCollector(threading.Thread):
     async def _main(self) -> None:
         import aiomqtt
 
-        async with aiomqtt.Client(HOST, self.port) as client:
-            await client.subscribe(f"{self.prefix}/#")
-            self.ready.set()
-            it = client.messages.__aiter__()
-            while not self.stop.is_set():
-                try:
-                    msg = await asyncio.wait_for(it.__anext__(), 0.2)
-                except TimeoutError:
-                    continue
-                self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type, unused-ignore]
+        try:
+            async with aiomqtt.Client(HOST, self.port) as client:
+                await client.subscribe(f"{self.prefix}/#")
+                self.ready.set()
+                it = client.messages.__aiter__()
+                while not self.stop.is_set():
+                    try:
+                        msg = await asyncio.wait_for(it.__anext__(), 0.2)
+                    except TimeoutError:
+                        continue
+                    self.messages.append((str(msg.topic), json.loads(bytes(msg.payload))))  # type: ignore[arg-type, unused-ignore]
+        except aiomqtt.MqttError as exc:  # the broker went away (a test stopped it): keep what came
+            self.error = exc
 
     def health(self) -> list[dict[str, Any]]:
         return [p for t, p in self.messages if t == f"{self.prefix}/health"]
