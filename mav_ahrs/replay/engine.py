@@ -41,6 +41,7 @@ import numpy as np
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.status import corrected_imu, corrected_mag, corrects_imu
 from mav_ahrs.calibration.store import CalibrationError, load_calibration
+from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.ingest import IngestConfig
@@ -470,6 +471,7 @@ def replay_log(
         use_background = tap is None and on_message is None and background.available()
     # Started before the survey so that the child decodes while this process surveys.
     replay_source = background.BackgroundSource(path, fmt, ingest_cfg) if use_background else None
+    kernels.load()  # compiled kernels load (numba: ~0.5 s) while the child decodes the survey's minute
     try:
         result = _replay(path, fmt, opts, tap, on_output, on_message, ingest_cfg, tlog_unix, replay_source)
     finally:
