@@ -769,10 +769,15 @@ class Service:
     # ------------------------------------------------------------------ commands
     def _on_command(self, msg: Any, link: Link | None) -> None:
         c = self.stats.counters
+        # A compass calibration broadcast to every component (MAVProxy's `magcal start` sends it so) is
+        # ours too, but only in factory mode: in normal use it is the autopilot's, and not ours to deny.
+        broadcast_cal = (
+            msg.target_component == 0 and msg.command in MAG_CAL_COMMANDS and self.modes.mode is Mode.FACTORY
+        )
         if (
             self._system_id is None
             or msg.target_system != self._system_id
-            or (msg.target_component != self.cfg.component_id)
+            or (msg.target_component != self.cfg.component_id and not broadcast_cal)
         ):
             c["commands_not_for_us"] += 1
             return
@@ -1001,6 +1006,13 @@ class Service:
 
 
 SURVEY_MESSAGES = frozenset(("GLOBAL_POSITION_INT", "GPS_RAW_INT", "SYSTEM_TIME"))
+MAG_CAL_COMMANDS = frozenset(
+    (
+        mavlink2.MAV_CMD_DO_START_MAG_CAL,
+        mavlink2.MAV_CMD_DO_ACCEPT_MAG_CAL,
+        mavlink2.MAV_CMD_DO_CANCEL_MAG_CAL,
+    )
+)
 CALIBRATION_COMMANDS = frozenset(
     (
         mavlink2.MAV_CMD_DO_START_MAG_CAL,

@@ -548,3 +548,32 @@ def test_mag_cal_end_to_end_from_a_ground_station(tmp_path: Path, magcal_run: An
         f"{time.monotonic() - t_begin:.1f} s wall"
     )
     assert math.isfinite(hard_err)
+
+
+def test_broadcast_mag_cal_commands_are_ours_only_in_factory_mode(tmp_path: Path) -> None:
+    # GIVEN a factory-mode service, and MAVProxy's habit of sending `magcal start` to component 0
+    service, capture = _factory_service(tmp_path)
+    signed = _signer(KEY)
+
+    def broadcast(svc: Service, command: int) -> None:
+        svc.feed_bytes(signed.command_long_encode(1, 0, command, 0, 0, 0, 0, 0, 0, 0, 0).pack(signed))
+        signed.seq = (signed.seq + 1) % 256
+
+    # WHEN a signed START and then CANCEL go to every component
+    broadcast(service, START)
+    started = service.magcal.session is not None
+    broadcast(service, CANCEL)
+    # THEN they are ours: acknowledged, and the session starts and stops
+    acks = [(a.command, a.result) for a in capture.of_type("COMMAND_ACK")]
+    assert started and service.magcal.session is None
+    assert acks == [(START, mavlink2.MAV_RESULT_ACCEPTED), (CANCEL, mavlink2.MAV_RESULT_ACCEPTED)]
+    # AND in normal mode the same broadcast is the autopilot's: not answered, not denied, not logged
+    normal = Service(load_config(None, ["system_id=1"]))
+    out = CaptureLink()
+    normal._outputs.append(out)  # type: ignore[arg-type]
+    for i in range(300):
+        normal.push_sample(ImuSample(i * 0.01, (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665)))
+    assert normal.modes.mode is Mode.NORMAL
+    broadcast(normal, START)
+    assert not out.of_type("COMMAND_ACK") and normal.stats.counters["commands_not_for_us"] == 1
+    assert normal.stats.counters["calibration_denied"] == 0
