@@ -577,3 +577,19 @@ def test_broadcast_mag_cal_commands_are_ours_only_in_factory_mode(tmp_path: Path
     broadcast(normal, START)
     assert not out.of_type("COMMAND_ACK") and normal.stats.counters["commands_not_for_us"] == 1
     assert normal.stats.counters["calibration_denied"] == 0
+
+
+def test_session_keeps_one_sample_of_a_still_hold_not_every_reading() -> None:
+    # GIVEN a compass held still for 10 s at 50 Hz with 2.5 mG of noise (a 0.5 G field)
+    rng = np.random.default_rng(4)
+    session = MagCalSession(0.5)
+    still = np.array([0.3, 0.1, -0.39]) + rng.normal(0.0, 0.0025, size=(500, 3))
+    # WHEN it is fed, then turned by 10 degrees
+    for i, u in enumerate(still):
+        session.add_sample(i / 50.0, u)
+    kept_still = session.n_samples
+    c, s = np.cos(np.radians(10.0)), np.sin(np.radians(10.0))
+    session.add_sample(10.0, np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ still[-1])
+    # THEN the hold weighs a few samples, not 500, and a real turn is kept
+    assert kept_still <= 5 and session.thinned >= 495
+    assert session.n_samples == kept_still + 1

@@ -88,6 +88,9 @@ class MagCalOptions:
     radius_min_gauss: float = 0.15
     radius_max_gauss: float = 0.95
     max_attempts: int = 255  # MAG_CAL_PROGRESS.attempt is a uint8
+    # A sample is kept only if it has turned this far from the last one kept (ArduPilot thins too):
+    # a unit held still gives one sample, not one per reading, so no direction is overweighted.
+    min_step_rad: float = math.radians(2.0)  # ~5 sigma of a 2.5 mG compass noise at 0.5 G
 
 
 @dataclass(frozen=True)
@@ -200,6 +203,7 @@ class MagCalSession:
         self._since_fit = 0
         self._pct = 0
         self._last: FloatArray | None = None
+        self.thinned = 0  # samples not kept: too close to the last one kept
 
     @property
     def n_samples(self) -> int:
@@ -228,6 +232,12 @@ class MagCalSession:
                 return False
             self.status = MagCalStatus.RUNNING_STEP_ONE
             self._t_collect = t_s
+        last = self._last
+        if last is not None and float(np.linalg.norm(u - last)) < self.options.min_step_rad * float(
+            np.linalg.norm(u)
+        ):
+            self.thinned += 1
+            return self._check_timeout(t_s)
         self._buf[self._n] = u
         self._n += 1
         self._last = u
@@ -246,6 +256,14 @@ class MagCalSession:
                 if self._provisional()[1] >= self.needed_sectors:
                     self._finish(self._fit(), final=False)
                     return not self.status.running
+        return False
+
+    def _check_timeout(self, t_s: float) -> bool:
+        """A thinned sample still advances the clock: a unit left still times out."""
+        assert self._t_collect is not None
+        if t_s - self._t_collect > self.options.timeout_s:
+            self._finish(self._fit(), final=True, why="timed out")
+            return not self.status.running
         return False
 
     def cancel(self) -> None:
