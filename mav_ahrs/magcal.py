@@ -212,6 +212,7 @@ class MagCalLink:
             svc.pending_calibration = record
         svc.calibration = in_use
         svc.corrector = Corrector.from_record(in_use)
+        svc.estimator.reset_mag_bias()  # its hard-iron states learned the old, uncorrected input
         svc.calibration_error = None
         self.saved = True
         self._reports_sent = 0

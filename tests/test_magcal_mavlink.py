@@ -356,6 +356,7 @@ def test_service_autosave_merges_into_the_loaded_record_and_applies(tmp_path: Pa
         tmp_path, f"calibration_file={json.dumps(str(path))}", "sensor_id=imu-7"
     )
     assert service.calibration is not None and service.calibration.mag is None
+    service.estimator._s.nominal.mag_bias_gauss = (0.05, -0.02, 0.01)  # learned on the raw input
     # WHEN a calibration with param3 = 1 (autosave) succeeds
     assert _command(service, capture, _signer(KEY), START, 0, 0, 1) == mavlink2.MAV_RESULT_ACCEPTED
     _tumble(service)
@@ -371,6 +372,12 @@ def test_service_autosave_merges_into_the_loaded_record_and_applies(tmp_path: Pa
     assert service.corrector.mag is not None and service.calibration is not None
     assert service.calibration.mag is not None
     assert "Mag(0) calibration saved" in _texts(capture)
+    # AND the estimator's hard-iron states start again: zero, at their initial uncertainty
+    from mav_ahrs.core.state import MAG_BIAS
+
+    assert service.estimator._s.nominal.mag_bias_gauss == (0.0, 0.0, 0.0)
+    sigma = service.estimator.params.mag_bias_initial_sigma_gauss
+    np.testing.assert_allclose(np.diag(service.estimator.covariance)[MAG_BIAS], sigma**2)
     # a later ACCEPT is harmless
     assert _command(service, capture, _signer(KEY, 192), ACCEPT) == mavlink2.MAV_RESULT_ACCEPTED
     assert service.magcal.session is None

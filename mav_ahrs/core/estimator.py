@@ -243,6 +243,19 @@ class Estimator:
         """Restore a state from :meth:`get_state`; the output continues exactly."""
         self._s = copy.deepcopy(state)
 
+    def reset_mag_bias(self) -> None:
+        """Forget the hard-iron estimate: the compass input has changed (a new calibration applied).
+
+        The states learned the residual offset of the old input; with the new one they would be wrong
+        until re-learned, which needs rotation. Zero, with the initial uncertainty and no correlations.
+        """
+        s = self._s
+        s.nominal.mag_bias_gauss = (0.0, 0.0, 0.0)
+        cov = s.filt.covariance
+        cov[MAG_BIAS, :] = 0.0
+        cov[:, MAG_BIAS] = 0.0
+        _set_diag(cov, MAG_BIAS, [self.params.mag_bias_initial_sigma_gauss**2] * 3)
+
     def set_site(
         self, latitude_deg: float, longitude_deg: float, altitude_m: float, decimal_year: float
     ) -> None:
