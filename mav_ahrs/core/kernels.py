@@ -71,18 +71,28 @@ def _reset_attitude_np(p: FloatArray, att: int, phi0: float, phi1: float, phi2: 
 
 
 # ---------------------------------------------------------------------------- compiled
-def _innovation_loops(
-    p: Any, h: Any, r: Any, r_gate: Any, residual: Any, gate_sigma: float
-) -> tuple[Any, Any]:
+def _ph_t_loops(p: Any, h: Any) -> Any:
+    """P H^T, skipping H's zeros: the Jacobians have a few non-zeros in 18."""
     m, n = h.shape
     ph_t = np.zeros((n, m))
     for i in range(n):
         for j in range(m):
             acc = 0.0
             for k in range(n):
-                if h[j, k] != 0.0:  # the Jacobians are sparse: a few non-zeros in 18
+                if h[j, k] != 0.0:
                     acc += p[i, k] * h[j, k]
             ph_t[i, j] = acc
+    return ph_t
+
+
+_ph_t: Any = _ph_t_loops  # the kernels call it by this name: compiled() rebinds it to its compiled self
+
+
+def _innovation_loops(
+    p: Any, h: Any, r: Any, r_gate: Any, residual: Any, gate_sigma: float
+) -> tuple[Any, Any]:
+    m, n = h.shape
+    ph_t = _ph_t(p, h)
     s = np.zeros((m, m))
     for a in range(m):
         for b in range(m):
@@ -100,14 +110,7 @@ def _innovation_loops(
 
 def _joseph_loops(p: Any, h: Any, s: Any, r: Any, residual: Any, mask: Any) -> Any:
     m, n = h.shape
-    ph_t = np.zeros((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for k in range(n):
-                if h[j, k] != 0.0:
-                    acc += p[i, k] * h[j, k]
-            ph_t[i, j] = acc
+    ph_t = _ph_t(p, h)
     s_inv = np.linalg.inv(s) if m > 1 else np.full((1, 1), 1.0 / s[0, 0])
     gain = np.zeros((n, m))
     for i in range(n):
@@ -194,7 +197,9 @@ def compiled() -> Kernels | None:
         except ImportError:
             _COMPILED.append(None)
         else:
+            global _ph_t
             jit = numba.njit(cache=True)
+            _ph_t = jit(_ph_t_loops)  # before the kernels that call it are compiled
             k = (jit(_innovation_loops), jit(_joseph_loops), jit(_reset_attitude_loops))
             _warm(k)
             _COMPILED.append(k)
