@@ -563,3 +563,23 @@ def test_a_fix_after_the_survey_is_learned_on_the_way(tmp_path: Path) -> None:
     assert magnetic[before].all() and not magnetic[after].any()
     print(f"\nheading error: {err[before].mean():.2f} deg before, {err[after].mean():.2f} after the fix")
     assert err[before].mean() > 8.0 and err[after].mean() < 2.0
+
+
+@needs_real
+def test_two_process_replay_with_other_threads_running_spawns_and_agrees() -> None:
+    import threading
+
+    # GIVEN another thread alive in this process (forking now could inherit a held lock)
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait, daemon=True)
+    t.start()
+    try:
+        # WHEN a log is replayed with the background reader (spawned, not forked)
+        two = replay_log(REAL / "px4_auav_x21_sample.ulg", ReplayOptions(background=True))
+    finally:
+        stop.set()
+        t.join()
+    # THEN it gives what the one-process replay gives
+    one = replay_log(REAL / "px4_auav_x21_sample.ulg", ReplayOptions(background=False))
+    np.testing.assert_array_equal(two.solution.quat_wxyz, one.solution.quat_wxyz)
+    assert two.stats.as_dict() == one.stats.as_dict()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.connection
 import os
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,10 @@ class BackgroundSource:
     """Iterate a log's items decoded by a child process. Iterable once."""
 
     def __init__(self, path: Path, fmt: str, ingest_cfg: IngestConfig | None) -> None:
-        ctx = multiprocessing.get_context("spawn" if os.name != "posix" else "fork")
+        # fork starts in milliseconds, but forking a process that has other threads can leave the child
+        # holding a lock no thread will release: then spawn (a fresh interpreter, ~0.5 s).
+        method = "fork" if os.name == "posix" and threading.active_count() == 1 else "spawn"
+        ctx = multiprocessing.get_context(method)
         self._conn, child_conn = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
             target=_reader_main,
