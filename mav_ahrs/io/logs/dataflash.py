@@ -24,8 +24,18 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from mav_ahrs.core.rotation import quat_to_euler
 from mav_ahrs.io.logs.modes import ardupilot_mode_name, vehicle_type_from_text
-from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude, refill
+from mav_ahrs.io.logs.records import (
+    Event,
+    Item,
+    Position,
+    ReaderSource,
+    ReadStats,
+    RefAltitude,
+    RefAttitude,
+    refill,
+)
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
 os.environ.setdefault("MAVLINK20", "1")  # DFReader imports mavutil, which picks its dialect at import
@@ -163,7 +173,27 @@ def _unpacker(fmt: Any) -> Callable[[bytes | bytearray], tuple[Any, ...]] | None
 
 
 # ---------------------------------------------------------------------------- messages -> items
-class DataflashSource:
+class MergedSource(ReaderSource):
+    """A source whose ``_items()`` yields ``(t, item)`` nearly in time order (several streams of one
+    file): iterated through :func:`merge_by_time`, with per-reason counts by name."""
+
+    reorder_window_s: float
+    _counters: dict[str, int]
+
+    def counters(self) -> dict[str, int]:
+        return dict(self._counters)
+
+    def __iter__(self) -> Iterator[Item]:
+        return merge_by_time(self._items(), self.reorder_window_s)
+
+    def _count(self, name: str) -> None:
+        self._counters[name] = self._counters.get(name, 0) + 1
+
+    def _items(self) -> Iterator[tuple[float, Item]]:
+        raise NotImplementedError
+
+
+class DataflashSource(MergedSource):
     """A .bin log as a time-ordered stream of SI samples (every instance; ``source`` says which),
     the autopilot's references, GPS fixes and arming / mode events."""
 
@@ -179,24 +209,7 @@ class DataflashSource:
         self.firmware = ""
         self.unix_time_s: float | None = None  # of the first GPS time seen, at boot time t_unix_at_s
         self.unix_time_at_s: float | None = None
-        self._counters: dict[str, int] = {}
-
-    @property
-    def stats(self) -> ReadStats:
-        return self.reader.stats
-
-    @property
-    def bytes_consumed(self) -> int:
-        return self.reader.bytes_consumed
-
-    def counters(self) -> dict[str, int]:
-        return dict(self._counters)
-
-    def __iter__(self) -> Iterator[Item]:
-        return merge_by_time(self._items(), self.reorder_window_s)
-
-    def _count(self, name: str) -> None:
-        self._counters[name] = self._counters.get(name, 0) + 1
+        self._counters = {}
 
     def _items(self) -> Iterator[tuple[float, Item]]:
         self._counters = {}
@@ -283,7 +296,7 @@ class DataflashSource:
                 if inst != 0:
                     continue
                 q = (v[col["Q1"]], v[col["Q2"]], v[col["Q3"]], v[col["Q4"]])
-                r, p, y = _quat_to_euler(*q)
+                r, p, y = quat_to_euler(q)
                 yield t, RefAttitude(t, f"{base.rstrip('1')}[0]", r, p, y)
             elif base == "CTUN":
                 if "Alt" in col:
@@ -338,13 +351,6 @@ class DataflashSource:
         return expected[unit]
 
 
-def _quat_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
 def merge_by_time(items: Iterable[tuple[float, Item]], window_s: float) -> Iterator[Item]:
     """Re-order a nearly time-ordered stream: hold items ``window_s`` behind the newest time seen.
 
@@ -367,4 +373,4 @@ def merge_by_time(items: Iterable[tuple[float, Item]], window_s: float) -> Itera
         yield heapq.heappop(heap)[2]
 
 
-__all__ = ["DataflashReader", "DataflashSource", "merge_by_time"]
+__all__ = ["DataflashReader", "DataflashSource", "MergedSource", "merge_by_time"]

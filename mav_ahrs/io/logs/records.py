@@ -59,6 +59,20 @@ class Event:
 Item = ImuSample | MagSample | BaroSample | RefAttitude | RefAltitude | Position | Event
 
 
+class ReaderSource:
+    """A log as items over a ``reader`` that keeps the read counts (the readers' common face)."""
+
+    reader: Any
+
+    @property
+    def stats(self) -> ReadStats:
+        return self.reader.stats  # type: ignore[no-any-return]
+
+    @property
+    def bytes_consumed(self) -> int:
+        return self.reader.bytes_consumed  # type: ignore[no-any-return]
+
+
 @dataclass
 class ReadStats:
     """What a reader saw: ``records`` counts well-framed records, ``bad`` what was skipped, by reason."""

@@ -18,7 +18,6 @@ always comes from the messages' own ``time_usec`` / ``time_boot_ms``.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -27,8 +26,18 @@ from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
+from mav_ahrs.core.rotation import quat_to_euler
 from mav_ahrs.io.ingest import Ingest, IngestConfig
-from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude, refill
+from mav_ahrs.io.logs.records import (
+    Event,
+    Item,
+    Position,
+    ReaderSource,
+    ReadStats,
+    RefAltitude,
+    RefAttitude,
+    refill,
+)
 
 _V1, _V2 = 0xFE, 0xFD
 _PLAUSIBLE_STEP_US = 86_400 * 1_000_000  # a resync candidate's timestamp within a day of the last good one
@@ -195,7 +204,7 @@ class MavlinkRefs:
         if mtype == "ATTITUDE":
             out.append(RefAttitude(t, "ATTITUDE", msg.roll, msg.pitch, msg.yaw))
         elif mtype == "ATTITUDE_QUATERNION":
-            r, p, y = _quat_to_euler(msg.q1, msg.q2, msg.q3, msg.q4)
+            r, p, y = quat_to_euler((msg.q1, msg.q2, msg.q3, msg.q4))
             out.append(RefAttitude(t, "ATTITUDE_QUATERNION", r, p, y))
         elif mtype in ("AHRS2", "AHRS3"):
             out.append(RefAttitude(t, mtype, msg.roll, msg.pitch, msg.yaw))
@@ -228,13 +237,6 @@ class MavlinkRefs:
                 self._mode = int(msg.custom_mode)
                 out.append(Event(t, "mode", ardupilot_mode_name(self.mav_type, self._mode)))
         return out
-
-
-def _quat_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 # ---------------------------------------------------------------------------- survey
@@ -310,7 +312,7 @@ def survey_tlog(
 
 
 # ---------------------------------------------------------------------------- source
-class TlogSource:
+class TlogSource(ReaderSource):
     """A .tlog as a stream of items: SI samples through :class:`Ingest` (exactly as the live service
     feeds it), then the autopilot's references, fixes and events."""
 
@@ -323,14 +325,6 @@ class TlogSource:
         self.ingest = Ingest(ingest_cfg)
         self.refs = MavlinkRefs()
         self.messages: Any = None  # optional callback(wall_us, msg) for re-broadcast
-
-    @property
-    def stats(self) -> ReadStats:
-        return self.reader.stats
-
-    @property
-    def bytes_consumed(self) -> int:
-        return self.reader.bytes_consumed
 
     def counters(self) -> dict[str, int]:
         return dict(self.ingest.counters)

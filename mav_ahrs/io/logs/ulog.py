@@ -26,7 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mav_ahrs.io.logs.dataflash import merge_by_time
+from mav_ahrs.core.rotation import quat_to_euler
+from mav_ahrs.io.logs.dataflash import MergedSource
 from mav_ahrs.io.logs.modes import PX4_NAV_STATE
 from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude, refill
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
@@ -222,7 +223,7 @@ class UlogReader:
         return _Subscription(name, multi_id, tuple(fields), s.unpack_from, s.size)
 
 
-class UlogSource:
+class UlogSource(MergedSource):
     """A .ulg log as a time-ordered stream of SI samples, references, fixes and events."""
 
     format = "ulg"
@@ -238,25 +239,8 @@ class UlogSource:
             "sensor_combined.accelerometer_m_s2": "m/s^2 (ULog field name)",
             "magnetometer_ga": "gauss (ULog field name)",
         }
-        self._counters: dict[str, int] = {}
+        self._counters = {}
         self._topics_seen: set[str] = set()
-
-    @property
-    def stats(self) -> ReadStats:
-        return self.reader.stats
-
-    @property
-    def bytes_consumed(self) -> int:
-        return self.reader.bytes_consumed
-
-    def counters(self) -> dict[str, int]:
-        return dict(self._counters)
-
-    def __iter__(self) -> Iterator[Item]:
-        return merge_by_time(self._items(), self.reorder_window_s)
-
-    def _count(self, name: str) -> None:
-        self._counters[name] = self._counters.get(name, 0) + 1
 
     def _items(self) -> Iterator[tuple[float, Item]]:
         self._counters = {}
@@ -330,7 +314,7 @@ class UlogSource:
                 if not all(map(math.isfinite, q)) or abs(sum(c * c for c in q) - 1.0) > 0.1:
                     self._count(f"{topic}_invalid")
                     continue
-                r, p_, y = _quat_to_euler(*q)
+                r, p_, y = quat_to_euler(q)
                 src = "vehicle_attitude" if topic == "vehicle_attitude" else "groundtruth"
                 yield t, RefAttitude(t, src, r, p_, y)
             elif topic == "vehicle_local_position":
@@ -355,13 +339,6 @@ class UlogSource:
 def _isa_pressure(alt_m: float) -> float:
     """ISA troposphere: the pressure at a geopotential altitude (inverse of the baro model)."""
     return float(101325.0 * (1.0 - alt_m / 44330.769) ** (1.0 / 0.19026))
-
-
-def _quat_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 __all__ = ["UlogReader", "UlogSource"]
