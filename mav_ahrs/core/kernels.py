@@ -198,7 +198,7 @@ def compiled() -> Kernels | None:
             _COMPILED.append(None)
         else:
             global _ph_t
-            jit = numba.njit(cache=True)
+            jit = numba.njit(cache=True, error_model="numpy")  # x/0 -> inf, as the numpy path, not raise
             _ph_t = jit(_ph_t_loops)  # before the kernels that call it are compiled
             k = (jit(_innovation_loops), jit(_joseph_loops), jit(_reset_attitude_loops))
             _warm(k)
