@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import asyncio
 import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -19,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -342,3 +343,77 @@ class MqttCollector(threading.Thread):
 
     def health(self) -> list[dict[str, Any]]:
         return [p for t, p in self.messages if t == f"{self.prefix}/health"]
+
+
+def strict_json(payload: bytes | bytearray) -> Any:
+    """json.loads that refuses NaN / Infinity / -Infinity (which the stdlib accepts by default)."""
+
+    def reject(token: str) -> Any:
+        raise AssertionError(f"non-standard JSON constant {token} in {payload!r}")
+
+    return json.loads(payload, parse_constant=reject)
+
+
+@dataclasses.dataclass
+class Received:
+    topic: str
+    body: Any
+    retain: bool
+    t_mono: float
+
+
+class MqttSubscriber:
+    """An aiomqtt subscriber on ``topic`` that collects decoded messages and reconnects (quickly) if
+    the broker dies."""
+
+    def __init__(self, port: int, topic: str, **client_kwargs: Any) -> None:
+        self.port = port
+        self.topic = topic
+        self.client_kwargs = client_kwargs
+        self.messages: list[Received] = []
+        self.subscribed = asyncio.Event()
+        self.errors: list[BaseException] = []
+        self.connections = 0
+
+    async def run(self) -> None:
+        import aiomqtt
+
+        while True:
+            try:
+                async with aiomqtt.Client(HOST, self.port, timeout=3, **self.client_kwargs) as client:
+                    await client.subscribe(self.topic, qos=1)
+                    self.connections += 1
+                    self.subscribed.set()
+                    async for m in client.messages:
+                        assert isinstance(m.payload, bytes | bytearray)
+                        body = strict_json(m.payload)
+                        self.messages.append(Received(str(m.topic), body, bool(m.retain), time.monotonic()))
+            except aiomqtt.MqttError as exc:
+                self.subscribed.clear()
+                self.errors.append(exc)
+                await asyncio.sleep(0.02)
+
+    def on(self, relative: str, since: float = -1.0) -> list[Received]:
+        return [m for m in self.messages if m.topic.endswith("/" + relative) and m.t_mono >= since]
+
+    async def wait_for(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                topics = sorted({m.topic for m in self.messages})
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; got {topics}")
+            await asyncio.sleep(0.01)
+
+
+@contextlib.asynccontextmanager
+async def subscribed(port: int, topic: str, **client_kwargs: Any) -> AsyncIterator[MqttSubscriber]:
+    sub = MqttSubscriber(port, topic, **client_kwargs)
+    task = asyncio.create_task(sub.run())
+    try:
+        async with asyncio.timeout(5):
+            await sub.subscribed.wait()
+        yield sub
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -9,10 +9,8 @@ attempt and error is counted.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import functools
-import json
 import math
 import os
 import shutil
@@ -22,15 +20,22 @@ import ssl
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine
+from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
-import aiomqtt
 import pytest
 
 # The broker fixtures (make_broker, broker) live in conftest.py, shared with test_service_mqtt.py.
-from conftest import HOST, MOSQUITTO, Broker, free_port
+from conftest import (
+    HOST,
+    MOSQUITTO,
+    Broker,
+    Received,
+    free_port,
+    strict_json,
+    subscribed,
+)
 
 from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
 from mav_ahrs.io.mqtt import (
@@ -54,75 +59,6 @@ needs_mosquitto = pytest.mark.skipif(
 
 # --------------------------------------------------------------------------------------------------
 # Helpers: broker process, subscriber, estimator output
-
-
-def strict_json(payload: bytes | bytearray) -> Any:
-    """json.loads that refuses NaN / Infinity / -Infinity (which the stdlib accepts by default)."""
-
-    def reject(token: str) -> Any:
-        raise AssertionError(f"non-standard JSON constant {token} in {payload!r}")
-
-    return json.loads(payload, parse_constant=reject)
-
-
-@dataclasses.dataclass
-class Received:
-    topic: str
-    body: Any
-    retain: bool
-    t_mono: float
-
-
-class Subscriber:
-    """An aiomqtt subscriber on ``topic`` that collects decoded messages and reconnects if the broker dies."""
-
-    def __init__(self, port: int, topic: str, **client_kwargs: Any) -> None:
-        self.port = port
-        self.topic = topic
-        self.client_kwargs = client_kwargs
-        self.messages: list[Received] = []
-        self.subscribed = asyncio.Event()
-        self.errors: list[BaseException] = []
-
-    async def run(self) -> None:
-        while True:
-            try:
-                async with aiomqtt.Client(HOST, self.port, timeout=3, **self.client_kwargs) as client:
-                    await client.subscribe(self.topic, qos=1)
-                    self.subscribed.set()
-                    async for m in client.messages:
-                        assert isinstance(m.payload, bytes | bytearray)
-                        body = strict_json(m.payload)
-                        self.messages.append(Received(str(m.topic), body, bool(m.retain), time.monotonic()))
-            except aiomqtt.MqttError as exc:
-                self.subscribed.clear()
-                self.errors.append(exc)
-                await asyncio.sleep(0.02)
-
-    def on(self, relative: str) -> list[Received]:
-        return [m for m in self.messages if m.topic.endswith("/" + relative)]
-
-    async def wait_for(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not predicate():
-            if time.monotonic() > deadline:
-                topics = sorted({m.topic for m in self.messages})
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; got {topics}")
-            await asyncio.sleep(0.01)
-
-
-@contextlib.asynccontextmanager
-async def subscribed(port: int, topic: str, **client_kwargs: Any) -> AsyncIterator[Subscriber]:
-    sub = Subscriber(port, topic, **client_kwargs)
-    task = asyncio.create_task(sub.run())
-    try:
-        async with asyncio.timeout(5):
-            await sub.subscribed.wait()
-        yield sub
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 async def retained_status(port: int, prefix: str, **client_kwargs: Any) -> Received:

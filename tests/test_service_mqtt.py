@@ -11,14 +11,10 @@ order, with what was queued during the outage delivered first.
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import json
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -26,11 +22,14 @@ from conftest import (
     HOST,
     Broker,
     Gcs,
+    MqttSubscriber,
+    Received,
     ServiceProcess,
     free_udp_port,
     site_overrides,
     start_feeder,
     stop_process,
+    subscribed,
 )
 
 from mav_ahrs import HealthFlags
@@ -46,73 +45,6 @@ PREFIX = "ahrs"
 OUTAGE_S = 4.0
 ATTITUDE_KEYS = {"t_s", "q", "roll_deg", "pitch_deg", "yaw_deg", "sigma_deg", "valid", "heading_valid"}
 AID_SOURCES = {"gravity", "mag_heading", "baro_height", "horizontal_constraint"}
-
-
-def strict_json(payload: bytes | bytearray) -> Any:
-    """json.loads that refuses NaN / Infinity (the stdlib accepts them by default)."""
-
-    def reject(token: str) -> Any:
-        raise AssertionError(f"non-standard JSON constant {token} in {payload!r}")
-
-    return json.loads(payload, parse_constant=reject)
-
-
-@dataclass
-class Received:
-    topic: str
-    body: Any
-    retain: bool
-    t_mono: float
-
-
-class Subscriber:
-    """aiomqtt on ``PREFIX/#``; reconnects (quickly) when the broker dies."""
-
-    def __init__(self, port: int) -> None:
-        self.port = port
-        self.messages: list[Received] = []
-        self.subscribed = asyncio.Event()
-        self.connections = 0
-
-    async def run(self) -> None:
-        while True:
-            try:
-                async with aiomqtt.Client(HOST, self.port, timeout=3) as client:
-                    await client.subscribe(f"{PREFIX}/#", qos=1)
-                    self.connections += 1
-                    self.subscribed.set()
-                    async for m in client.messages:
-                        assert isinstance(m.payload, bytes | bytearray)
-                        body = strict_json(m.payload)
-                        self.messages.append(Received(str(m.topic), body, bool(m.retain), time.monotonic()))
-            except aiomqtt.MqttError:
-                self.subscribed.clear()
-                await asyncio.sleep(0.02)
-
-    def on(self, relative: str, since: float = -1.0) -> list[Received]:
-        return [m for m in self.messages if m.topic == f"{PREFIX}/{relative}" and m.t_mono >= since]
-
-    async def wait_for(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not predicate():
-            if time.monotonic() > deadline:
-                topics = sorted({m.topic for m in self.messages})
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; got {topics}")
-            await asyncio.sleep(0.02)
-
-
-@contextlib.asynccontextmanager
-async def subscribed(port: int) -> AsyncIterator[Subscriber]:
-    sub = Subscriber(port)
-    task = asyncio.create_task(sub.run())
-    try:
-        async with asyncio.timeout(5):
-            await sub.subscribed.wait()
-        yield sub
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 class GcsThread:
@@ -160,8 +92,8 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
     marks: dict[str, float] = {}
     retained: list[Received] = []
 
-    async def scenario() -> Subscriber:
-        async with subscribed(broker.port) as sub:
+    async def scenario() -> MqttSubscriber:
+        async with subscribed(broker.port, f"{PREFIX}/#") as sub:
             # GIVEN the service publishing, once aligned
             await sub.wait_for(
                 lambda: (
@@ -188,7 +120,7 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
             marks["resumed"] = time.monotonic()
             await asyncio.sleep(2.0)
             # AND a subscriber arriving now sees the retained status of the new connection
-            async with subscribed(broker.port) as late:
+            async with subscribed(broker.port, f"{PREFIX}/#") as late:
                 await late.wait_for(lambda: bool(late.on("status")), 3.0, "the retained status")
                 retained.extend(late.on("status"))
             marks["end"] = time.monotonic()
