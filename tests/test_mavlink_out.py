@@ -225,8 +225,9 @@ def test_statustext_is_truncated_to_50_bytes_without_splitting_a_character() -> 
     # 10-byte header and the severity byte; MAVLink 2 strips trailing zeros, data[1] is its length).
     payload = data[10 : 10 + data[1]]
     assert payload[1:51].rstrip(b"\0").decode("utf-8") == "a" + "°" * 24
-    with pytest.raises(ValueError, match="severity"):
-        enc.statustext(8, "x")
+    # A severity outside MAV_SEVERITY is clamped, never raised (a task must not end on it)
+    assert parse(enc.statustext(8, "x")).severity == 7
+    assert parse(enc.statustext(-3, "x")).severity == 0
 
 
 def test_command_ack_round_trips() -> None:
@@ -243,3 +244,6 @@ def test_ids_are_validated_and_the_system_id_can_be_set_later() -> None:
     enc = OutputEncoder(1)
     enc.system_id = 9
     assert parse(enc.heartbeat(4)).get_srcSystem() == 9 and enc.component_id == 200
+    # A heartbeat from system 0 later (a replayed log) keeps the id and is counted, not raised
+    enc.system_id = 0
+    assert parse(enc.heartbeat(4)).get_srcSystem() == 9 and enc.refused["system_id"] == 1

@@ -1,8 +1,16 @@
 """Our outputs as MAVLink 2 bytes, from one component of the vehicle's system.
 
-Nothing non-finite goes on the wire: every float passes a guard, and a required value that is NaN,
-inf or beyond float32 range raises :class:`NonFiniteOutput` naming the field (the caller counts
-and skips that message). Where the spec defines an "unknown" value, that value is sent instead.
+Nothing non-finite goes on the wire, and no field value makes an encoder raise anything but the one
+documented refusal:
+
+* A required float that is NaN, inf or beyond float32 range refuses the whole message: it raises
+  :class:`NonFiniteOutput` naming the field (the caller counts and skips that message) and the
+  encoder counts it in ``refused[message name]``. Where the spec defines an "unknown" value, that
+  value is sent instead; MAG_CAL_PROGRESS ``direction`` (a display hint) is sent as 0.
+* Integer fields are clamped to their wire range: NaN -> the low end, +-inf -> the ends.
+  ``time_usec`` is clamped to 0..2^64-1 (a stamp of 2^64-1 us as a float rounds up to 2^64);
+  ``time_boot_ms`` wraps like a uint32 (as on autopilots), a negative or NaN time is sent as 0.
+  A STATUSTEXT severity outside 0..7 is clamped; a character UTF-8 cannot encode is sent as '?'.
 
 Spec decisions (common.xml):
 
@@ -21,6 +29,7 @@ Spec decisions (common.xml):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
@@ -65,21 +74,59 @@ class NonFiniteOutput(ValueError):
 
 
 def _f(field: str, value: float) -> float:
-    v = float(value)
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):  # e.g. an int beyond float range
+        raise NonFiniteOutput(field, math.nan) from None
     if not (math.isfinite(v) and abs(v) <= _FLT_MAX):
         raise NonFiniteOutput(field, v)
     return v
 
 
-def _clamp(value: int, lo: int, hi: int) -> int:
-    return max(lo, min(hi, int(value)))
+_UINT64_MAX = (1 << 64) - 1
 
 
-def _time_usec(value: int) -> int:
+def _display(value: float) -> float:
+    """A display-only float (MAG_CAL_PROGRESS direction): non-finite or beyond float32 -> 0."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return 0.0
+    return v if math.isfinite(v) and abs(v) <= _FLT_MAX else 0.0
+
+
+def _clamp(value: float, lo: int, hi: int) -> int:
+    """An integer field's wire value; never raises (NaN -> lo, +-inf -> the ends)."""
+    if isinstance(value, float):
+        if math.isnan(value):
+            return lo
+        if math.isinf(value):
+            return hi if value > 0 else lo
+    try:
+        v = int(value)
+    except (TypeError, ValueError, OverflowError):
+        return lo
+    return max(lo, min(hi, v))
+
+
+def _time_usec(value: float) -> int:
+    return _clamp(value, 0, _UINT64_MAX)
+
+
+def _time_boot_ms(value: float) -> int:
+    if isinstance(value, float) and not math.isfinite(value):
+        return 0 if math.isnan(value) or value < 0 else 0xFFFFFFFF
     v = int(value)
-    if not 0 <= v < 1 << 64:
-        raise ValueError(f"time_usec: {v} is outside uint64")
-    return v
+    return v & 0xFFFFFFFF if v > 0 else 0  # uint32 wraps after 49.7 days, as on autopilots
+
+
+def wire_times(t_s: float) -> tuple[int, int]:
+    """(time_boot_ms, time_usec) for a sample time in seconds; never raises (NaN/negative -> 0)."""
+    if not t_s > 0.0:  # NaN too
+        return 0, 0
+    if math.isinf(t_s):
+        return 0xFFFFFFFF, _UINT64_MAX
+    return _time_boot_ms(int(t_s * 1000.0)), _time_usec(int(t_s * 1e6))
 
 
 def health_bits(flags: HealthFlags) -> tuple[int, int, int]:
@@ -143,6 +190,8 @@ class OutputEncoder:
             if not 1 <= v <= 255:
                 raise ValueError(f"{name}: {v} is outside 1..255")
         self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.refused: dict[str, int] = {}
+        """Messages refused (NonFiniteOutput), by name; ``system_id`` counts ignored bad ids."""
 
     @property
     def system_id(self) -> int:
@@ -151,13 +200,24 @@ class OutputEncoder:
     @system_id.setter
     def system_id(self, value: int) -> None:
         # The autopilot's id may only be known after we start (system_id = None in the config).
-        if not 1 <= value <= 255:
-            raise ValueError(f"system_id: {value} is outside 1..255")
+        # A heartbeat from system 0 (or worse) must not end a replay: keep the id, count it.
+        if not (isinstance(value, int) and 1 <= value <= 255):
+            self.refused["system_id"] = self.refused.get("system_id", 0) + 1
+            return
         self.mav.srcSystem = value
 
     @property
     def component_id(self) -> int:
         return int(self.mav.srcComponent)
+
+    def _guard(self, name: str, build: Callable[[], object]) -> bytes:
+        """Pack ``build()``; a NonFiniteOutput is counted under ``name`` and passed on (the refusal)."""
+        try:
+            msg = build()
+        except NonFiniteOutput:
+            self.refused[name] = self.refused.get(name, 0) + 1
+            raise
+        return self._pack(msg)
 
     def _pack(self, msg: object) -> bytes:
         data = bytes(msg.pack(self.mav))  # type: ignore[attr-defined]
@@ -166,22 +226,24 @@ class OutputEncoder:
 
     def heartbeat(self, system_status: int, custom_mode: int = 0) -> bytes:
         base_mode = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED if custom_mode else 0
-        return self._pack(
-            self.mav.heartbeat_encode(
+        return self._guard(
+            "HEARTBEAT",
+            lambda: self.mav.heartbeat_encode(
                 MAV_TYPE_ONBOARD_CONTROLLER,
                 MAV_AUTOPILOT_INVALID,
                 base_mode,
                 _clamp(custom_mode, 0, 0xFFFFFFFF),
                 _clamp(system_status, 0, 255),
-            )
+            ),
         )
 
     def attitude_quaternion(self, out: EstimatorOutput, time_boot_ms: int) -> bytes:
         w, x, y, z = out.quaternion_wxyz
         p, q, r = out.angular_rate_rad_s
-        return self._pack(
-            self.mav.attitude_quaternion_encode(
-                int(time_boot_ms) & 0xFFFFFFFF,  # uint32 wraps after 49.7 days, as on autopilots
+        return self._guard(
+            "ATTITUDE_QUATERNION",
+            lambda: self.mav.attitude_quaternion_encode(
+                _time_boot_ms(time_boot_ms),
                 _f("q1", w),
                 _f("q2", x),
                 _f("q3", y),
@@ -190,29 +252,30 @@ class OutputEncoder:
                 _f("pitchspeed", q),
                 _f("yawspeed", r),
                 [0.0, 0.0, 0.0, 0.0],  # repr_offset_q not supported
-            )
+            ),
         )
 
     def attitude(self, out: EstimatorOutput, time_boot_ms: int) -> bytes:
         roll, pitch, yaw = out.euler_rad
         p, q, r = out.angular_rate_rad_s
-        return self._pack(
-            self.mav.attitude_encode(
-                int(time_boot_ms) & 0xFFFFFFFF,
+        return self._guard(
+            "ATTITUDE",
+            lambda: self.mav.attitude_encode(
+                _time_boot_ms(time_boot_ms),
                 _f("roll", roll),
                 _f("pitch", pitch),
                 _f("yaw", yaw),
                 _f("rollspeed", p),
                 _f("pitchspeed", q),
                 _f("yawspeed", r),
-            )
+            ),
         )
 
     def altitude(self, out: EstimatorOutput, time_usec: int) -> bytes:
-        amsl = _f("altitude_amsl", out.altitude_amsl_m)
-        relative = _f("altitude_relative", out.altitude_relative_m)
-        return self._pack(
-            self.mav.altitude_encode(
+        def build() -> object:
+            amsl = _f("altitude_amsl", out.altitude_amsl_m)
+            relative = _f("altitude_relative", out.altitude_relative_m)
+            return self.mav.altitude_encode(
                 _time_usec(time_usec),
                 amsl,  # monotonic: the baro height, never reset while we run
                 amsl,
@@ -221,7 +284,8 @@ class OutputEncoder:
                 ALTITUDE_TERRAIN_UNKNOWN_M,
                 BOTTOM_CLEARANCE_UNKNOWN_M,
             )
-        )
+
+        return self._guard("ALTITUDE", build)
 
     def sys_status(
         self,
@@ -233,9 +297,10 @@ class OutputEncoder:
     ) -> bytes:
         """``health_clear``: further health bits to clear (the built-in test's active faults)."""
         present, enabled, health = health_bits(out.flags)
-        health &= ~health_clear
-        return self._pack(
-            self.mav.sys_status_encode(
+        health &= ~_clamp(health_clear, 0, 0xFFFFFFFF)
+        return self._guard(
+            "SYS_STATUS",
+            lambda: self.mav.sys_status_encode(
                 present,
                 enabled,
                 health,
@@ -249,7 +314,7 @@ class OutputEncoder:
                 0,
                 0,
                 0,
-            )
+            ),
         )
 
     def estimator_status(
@@ -261,40 +326,44 @@ class OutputEncoder:
         mag_ratio_min: float = 0.0,
     ) -> bytes:
         """``flags_set`` / ``flags_clear`` / ``mag_ratio_min``: the built-in test's active faults."""
-        horizontal = _ratio(out, "horizontal_constraint", "vel_ratio")
-        aligning = bool(out.flags & HealthFlags.ALIGNING)
-        return self._pack(
-            self.mav.estimator_status_encode(
+
+        def build() -> object:
+            horizontal = _ratio(out, "horizontal_constraint", "vel_ratio")
+            aligning = bool(out.flags & HealthFlags.ALIGNING)
+            mag = max(_ratio(out, "mag_heading", "mag_ratio"), _f("mag_ratio", mag_ratio_min))
+            return self.mav.estimator_status_encode(
                 _time_usec(time_usec),
-                (estimator_flags(out.flags) | flags_set) & ~flags_clear,
+                (estimator_flags(out.flags) | _clamp(flags_set, 0, 0xFFFF)) & ~_clamp(flags_clear, 0, 0xFFFF),
                 horizontal,  # vel_ratio: the zero-velocity / position-hold pseudo-measurement
                 horizontal,  # pos_horiz_ratio: the same record (one gate for both)
                 _ratio(out, "baro_height", "pos_vert_ratio"),
-                max(_ratio(out, "mag_heading", "mag_ratio"), mag_ratio_min),
+                mag,
                 0.0,  # hagl_ratio: no range finder
                 0.0,  # tas_ratio: no airspeed
                 0.0,  # pos_horiz_accuracy: not estimated
                 0.0 if aligning else _f("pos_vert_accuracy", out.sigma_altitude_m),
             )
-        )
+
+        return self._guard("ESTIMATOR_STATUS", build)
 
     def statustext(self, severity: int, text: str) -> bytes:
-        if not 0 <= severity <= 7:
-            raise ValueError(f"severity: {severity} is not a MAV_SEVERITY (0..7)")
-        raw = text.encode("utf-8")[:STATUSTEXT_MAX_BYTES]
+        """Severity is clamped to MAV_SEVERITY 0..7; the text cut to 50 bytes of UTF-8."""
+        raw = str(text).encode("utf-8", "replace")[:STATUSTEXT_MAX_BYTES]  # a lone surrogate: '?'
+        severity = _clamp(severity, 0, 7)
         raw = raw.decode("utf-8", "ignore").encode("utf-8")  # never cut a character in half
         return self._pack(self.mav.statustext_encode(severity, raw))
 
     def command_ack(self, command: int, result: int, target_system: int, target_component: int) -> bytes:
-        return self._pack(
-            self.mav.command_ack_encode(
+        return self._guard(
+            "COMMAND_ACK",
+            lambda: self.mav.command_ack_encode(
                 _clamp(command, 0, 0xFFFF),
                 _clamp(result, 0, 255),
                 0,
                 0,
                 _clamp(target_system, 0, 255),
                 _clamp(target_component, 0, 255),
-            )
+            ),
         )
 
     def mag_cal_progress(
@@ -308,19 +377,18 @@ class OutputEncoder:
         direction: tuple[float, float, float],
     ) -> bytes:
         """MAG_CAL_PROGRESS; ``completion_mask`` is its 10 bytes (80 sphere-section bits)."""
-        mask = (bytes(completion_mask) + bytes(10))[:10]
-        return self._pack(
-            self.mav.mag_cal_progress_encode(
+        mask = (bytes(b & 0xFF for b in completion_mask) + bytes(10))[:10]
+        return self._guard(
+            "MAG_CAL_PROGRESS",
+            lambda: self.mav.mag_cal_progress_encode(
                 _clamp(compass_id, 0, 255),
                 _clamp(cal_mask, 0, 255),
                 _clamp(status, 0, 255),
                 _clamp(attempt, 0, 255),
                 _clamp(completion_pct, 0, 100),
                 list(mask),
-                _f("direction_x", direction[0]),
-                _f("direction_y", direction[1]),
-                _f("direction_z", direction[2]),
-            )
+                *(_display(v) for v in direction[:3]),
+            ),
         )
 
     def mag_cal_report(
@@ -332,9 +400,10 @@ class OutputEncoder:
             "fitness", "ofs_x", "ofs_y", "ofs_z", "diag_x", "diag_y", "diag_z",
             "offdiag_x", "offdiag_y", "offdiag_z",
         )  # fmt: skip
-        values = [_f(n, fields[n]) for n in names]
-        return self._pack(
-            self.mav.mag_cal_report_encode(
+
+        def build() -> object:
+            values = [_f(n, fields[n]) for n in names]
+            return self.mav.mag_cal_report_encode(
                 _clamp(compass_id, 0, 255),
                 _clamp(cal_mask, 0, 255),
                 _clamp(status, 0, 255),
@@ -345,7 +414,8 @@ class OutputEncoder:
                 0,
                 _f("scale_factor", fields["scale_factor"]),
             )
-        )
+
+        return self._guard("MAG_CAL_REPORT", build)
 
 
 __all__ = [
@@ -355,4 +425,5 @@ __all__ = [
     "SYSTEM_STATUS_FOR",
     "estimator_flags",
     "health_bits",
+    "wire_times",
 ]
