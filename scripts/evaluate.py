@@ -4,6 +4,11 @@
 Prints one row per scenario (roll/pitch and heading RMSE and max, altitude and climb-rate RMSE, time to
 a valid solution, final gyro-bias error, 2-sigma consistency), then the targets beside the measured
 figures. Usage: scripts/evaluate.py [SCENARIO ...] [--seed N] [--jobs N] [--json PATH]
+
+``--ardupilot [LOG ...]``: instead, ArduPilot SITL's development tlogs (../shared/data/ardupilot-sitl:
+cruise, compass, vibe, plane) through ``mav-ahrs replay`` with default options (plus every ``--set``),
+scored against SIM_STATE over the armed segment, beside EKF3's ATTITUDE (and ``--compare vqf,fusion``);
+then issue 11's targets. Definitions: mav_ahrs/replay/truth.py.
 """
 
 from __future__ import annotations
@@ -22,13 +27,70 @@ def _one(job: tuple[str, int, bool]) -> Metrics:
     return evaluate(name, seed=seed, pure_sins=pure)[0]
 
 
+def _ardupilot_one(job: tuple[str, tuple[str, ...], str, tuple[str, ...]]) -> list[object]:
+    from mav_ahrs.evaluation import evaluate_ardupilot
+
+    name, sets, label, compare = job
+    return evaluate_ardupilot(name, sets, label, compare)
+
+
+def ardupilot(args: argparse.Namespace) -> int:
+    import time
+
+    from mav_ahrs.evaluation import (
+        ARDUPILOT_LOGS,
+        ardupilot_log,
+        ardupilot_target_lines,
+        format_ardupilot_table,
+    )
+
+    names = args.scenarios or list(ARDUPILOT_LOGS)
+    unknown = [n for n in names if n not in ARDUPILOT_LOGS]
+    if unknown:
+        raise SystemExit(f"unknown ArduPilot log(s) {unknown}; have {', '.join(ARDUPILOT_LOGS)}")
+    compare = tuple(c.strip() for c in args.compare.split(",") if c.strip()) if args.compare else ()
+    t0 = time.perf_counter()
+    for n in names:  # decompress once, here, not in four racing workers
+        ardupilot_log(n)
+    jobs = [(n, tuple(args.set), args.label, compare) for n in names]
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        rows = [r for group in pool.map(_ardupilot_one, jobs) for r in group]
+    sets = " ".join(f"--set {s}" for s in args.set) or "default options"
+    print(f"ArduPilot SITL logs vs SIM_STATE, armed segment ({sets}; {time.perf_counter() - t0:.0f} s wall)")
+    print(format_ardupilot_table(rows))  # type: ignore[arg-type]
+    print(
+        "total: angle of q_est^-1 q_truth; tilt: angle between body down axes; roll/pitch/yaw: Euler "
+        "differences; yaw60: yaw after 60 s armed; 2σ: share |e| < 2 sigma; NEES: mean e'P^-1 e "
+        "(diag sigma, consistent = 3); hdgV: share HEADING_VALID; alt/ISA: altitude RMSE, mean error "
+        "over the 5 s before arming removed"
+    )
+    print("\ntargets (issue 11):")
+    print("\n".join(ardupilot_target_lines(rows)))  # type: ignore[arg-type]
+    for r in rows:
+        for note in getattr(r, "notes", []):
+            print(f"note: {r.log} {r.estimator}: {note}")  # type: ignore[attr-defined]
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([r.as_dict() for r in rows], f, indent=1)  # type: ignore[attr-defined]
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scenarios", nargs="*", help="default: all")
+    parser.add_argument("scenarios", nargs="*", help="default: all (with --ardupilot: the log names)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--json", help="also write the rows as JSON")
+    parser.add_argument("--ardupilot", action="store_true", help="the ArduPilot SITL tlogs vs SIM_STATE")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="--ardupilot: estimator.KEY=VALUE / ingest.KEY=VALUE for every run (repeatable)",
+    )  # fmt: skip
+    parser.add_argument("--label", default="", help="--ardupilot: a label for this run's rows")
+    parser.add_argument("--compare", default="", help="--ardupilot: peer filters too, e.g. vqf,fusion")
     args = parser.parse_args()
+    if args.ardupilot:
+        return ardupilot(args)
     names = args.scenarios or [n for n in scenario_names() if n not in CALIBRATION_SCENARIOS]
     jobs = [(n, args.seed, False) for n in names] + [("maneuver", args.seed, True)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
