@@ -5,6 +5,9 @@ then, :meth:`ModeManager.power_on_complete` decides: FACTORY if it was asked for
 config ``factory = true``) *and* a MAVLink 2 signing key is configured *and* the autopilot's HEARTBEAT
 does not say armed; otherwise NORMAL. Factory mode is never entered later, and it is left for good
 (to NORMAL) if the vehicle arms while in it. The mode's number is the HEARTBEAT custom_mode.
+
+Only a *signed* armed HEARTBEAT from the sensor source ends the session: an unsigned one (anyone can
+send it) suspends writes while it stands, and a disarmed HEARTBEAT lifts the suspension.
 """
 
 from __future__ import annotations
@@ -58,10 +61,11 @@ class ModeManager:
         self.key = key
         self.mode = Mode.POWER_ON
         self.refusals = 0
+        self.armed_unverified = False  # an unsigned armed HEARTBEAT stands: writes suspended
 
     @property
     def writes_allowed(self) -> bool:
-        return self.mode is Mode.FACTORY
+        return self.mode is Mode.FACTORY and not self.armed_unverified
 
     def power_on_complete(self, armed: bool) -> ModeChange | None:
         """End of power-on (first aligned sample). None if power-on already ended."""
@@ -77,13 +81,21 @@ class ModeManager:
         self.mode = Mode.FACTORY
         return ModeChange(Mode.FACTORY, "factory mode")
 
-    def vehicle_armed(self, armed: bool) -> ModeChange | None:
-        """The autopilot armed while in factory mode: leave it (for good). None if nothing changes."""
-        if armed and self.mode is Mode.FACTORY:
-            self.mode = Mode.NORMAL
-            self.refusals += 1
-            return ModeChange(Mode.NORMAL, "factory mode left: vehicle armed", refused=True)
-        return None
+    def vehicle_armed(self, armed: bool, signed: bool = True) -> ModeChange | None:
+        """The source's HEARTBEAT: armed and signed in factory mode leaves it (for good); armed and
+        unsigned only suspends writes. None if the mode does not change."""
+        if self.mode is not Mode.FACTORY:
+            return None
+        if not armed:
+            self.armed_unverified = False
+            return None
+        if not signed:
+            self.armed_unverified = True
+            return None
+        self.mode = Mode.NORMAL
+        self.armed_unverified = False
+        self.refusals += 1
+        return ModeChange(Mode.NORMAL, "factory mode left: vehicle armed", refused=True)
 
     def _refuse(self, why: str) -> ModeChange:
         self.mode = Mode.NORMAL

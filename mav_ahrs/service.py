@@ -12,6 +12,7 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
+import functools
 import logging
 import math
 import signal
@@ -22,7 +23,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs import mavparams
+from mav_ahrs import mavparams, signing
 from mav_ahrs.bit import BitLimits, BitMonitor, FaultEvent, Severity
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.status import (
@@ -76,6 +77,24 @@ _NOTICES: tuple[tuple[HealthFlags, str, str, int], ...] = (
     (HealthFlags.BAD_INPUT, "AHRS: bad sensor input rejected", "", 4),
 )
 STATUSTEXT_MIN_INTERVAL_S = 0.5
+STALE_AFTER_S = 0.5  # IMU silence (wall clock) after which every output says the solution is stale
+HEALTH_POLL_S = 0.1  # the health task looks for staleness this often (outage flagged well within 1 s)
+_VALID = HealthFlags.ATTITUDE_VALID | HealthFlags.HEADING_VALID | HealthFlags.ALTITUDE_VALID
+# Shortest intervals a command may ask for: the sample-clocked outputs at the IMU rate at most, the
+# wall-clocked health messages at 10 Hz (a stranger once made SYS_STATUS 613/s).
+MIN_INTERVAL_S = {MSG_SYS_STATUS: 0.1, MSG_ESTIMATOR_STATUS: 0.1}
+MIN_SAMPLE_INTERVAL_S = 0.005
+REPLY_BUCKET = 120.0  # reply messages (PARAM_VALUE, COMMAND_ACK) in a burst...
+REPLY_RATE_HZ = 60.0  # ...and per second after: requests cannot be amplified without bound
+PARAM_LIST_MIN_INTERVAL_S = 1.0
+REPORT_INTERVAL_S = 10.0  # a named input rejection is fault-logged at most this often per kind
+SIGNING_SAVE_S = 1.0  # the signing state is persisted at most this often (and before a write applies)
+# Ingest rejections worth a fault-log row (named, counted): the clock and source checks.
+REPORTED_INGEST = tuple(
+    f"{s}_{e}"
+    for s in ("imu", "mag", "baro")
+    for e in ("time_invalid", "time_jump", "time_back", "two_clocks", "clock_changes", "reboots")
+) + ("wrong_source", "wrong_component", "unsigned_refused", "source_changes", "boot_changes")
 BIT_TEXT_QUEUE = 32  # built-in-test STATUSTEXTs waiting for the rate limit; the oldest is shed beyond
 
 
@@ -116,6 +135,12 @@ class ServiceStats:
                 "record_errors",
                 "record_frames",
                 "param_set_no_store",
+                "src_messages",
+                "command_unauthorized",
+                "reply_rate_limited",
+                "factory_arm_unsigned",
+                "input_stale",
+                *signing.VERDICTS,
                 *MAGCAL_COUNTERS,
             ),
             0,
@@ -162,6 +187,20 @@ class Service:
         self.estimator = Estimator(cfg.estimator)
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
+        # One signature verifier for every link (a frame replayed on another link is a replay), its
+        # state next to the params file so that frames of an earlier session stay refused.
+        self.signing: signing.SigningState | None = None
+        if self.modes.key is not None:
+            self.signing = signing.SigningState(self.modes.key, signing.state_file_for(cfg.params_file))
+            self.ingest.require_signed = cfg.ingest.require_signed
+        self._signing_saved = time.monotonic()
+        self._last_imu_wall: float | None = None
+        self._stale_reported = False
+        self._reply_tokens = REPLY_BUCKET
+        self._reply_wall = time.monotonic()
+        self._param_list_wall = -math.inf
+        self._reported: dict[str, tuple[int, float]] = {}  # ingest counter -> (value, wall) last logged
+        self._unexpected_kinds: dict[str, int] = {}
         self.on_output = on_output
         self.magcal = MagCalLink(self)  # the MAVLink compass calibration (mav_ahrs/magcal.py)
         # One parser per link: a stream link (serial, TCP) delivers frames in pieces, and a shared parser
@@ -251,19 +290,22 @@ class Service:
                 )
             log.info("service up: input=%s outputs=%s mqtt=%s", cfg.input, list(cfg.outputs), cfg.mqtt.url)
             async with asyncio.TaskGroup() as tg:
-                tasks = [
-                    tg.create_task(self._receive(link), name=f"receive {link.name}") for link in self._inputs
+                bodies: list[tuple[str, Callable[[], Any]]] = [
+                    (f"receive {link.name}", functools.partial(self._receive, link))
+                    for link in (*self._inputs, *self._outputs)
                 ]
-                tasks += [
-                    tg.create_task(self._receive(link), name=f"receive {link.name}") for link in self._outputs
+                bodies += [
+                    ("heartbeat", self._heartbeat),
+                    ("health", self._health),
+                    ("bit", self._bit_task),
+                    ("magcal", self.magcal.run),
                 ]
-                tasks.append(tg.create_task(self._heartbeat(), name="heartbeat"))
-                tasks.append(tg.create_task(self._health(), name="health"))
-                tasks.append(tg.create_task(self._bit_task(), name="bit"))
-                tasks.append(tg.create_task(self.magcal.run(), name="magcal"))
+                tasks = [tg.create_task(self._supervised(name, body), name=name) for name, body in bodies]
                 await stop.wait()
                 for task in tasks:
                     task.cancel()
+        if self.signing is not None:
+            self.signing.save()
         links = {link.name: link.counters for link in (*self._inputs, *self._outputs)}
         log.info(
             "service down: counters=%s estimator=%s ingest=%s links=%s",
@@ -271,6 +313,42 @@ class Service:
             self.estimator.counters,
             self.ingest.counters,
             links,
+        )
+
+    async def _supervised(self, name: str, body: Callable[[], Any]) -> None:
+        """Run a task body for good: what escapes it is counted, logged and fault-logged (once per
+        kind), and the body starts again. No input can end the service."""
+        while True:
+            try:
+                await body()
+                return
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                self.unexpected(name, e)
+                await asyncio.sleep(0.05)  # no hot loop if it fails at once again
+
+    def unexpected(self, where: str, exc: BaseException) -> None:
+        """An exception nobody expected: counted, logged with its traceback and written to the fault
+        log the first time per kind (where + type), counted only after."""
+        self.stats.counters["internal_errors"] += 1
+        kind = f"{where}: {type(exc).__name__}"
+        n = self._unexpected_kinds.get(kind, 0)
+        self._unexpected_kinds[kind] = n + 1
+        if n:
+            log.debug("again (%d): %s: %s", n + 1, kind, exc)
+            return
+        log.error("unexpected error in %s (carrying on)", where, exc_info=exc)
+        self._fault_batch.append(
+            FaultEvent(
+                "internal_error",
+                int(Severity.ERROR),
+                "occurrence",
+                math.nan,
+                time.time(),
+                1,
+                {"where": where, "error": f"{type(exc).__name__}: {exc}"[:200]},
+            )
         )
 
     # ------------------------------------------------------------------ input path
@@ -295,23 +373,16 @@ class Service:
                     rec.frame(bytes(msg.get_msgbuf()))
             try:
                 self._on_message(msg, link)
-            except Exception:
+            except Exception as e:
                 # One bad message must never take the service down: count it, log it, carry on.
-                self.stats.counters["internal_errors"] += 1
-                log.exception("error handling %s", msg.get_type())
+                self.unexpected(f"handling {msg.get_type()}", e)
 
     def _parser_for(self, link: Link | None) -> Any:
         parser = self._parsers.get(link)
         if parser is None:
             parser = self._parsers[link] = mavlink2.MAVLink(None)
             parser.robust_parsing = True
-            if self.modes.key is not None:
-                # Verify signatures, but let every frame through: the service itself refuses unsigned
-                # writes (so it can answer and count them; a COMMAND_LONG's id alone does not say
-                # whether it is a calibration command). Signed frames get msg.get_signed() True.
-                parser.signing.secret_key = self.modes.key
-                parser.signing.sign_outgoing = False
-                parser.signing.allow_unsigned_callback = _accept_all
+            # No key on the parser: signatures are checked once, by self.signing, for every link.
         return parser
 
     def _on_message(self, msg: Any, link: Link | None) -> None:
@@ -325,24 +396,22 @@ class Service:
         if msg.get_msgbuf()[:1] == b"\xfe":
             c["rx_mavlink1"] += 1
         src = msg.get_srcSystem()
-        # Sequence gaps count messages lost anywhere upstream: radio, kernel buffer, or our shedding.
-        key = (src, msg.get_srcComponent())
-        seq = msg.get_seq()
-        last = self._last_seq.get(key)
-        if last is not None:
-            gap = (seq - last - 1) % 256
-            if gap < 128:  # a larger "gap" is a duplicate or reordering, not loss
-                c["rx_seq_lost"] += gap
-        self._last_seq[key] = seq
+        now = time.monotonic()
+        verdict = signing.UNSIGNED
+        if self.signing is not None:
+            verdict = self.signing.verdict(msg.get_msgbuf(), src, msg.get_srcComponent())
+            c[verdict] += 1
+        msg._ahrs_verdict = verdict  # read by the write and command checks
+        signed = verdict == signing.ACCEPTED
         if mtype == "HEARTBEAT":
-            if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
-                if self._system_id is None:
-                    self._system_id = src
-                if src == self._system_id:
-                    self.vehicle_armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
-                    self._mode_changed(self.modes.vehicle_armed(self.vehicle_armed))
-            self.ingest.feed(msg)
+            self.ingest.feed(msg, now, signed)
+            self._follow_source()
+            if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and self.ingest.is_source(msg):
+                self._count_source_seq(msg)
+                self._source_heartbeat(msg, signed)
             return
+        if self.ingest.is_source(msg):
+            self._count_source_seq(msg)
         if mtype == "COMMAND_LONG":
             self._on_command(msg, link)
             return
@@ -351,8 +420,46 @@ class Service:
             return
         if mtype in SURVEY_MESSAGES:
             self._survey(msg, src)
-        for sample in self.ingest.feed(msg):
+        for sample in self.ingest.feed(msg, now, signed):
             self.push_sample(sample)
+        self._follow_source()
+
+    def _count_source_seq(self, msg: Any) -> None:
+        """Sequence gaps of the sensor source only count messages lost upstream (radio, kernel buffer,
+        our shedding): another sender's interleaved numbers cannot drive drop_rate_comm."""
+        c = self.stats.counters
+        c["src_messages"] += 1
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if gap < 128:  # a larger "gap" is a duplicate or reordering, not loss
+                c["rx_seq_lost"] += gap
+        self._last_seq[key] = seq
+
+    def _follow_source(self) -> None:
+        """Without a configured system id we are a component of the source's system."""
+        if self.cfg.system_id is not None:
+            return
+        sysid = self.ingest.locked_system
+        if sysid is not None and sysid != self._system_id:
+            self._system_id = sysid
+            self._encoder = None
+            self._last_seq.clear()
+
+    def _source_heartbeat(self, msg: Any, signed: bool) -> None:
+        """The source's arming state. In factory mode only a signed armed HEARTBEAT ends the session
+        (anyone can send an unsigned one); an unsigned one suspends writes while it stands."""
+        armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.vehicle_armed = armed
+        was = self.modes.armed_unverified
+        self._mode_changed(self.modes.vehicle_armed(armed, signed))
+        if self.modes.armed_unverified and not was:
+            self.stats.counters["factory_arm_unsigned"] += 1
+            src = [msg.get_srcSystem(), msg.get_srcComponent()]
+            self._lockout_event("factory_arm_unsigned", {"src": src})
+            self._text(4, "AHRS: unsigned armed heartbeat: writes held")
 
     def push_sample(self, sample: Sample) -> None:
         """One SI sample: the built-in test's input checks, then the estimator."""
@@ -362,6 +469,7 @@ class Service:
         # output); the estimator gets it calibrated. ``sample`` itself stays raw.
         cal = self.corrector
         if isinstance(sample, ImuSample):
+            self._last_imu_wall = time.monotonic()
             self.bit.imu(sample)
             if self.selftest.collecting:
                 self.selftest.imu(sample)
@@ -462,8 +570,8 @@ class Service:
         """SYS_STATUS drop_rate_comm: lost / (lost + received), in units of 0.01 %."""
         c = self.stats.counters
         lost = c["rx_seq_lost"] + sum(link.counters["rx_dropped"] for link in self._inputs)
-        total = lost + c["rx_messages"]
-        return int(10000 * lost / total) if total else 0
+        total = lost + c["src_messages"]
+        return min(int(10000 * lost / total), 10000) if total else 0
 
     def _send(self, data: bytes, name: str) -> None:
         for link in self._outputs:
@@ -528,6 +636,26 @@ class Service:
                 return
             self._bit_texts.popleft()
 
+    def input_tick(self) -> None:
+        """Named input rejections (clock and source checks) to the fault log, at most once per kind per
+        REPORT_INTERVAL_S; a second clock also as a STATUSTEXT; the signing state to disk."""
+        now = time.monotonic()
+        counters = self.ingest.counters
+        for name in REPORTED_INGEST:
+            value = counters.get(name, 0)
+            seen, last = self._reported.get(name, (0, -math.inf))
+            if value > seen and now - last >= REPORT_INTERVAL_S:
+                self._reported[name] = (value, now)
+                self._lockout_event(f"input_{name}", {"count": value - seen, "total": value})
+                if name.endswith("_two_clocks"):
+                    self._queue_text(3, f"AHRS: 2nd clock on {name.split('_')[0]} stream refused")
+                elif name == "source_changes":
+                    self._queue_text(4, "AHRS: sensor source changed")
+        sig = self.signing
+        if sig is not None and now - self._signing_saved >= SIGNING_SAVE_S:
+            self._signing_saved = now
+            sig.save()
+
     def take_fault_batch(self) -> list[FaultEvent]:
         batch, self._fault_batch = self._fault_batch, []
         return batch
@@ -554,8 +682,12 @@ class Service:
         period = 1.0 / self.cfg.faults.flush_hz
         while True:
             await asyncio.sleep(period)
-            self.bit_tick()
-            self.power_on_tick()
+            try:
+                self.bit_tick()
+                self.power_on_tick()
+                self.input_tick()
+            except Exception as e:  # counted and logged; the batch below is still written
+                self.unexpected("bit", e)
             batch = self.take_fault_batch()
             if batch and self.faultlog is not None:
                 # SQLite commits off the loop: a slow disk must not stall the sample path.
@@ -564,20 +696,56 @@ class Service:
     async def _heartbeat(self) -> None:
         period = 1.0 / self.cfg.rates.heartbeat_hz
         while True:
-            enc = self.encoder
-            if enc is not None:
-                self._send(self._heartbeat_bytes(), "HEARTBEAT")
+            try:
+                if self.encoder is not None:
+                    self._send(self._heartbeat_bytes(), "HEARTBEAT")
+            except Exception as e:  # counted and logged; the next heartbeat comes anyway
+                self.unexpected("heartbeat", e)
             await asyncio.sleep(period)
 
     async def _health(self) -> None:
+        next_tick = time.monotonic()
         while True:
-            interval = self.intervals_s.get(MSG_SYS_STATUS) or 1.0
-            await asyncio.sleep(interval)
-            self.health_tick()
+            await asyncio.sleep(HEALTH_POLL_S)
+            try:
+                changed = self.stale_check()
+                now = time.monotonic()
+                interval = self.intervals_s.get(MSG_SYS_STATUS) or 1.0
+                if changed or now >= next_tick:
+                    next_tick = now + interval
+                    self.health_tick()
+            except Exception as e:  # counted and logged; the next tick comes anyway
+                self.unexpected("health", e)
+
+    def stale_check(self) -> bool:
+        """An outage starts or ends: say so at once (HEARTBEAT, STATUSTEXT, fault log). True on a change."""
+        stale = self.stale()
+        if stale == self._stale_reported:
+            return False
+        self._stale_reported = stale
+        silent_s = time.monotonic() - (self._last_imu_wall or 0.0)
+        if stale:
+            self.stats.counters["input_stale"] += 1
+        self._fault_batch.append(
+            FaultEvent(
+                "input_stale",
+                int(Severity.CRITICAL if stale else Severity.INFO),
+                "set" if stale else "cleared",
+                self.estimator.output(with_aid_status=False).time_s,
+                time.time(),
+                1,
+                {"silent_s": round(silent_s, 3)},
+            )
+        )
+        if self.encoder is not None:
+            self._send(self._heartbeat_bytes(), "HEARTBEAT")
+        text = "AHRS: no IMU input: solution stale" if stale else "AHRS: IMU input back"
+        self.statustext(2 if stale else 6, text, "stale")
+        return True
 
     def health_tick(self) -> None:
         """SYS_STATUS, ESTIMATOR_STATUS and the MQTT health topic, once."""
-        out = self.estimator.output()
+        out = self.wall_output()
         for msg_id in WALL_CLOCKED:
             if self.intervals_s.get(msg_id) is not None:
                 self._emit(msg_id, out)
@@ -791,6 +959,8 @@ class Service:
             and not param1_ok
         ):
             result = mavlink2.MAV_RESULT_DENIED  # NaN or absurd message id: refuse, don't raise
+        elif msg.command in OUTPUT_COMMANDS and not self._command_authorized(msg):
+            result = mavlink2.MAV_RESULT_DENIED
         elif msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(msg.param1), float(msg.param2))
         elif msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
@@ -800,11 +970,41 @@ class Service:
         ack = enc.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent())
         self._reply(ack, "COMMAND_ACK", link)
 
-    def _reply(self, data: bytes, name: str, link: Link | None) -> None:
-        """Answer on the link it came from as well as the outputs: the GCS may be on either."""
-        if link is not None and link not in self._outputs:
-            link.send(data)
+    def _command_authorized(self, msg: Any) -> bool:
+        """Output-changing commands: signed when a key is set, else from a configured ground station."""
+        if self.signing is not None:
+            ok = getattr(msg, "_ahrs_verdict", signing.UNSIGNED) == signing.ACCEPTED
+        else:
+            ok = msg.get_srcSystem() in self.cfg.ingest.gcs_systems
+        if not ok:
+            self.stats.counters["command_unauthorized"] += 1
+            self._report_once(
+                "command_unauthorized",
+                {"command": int(msg.command), "src": [msg.get_srcSystem(), msg.get_srcComponent()]},
+            )
+        return ok
+
+    def _report_once(self, name: str, detail: dict[str, Any]) -> None:
+        """A fault-log occurrence, at most once per REPORT_INTERVAL_S per name."""
+        now = time.monotonic()
+        count, last = self._reported.get(name, (0, -math.inf))
+        if now - last >= REPORT_INTERVAL_S:
+            self._reported[name] = (count, now)
+            self._lockout_event(name, detail)
+
+    def _reply(self, data: bytes, name: str, link: Link | None, cost: int = 1) -> bool:
+        """Replies go where every output goes (the configured outputs), never back to whatever address
+        sent the request (no reflection), and within a rate budget (no amplification)."""
+        del link  # where the request came from does not decide where the answer goes
+        now = time.monotonic()
+        self._reply_tokens = min(REPLY_BUCKET, self._reply_tokens + (now - self._reply_wall) * REPLY_RATE_HZ)
+        self._reply_wall = now
+        if self._reply_tokens < cost:
+            self.stats.counters["reply_rate_limited"] += 1
+            return False
+        self._reply_tokens -= cost
         self._send(data, name)
+        return True
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
         if msg_id not in self.intervals_s:
@@ -814,7 +1014,8 @@ class Service:
         elif interval_us == 0:
             self.intervals_s[msg_id] = self._defaults[msg_id]
         elif interval_us > 0 and math.isfinite(interval_us):
-            self.intervals_s[msg_id] = max(interval_us * 1e-6, 0.001)
+            floor = MIN_INTERVAL_S.get(msg_id, MIN_SAMPLE_INTERVAL_S)
+            self.intervals_s[msg_id] = min(max(interval_us * 1e-6, floor), 3600.0)
         else:
             return int(mavlink2.MAV_RESULT_DENIED)
         self._next_due_s.pop(msg_id, None)
@@ -833,10 +1034,22 @@ class Service:
         return int(mavlink2.MAV_RESULT_ACCEPTED)
 
     # ------------------------------------------------------------------ modes and parameters
+    def stale(self) -> bool:
+        """The IMU stream has been silent for STALE_AFTER_S of wall clock (after its first sample)."""
+        last = self._last_imu_wall
+        return last is not None and time.monotonic() - last > STALE_AFTER_S
+
+    def wall_output(self, with_aid_status: bool = True) -> EstimatorOutput:
+        """The solution for the wall-clocked outputs: nothing is valid while the input is silent."""
+        out = self.estimator.output(with_aid_status=with_aid_status)
+        if self.stale() and out.flags & _VALID:
+            out = dataclasses.replace(out, flags=out.flags & ~_VALID)
+        return out
+
     def _heartbeat_bytes(self) -> bytes:
         enc = self.encoder
         assert enc is not None
-        out = self.estimator.output(with_aid_status=False)
+        out = self.wall_output(with_aid_status=False)
         return enc.heartbeat(system_status_for(out.flags), int(self.modes.mode))
 
     def _mode_changed(self, change: ModeChange | None) -> None:
@@ -872,15 +1085,21 @@ class Service:
         """Why a parameter/calibration write is refused (counted, logged, texted), or None if allowed."""
         c = self.stats.counters
         detail = {"what": what, "src": [msg.get_srcSystem(), msg.get_srcComponent()]}
-        if not self.modes.writes_allowed:
+        if self.modes.mode is Mode.FACTORY and self.modes.armed_unverified:
+            key, text, reason = "param_set_locked", "AHRS: writes held (armed heartbeat)", "armed"
+        elif not self.modes.writes_allowed:
             key, text = ("param_set_locked", "AHRS: params locked (normal mode)")
             if what != "PARAM_SET":
                 key, text = ("calibration_denied", "AHRS: calibration locked (normal mode)")
             reason = "locked"
         else:
             signed_frame = bool(msg.get_msgbuf()[2] & mavlink2.MAVLINK_IFLAG_SIGNED) if _is_v2(msg) else False
-            if msg.get_signed() and _signature_timestamp(msg) != 0:
+            verdict = getattr(msg, "_ahrs_verdict", signing.UNSIGNED)
+            if verdict == signing.ACCEPTED:
+                if self.signing is not None:
+                    self.signing.save()  # before the write applies: after a restart it is a replay
                 return None
+            detail["signature"] = verdict
             if signed_frame:
                 key, text, reason = (
                     "param_set_bad_signature",
@@ -930,9 +1149,16 @@ class Service:
         if not ours or not (component == self.cfg.component_id or (component == 0 and mtype != "PARAM_SET")):
             return
         if mtype == "PARAM_REQUEST_LIST":
+            now = time.monotonic()
+            if now - self._param_list_wall < PARAM_LIST_MIN_INTERVAL_S:
+                c["reply_rate_limited"] += 1  # a list takes a while to read: one per second is plenty
+                return
+            self._param_list_wall = now
             c["param_reads"] += 1
-            for i in range(len(mavparams.TABLE)):
-                self._reply(self._param_value_bytes(i), "PARAM_VALUE", link)
+            n = len(mavparams.TABLE)
+            if self._reply(self._param_value_bytes(0), "PARAM_VALUE", link, cost=n):  # the list's budget
+                for i in range(1, n):
+                    self._send(self._param_value_bytes(i), "PARAM_VALUE")
             return
         name = _param_name(msg.param_id)
         if mtype == "PARAM_REQUEST_READ" and msg.param_index >= 0:
@@ -1023,17 +1249,11 @@ CALIBRATION_COMMANDS = frozenset(
 )
 
 
-def _accept_all(_mav: Any, _msg_id: int) -> bool:
-    return True
+OUTPUT_COMMANDS = frozenset((mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE))
 
 
 def _is_v2(msg: Any) -> bool:
     return bool(msg.get_msgbuf()[:1] == bytes((mavlink2.PROTOCOL_MARKER_V2,)))
-
-
-def _signature_timestamp(msg: Any) -> int:
-    """The 48-bit signature timestamp of a signed frame (0 is refused: see docs/params.md)."""
-    return int.from_bytes(bytes(msg.get_msgbuf()[-12:-6]), "little")
 
 
 def _param_name(raw: Any) -> str:

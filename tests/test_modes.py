@@ -44,8 +44,12 @@ def _service(tmp_path: Path, *extra: str) -> tuple[Service, CaptureLink]:
     return service, capture
 
 
-def _armed_heartbeat(service: Service, armed: bool) -> None:
+def _armed_heartbeat(service: Service, armed: bool, key: bytes | None = None) -> None:
     ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    if key is not None:
+        ap.signing.secret_key = key
+        ap.signing.sign_outgoing = True
+        ap.signing.timestamp = int((time.time() - SIGNING_EPOCH_S) * 1e5)
     base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if armed:
         base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
@@ -135,10 +139,15 @@ def test_factory_refused_while_armed(tmp_path: Path) -> None:
 
 
 def test_arming_in_factory_mode_leaves_it(tmp_path: Path) -> None:
+    # An unsigned armed HEARTBEAT (anyone can send one) only holds writes; a signed one ends the session.
     service, capture = _factory(tmp_path)
     _armed_heartbeat(service, False)
     assert _mode(service) is Mode.FACTORY
     _armed_heartbeat(service, True)
+    assert _mode(service) is Mode.FACTORY and not service.modes.writes_allowed
+    _armed_heartbeat(service, False)
+    assert service.modes.writes_allowed
+    _armed_heartbeat(service, True, key=KEY)
     assert _mode(service) is Mode.NORMAL
 
 
