@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "--record", metavar="FILE", help="factory mode only: write every received frame to this .tlog"
     )
-    run.add_argument("-v", "--verbose", action="store_true")
+    run.add_argument(
+        "-v", "--verbose", action="store_true", help="debug logging; a start-up error shows its traceback"
+    )
     ev = sub.add_parser("evaluate", help="accuracy table over SITL scenarios (scripts/evaluate.py)")
     ev.add_argument("scenarios", nargs="*")
     ev.add_argument("--seed", type=int, default=1)
@@ -107,24 +109,38 @@ def _run_service(args: argparse.Namespace) -> int:
     from mav_ahrs.config import ConfigError, config_to_toml, load_config
 
     overrides = list(args.set)
-    if args.input:
+    for item in overrides:
+        name = item.partition("=")[0].strip()
+        if name in ("factory_key_hex", "mqtt.password"):
+            fix = (
+                "use factory_key_file (mode 0600) or $MAV_AHRS_FACTORY_KEY"
+                if name == "factory_key_hex"
+                else "put it in a mode-0600 config file"
+            )
+            print(
+                f"mav-ahrs: warning: --set {name}=... is visible to every local user "
+                f"(ps, /proc/PID/cmdline); {fix}",
+                file=sys.stderr,
+            )
+    if args.input is not None:
         overrides.append(f"input={json.dumps(args.input)}")
-    if args.out:
+    if args.out is not None:
         overrides.append(f"outputs={json.dumps(args.out)}")
-    if args.mqtt:
+    if args.mqtt is not None:
         overrides.append(f"mqtt.url={json.dumps(args.mqtt)}")
     if args.factory:
         overrides.append("factory=true")
-    if args.calibration:
+    if args.calibration is not None:
         overrides.append(f"calibration_file={json.dumps(args.calibration)}")
     if args.require_calibration:
         overrides.append("calibration_required=true")
-    if args.record:
+    if args.record is not None:
         overrides.append(f"record_tlog={json.dumps(args.record)}")
     try:
         cfg = load_config(args.config, overrides)
     except (ConfigError, OSError) as exc:
-        print(f"mav-ahrs: config error: {exc}", file=sys.stderr)
+        _traceback_if(args.verbose)
+        print(f"mav-ahrs: config error: {_one_line(exc)}", file=sys.stderr)
         return 2
     if args.print_config:
         print(config_to_toml(cfg), end="")
@@ -134,14 +150,34 @@ def _run_service(args: argparse.Namespace) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     from mav_ahrs.calibration.store import CalibrationError
+    from mav_ahrs.config import StartupError
     from mav_ahrs.service import run_service
 
     try:
         asyncio.run(run_service(cfg))
     except CalibrationError as exc:  # calibration_required: one line, no traceback
+        _traceback_if(args.verbose)
         print(f"mav-ahrs: calibration required, refusing to start ({exc.reason}): {exc}", file=sys.stderr)
         return 2
+    except StartupError as exc:  # an endpoint or file the config names: one line, no traceback
+        _traceback_if(args.verbose)
+        print(f"mav-ahrs: cannot start: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
     return 0
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _traceback_if(verbose: bool) -> None:
+    """With -v the traceback too (for a bug report); without it the one line is the whole story."""
+    if verbose:
+        import traceback
+
+        traceback.print_exc()
 
 
 def _faults(argv: list[str]) -> int:

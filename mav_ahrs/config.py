@@ -12,8 +12,11 @@ starts with the offending key.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import logging
 import math
+import os
 import re
 import tomllib
 import types
@@ -44,6 +47,12 @@ class ConfigError(ValueError):
     def __init__(self, message: str, key: str | None = None) -> None:
         super().__init__(message)
         self.key = key
+
+
+class StartupError(Exception):
+    """A resource the config names cannot be used at start-up: an endpoint that does not resolve or
+    bind, a certificate file that is missing. The message is one line that names the endpoint or file
+    and the fix; ``mav-ahrs run`` prints it and exits with status 1, without a traceback."""
 
 
 # ---------------------------------------------------------------------------- connection strings
@@ -149,6 +158,97 @@ def parse_mqtt_url(url: str) -> MqttEndpoint:
     return MqttEndpoint(tls, parts.hostname, port if port is not None else (8883 if tls else 1883), prefix)
 
 
+# ---------------------------------------------------------------------------- bounds
+# Sane ranges of the numeric knobs (issue 9: 1e6 Hz heartbeats, a 1e-9 rad/s gyro range, year 3000
+# were accepted). (low, high, low_open, what): low_open excludes the low end. A tuple value is
+# checked element by element. Keys not listed are checked by their dataclass only (> 0, finite, ...).
+_G = 9.80665
+_WMM_FROM, _WMM_UNTIL = 2025.0, 2030.0  # WMM2025 validity (mav_ahrs/core/wmm.py)
+BOUNDS: dict[str, tuple[float, float, bool, str]] = {
+    "rates.attitude_hz": (0.0, 1000.0, True, "Hz"),
+    "rates.altitude_hz": (0.0, 1000.0, True, "Hz"),
+    "rates.health_hz": (0.0, 100.0, True, "Hz"),
+    "rates.heartbeat_hz": (0.1, 10.0, False, "Hz (MAVLink: 1 Hz; a GCS drops a link after ~5 s)"),
+    "faults.flush_hz": (0.0, 100.0, True, "Hz"),
+    "faults.max_rows": (1, 100_000_000, False, "rows"),
+    "selftest.window_s": (0.0, 600.0, True, "s"),
+    "selftest.imu_rate_hz": (0.0, 10_000.0, True, "Hz"),
+    "selftest.mag_rate_hz": (0.0, 10_000.0, True, "Hz"),
+    "selftest.baro_rate_hz": (0.0, 10_000.0, True, "Hz"),
+    "input_queue": (1, 1_000_000, False, "messages"),
+    "record_max_mb": (0.0, 1_000_000.0, True, "MB"),
+    "mqtt.queue_size": (1, 1_000_000, False, "messages"),
+    "estimator.decimal_year": (_WMM_FROM, _WMM_UNTIL, False, "(the WMM2025 model's validity window)"),
+    "estimator.altitude_m": (-1000.0, 30_000.0, False, "m AMSL"),
+    "estimator.declination_deg": (-180.0, 180.0, False, "deg"),
+    "estimator.mag_field_gauss": (0.05, 2.0, False, "gauss (the Earth's field: 0.22..0.67)"),
+    "estimator.gyro_range_rad_s": (0.5, 200.0, False, "rad/s (a MEMS gyro: 125..4000 deg/s = 2.2..70)"),
+    "estimator.accel_range_m_s2": (2.0 * _G - 0.5, 400.0 * _G, False, "m/s^2 (2 g..400 g)"),
+    "estimator.filter_rate_hz": (0.0, 1000.0, True, "Hz"),
+    "estimator.imu_max_dt_s": (0.0, 10.0, True, "s"),
+    "estimator.alignment_duration_s": (0.0, 600.0, True, "s"),
+    "estimator.alignment_timeout_s": (0.0, 3600.0, True, "s"),
+    "estimator.baro_timeout_s": (0.0, 600.0, True, "s"),
+    "estimator.gravity_gate_sigma": (0.0, 100.0, True, "sigma"),
+    "estimator.mag_gate_sigma": (0.0, 100.0, True, "sigma"),
+    "estimator.baro_gate_sigma": (0.0, 100.0, True, "sigma"),
+    "estimator.mag_norm_tolerance": (0.0, 10.0, True, "(fraction)"),
+    "estimator.mag_inclination_tolerance_deg": (0.0, 90.0, True, "deg"),
+    "estimator.attitude_valid_sigma_rad": (0.0, math.pi, True, "rad"),
+    "estimator.heading_valid_sigma_rad": (0.0, math.pi, True, "rad"),
+    "estimator.horizontal_constraint_rate_hz": (0.0, 1000.0, True, "Hz"),
+    "estimator.gravity_error_correlation_s": (0.0, 3600.0, False, "s"),
+    "estimator.mag_error_correlation_s": (0.0, 3600.0, False, "s"),
+    "estimator.gyro_bias_tau_s": (0.0, 1.0e7, True, "s"),
+    "estimator.accel_bias_tau_s": (0.0, 1.0e7, True, "s"),
+    "ingest.time_jump_s": (0.0, 60.0, True, "s"),
+    "ingest.reboot_threshold_s": (0.0, 3600.0, True, "s"),
+    "ingest.source_silent_s": (0.0, 3600.0, True, "s"),
+    "ingest.mag_expected_gauss": (0.05, 2.0, False, "gauss"),
+    "ingest.raw_imu_accel_lsb_m_s2": (0.0, 1.0, True, "m/s^2 per LSB"),
+    "ingest.raw_imu_gyro_lsb_rad_s": (0.0, 1.0, True, "rad/s per LSB"),
+    "ingest.raw_imu_mag_lsb_gauss": (0.0, 1.0, True, "gauss per LSB"),
+}
+_EMPTY_OK = {"mqtt.password"}  # an empty MQTT password is legal
+
+
+def _num(x: float) -> str:
+    return f"{x:g}" if abs(x) < 1e6 else f"{x:.0f}"
+
+
+def _range_text(lo: float, hi: float, lo_open: bool) -> str:
+    return f"{'(' if lo_open else '['}{_num(lo)}, {_num(hi)}]"
+
+
+def check_bounds(prefix: str, obj: object) -> None:
+    """Raise ValueError ``"name: value is outside [lo, hi] unit"`` for a knob of ``obj`` out of range.
+
+    ``prefix``: the section ("rates") or "" for the top level; the message starts with the bare
+    field name, as the dataclasses' own messages do.
+    """
+    for f in fields(obj):  # type: ignore[arg-type]
+        bound = BOUNDS.get(f"{prefix}.{f.name}" if prefix else f.name)
+        value = getattr(obj, f.name)
+        if bound is None or value is None:
+            continue
+        lo, hi, lo_open, what = bound
+        for v in value if isinstance(value, tuple) else (value,):
+            above_lo = lo < v if lo_open else lo <= v
+            if not (isinstance(v, int | float) and math.isfinite(v) and above_lo and v <= hi):
+                raise ValueError(f"{f.name}: {v!r} is outside {_range_text(lo, hi, lo_open)} {what}")
+
+
+def _readable_file(name: str, path: str, what: str) -> None:
+    """ValueError ``"name: path: <why>; expected <what>"`` unless ``path`` is a readable regular file."""
+    try:
+        with open(path, "rb"):
+            pass
+    except OSError as e:
+        raise ValueError(f"{name}: {path}: {e.strerror or e}; expected {what}") from None
+    if not os.path.isfile(path):
+        raise ValueError(f"{name}: {path}: not a regular file; expected {what}")
+
+
 # ---------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class RatesConfig:
@@ -164,10 +264,7 @@ class RatesConfig:
     """HEARTBEAT."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{f.name}: must be > 0 (got {v!r})")
+        check_bounds("rates", self)
 
 
 @dataclass(frozen=True)
@@ -193,8 +290,13 @@ class MqttConfig:
                 parse_mqtt_url(self.url)
             except ValueError as e:
                 raise ValueError(f"url: {e}") from None
-        if self.queue_size < 1:
-            raise ValueError(f"queue_size: must be >= 1 (got {self.queue_size})")
+        check_bounds("mqtt", self)
+        tls = self.url is not None and parse_mqtt_url(self.url).tls
+        for name in ("ca_file", "insecure"):
+            if getattr(self, name) and self.url is not None and not tls:
+                raise ValueError(f"{name}: needs an mqtts:// url (mqtt.url is plain {self.url!r})")
+        if self.ca_file is not None and self.url is not None:
+            _readable_file("ca_file", self.ca_file, "a PEM CA bundle; leave the key out for the system's CAs")
         if self.password is not None and self.username is None:
             raise ValueError("password: given without a username")
 
@@ -215,10 +317,7 @@ class FaultsConfig:
     """Batched writes per second (at most 1 / flush_hz s of events is lost on kill -9)."""
 
     def __post_init__(self) -> None:
-        if self.max_rows < 1:
-            raise ValueError(f"max_rows: must be >= 1 (got {self.max_rows})")
-        if not (math.isfinite(self.flush_hz) and self.flush_hz > 0):
-            raise ValueError(f"flush_hz: must be > 0 (got {self.flush_hz!r})")
+        check_bounds("faults", self)
 
 
 @dataclass(frozen=True)
@@ -241,10 +340,7 @@ class SelftestConfig:
     """Fraction of a stream's samples allowed outside the built-in test's limits (docs/bit.md)."""
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "imu_rate_hz", "mag_rate_hz", "baro_rate_hz"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be > 0 (got {v!r})")
+        check_bounds("selftest", self)
         for name in ("rate_tolerance", "max_out_of_range"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v < 1):
@@ -274,7 +370,11 @@ class ServiceConfig:
     factory: bool = False
     """Ask for factory mode at power-on (``mav-ahrs run --factory``); needs factory_key_hex too."""
     factory_key_hex: str | None = None
-    """MAVLink 2 signing key for factory mode: 32 bytes as 64 hex digits (docs/params.md)."""
+    """MAVLink 2 signing key for factory mode: 32 bytes as 64 hex digits (docs/params.md). Prefer
+    factory_key_file or the MAV_AHRS_FACTORY_KEY environment variable: ``--set`` shows in ps."""
+    factory_key_file: str | None = None
+    """File holding the factory signing key (64 hex digits; surrounding whitespace ignored). It should
+    be mode 0600: a group- or world-readable file loads with a warning."""
     params_file: str | None = "mav-ahrs-params.json"
     """Pending parameter set written in factory mode, applied at the next power-on (None: no file)."""
     calibration_file: str | None = None
@@ -308,14 +408,11 @@ class ServiceConfig:
             raise ValueError(f"system_id: {self.system_id} is outside 1..255")
         if not _id_ok(self.component_id):
             raise ValueError(f"component_id: {self.component_id} is outside 1..255")
-        if self.input_queue < 1:
-            raise ValueError(f"input_queue: must be >= 1 (got {self.input_queue})")
         if self.factory_key_hex is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", self.factory_key_hex):
             raise ValueError("factory_key_hex: expected 64 hex digits (a 32-byte key)")
         if self.calibration_required and self.calibration_file is None:
             raise ValueError("calibration_required: true, but no calibration_file is configured")
-        if not (math.isfinite(self.record_max_mb) and self.record_max_mb > 0):
-            raise ValueError(f"record_max_mb: must be > 0 (got {self.record_max_mb!r})")
+        check_bounds("", self)
 
     @property
     def input_spec(self) -> ConnectionSpec:
@@ -408,6 +505,9 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
     if inner is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}", key)
+        if not value.strip() and key not in _EMPTY_OK:
+            unset = ' (to unset it, leave it out or write "none")' if nullable else ""
+            raise ConfigError(f"{key}: must not be empty{unset}", key)
         return value
     raise ConfigError(f"{key}: unsupported type {inner!r}", key)  # pragma: no cover
 
@@ -423,9 +523,80 @@ def _parse_override_value(text: str, tp: Any) -> Any:
     return value
 
 
+# ---------------------------------------------------------------------------- the factory key
+FACTORY_KEY_ENV = "MAV_AHRS_FACTORY_KEY"
+_KEY_RE = re.compile(r"[0-9a-fA-F]{64}")
+log = logging.getLogger("mav_ahrs.config")
+
+
+def _readable_by_others(path: str) -> int:
+    """The group/world permission bits of ``path`` (0 if they cannot be read)."""
+    try:
+        return os.stat(path).st_mode & 0o077
+    except OSError:
+        return 0
+
+
+def _resolve_factory_key(cfg: ServiceConfig, toml_path: str | None, toml_has_key: bool) -> ServiceConfig:
+    """factory_key_hex from factory_key_file or the environment; one warning line per exposed key.
+
+    Order: factory_key_hex (TOML or --set), else factory_key_file, else $MAV_AHRS_FACTORY_KEY.
+    Messages never echo the key.
+    """
+    if toml_has_key and toml_path is not None and _readable_by_others(toml_path) & 0o044:
+        log.warning(
+            "config %s holds factory_key_hex and is readable by group/others (mode %03o): "
+            "chmod 600 it, or move the key to factory_key_file (0600) or $%s",
+            toml_path, os.stat(toml_path).st_mode & 0o777, FACTORY_KEY_ENV,
+        )  # fmt: skip
+    if cfg.factory_key_file is not None:
+        if cfg.factory_key_hex is not None:
+            raise ConfigError(
+                "factory_key_file: give the key one way, factory_key_hex or factory_key_file, not both",
+                "factory_key_file",
+            )
+        path = cfg.factory_key_file
+        try:
+            with open(path, encoding="ascii", errors="replace") as fh:
+                text = fh.read(4096).strip()
+        except OSError as e:
+            why = e.strerror or e
+            raise ConfigError(f"factory_key_file: {path}: cannot read ({why})", "factory_key_file") from None
+        if not _KEY_RE.fullmatch(text):
+            raise ConfigError(
+                f"factory_key_file: {path}: expected 64 hex digits (a 32-byte key)", "factory_key_file"
+            )
+        others = _readable_by_others(path)
+        if others:
+            log.warning(
+                "factory_key_file %s is accessible by group/others (mode %03o): chmod 600 %s",
+                path, os.stat(path).st_mode & 0o777, path,
+            )  # fmt: skip
+        return dataclasses.replace(cfg, factory_key_hex=text)
+    env = os.environ.get(FACTORY_KEY_ENV)
+    if cfg.factory_key_hex is None and env is not None and env.strip():
+        if not _KEY_RE.fullmatch(env.strip()):
+            raise ConfigError(f"{FACTORY_KEY_ENV}: expected 64 hex digits (a 32-byte key)", FACTORY_KEY_ENV)
+        return dataclasses.replace(cfg, factory_key_hex=env.strip())
+    return cfg
+
+
+def _key_from_elsewhere(cfg: ServiceConfig) -> str | None:
+    """Where a resolved key came from, if not from factory_key_hex itself (the TOML writer omits it)."""
+    if cfg.factory_key_hex is None:
+        return None
+    if cfg.factory_key_file is not None:
+        return "factory_key_file"
+    env = os.environ.get(FACTORY_KEY_ENV, "").strip()
+    if env and env.lower() == cfg.factory_key_hex.lower():
+        return FACTORY_KEY_ENV
+    return None
+
+
 # ---------------------------------------------------------------------------- loading
 def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> ServiceConfig:
-    """Defaults <- TOML file (if given) <- overrides (``section.key=value``), validated."""
+    """Defaults <- TOML file (if given) <- overrides (``section.key=value``), validated; then the
+    factory key from factory_key_file or $MAV_AHRS_FACTORY_KEY if factory_key_hex is not given."""
     data: dict[str, Any] = {}
     if path is not None:
         try:
@@ -433,8 +604,14 @@ def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Servi
                 data = tomllib.load(fh)
         except OSError as e:
             raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(
+                f"{path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); "
+                "save the TOML file as UTF-8"
+            ) from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: {e}") from None
+    file_keys = set(data)
     for item in overrides:
         key, sep, text = item.partition("=")
         key = key.strip()
@@ -455,7 +632,8 @@ def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Servi
         if not isinstance(table, dict):
             raise ConfigError(f"{section}: expected a table", section)
         table[name] = _parse_override_value(text, hints[name])
-    return _build(data)
+    toml_has_key = path is not None and "factory_key_hex" in file_keys
+    return _resolve_factory_key(_build(data), path, toml_has_key)
 
 
 def _build(data: dict[str, Any]) -> ServiceConfig:
@@ -481,6 +659,8 @@ def _build(data: dict[str, Any]) -> ServiceConfig:
             kwargs[name] = _coerce(key, value, hints[name])
         try:
             top[section] = cls(**kwargs)
+            if section in ("estimator", "ingest"):  # not our dataclasses: their bounds are checked here
+                check_bounds(section, top[section])
         except ValueError as e:
             # The dataclasses' own messages start with the field name.
             raise ConfigError(f"{section}.{e}", f"{section}.{str(e).partition(':')[0]}") from None
@@ -540,14 +720,20 @@ def _toml_lines(obj: Any, skip: tuple[str, ...] = ()) -> list[str]:
 
 
 def config_to_toml(cfg: ServiceConfig) -> str:
-    """The effective config as TOML; ``load_config`` of it gives ``cfg`` back."""
-    lines = ["# mav-ahrs configuration", *_toml_lines(cfg, skip=tuple(SECTIONS))]
+    """The effective config as TOML; ``load_config`` of it gives ``cfg`` back (a key read from
+    factory_key_file or the environment is not written: it is read from there again)."""
+    source = _key_from_elsewhere(cfg)
+    skip = (*SECTIONS, "factory_key_hex") if source else tuple(SECTIONS)
+    lines = ["# mav-ahrs configuration", *_toml_lines(cfg, skip=skip)]
+    if source:
+        lines.append(f"# factory_key_hex = (from {source})")
     for section in SECTIONS:
         lines += ["", f"[{section}]", *_toml_lines(getattr(cfg, section))]
     return "\n".join(lines) + "\n"
 
 
 __all__ = [
+    "FACTORY_KEY_ENV",
     "ConfigError",
     "ConnectionSpec",
     "FaultsConfig",
@@ -556,6 +742,7 @@ __all__ = [
     "RatesConfig",
     "SelftestConfig",
     "ServiceConfig",
+    "StartupError",
     "config_to_toml",
     "load_config",
     "parse_connection",

@@ -114,7 +114,7 @@ def _custom() -> ServiceConfig:
         input_queue=100,
         rates=RatesConfig(attitude_hz=33.3, altitude_hz=0.5, health_hz=2.0, heartbeat_hz=1.0),
         mqtt=MqttConfig(
-            url="mqtt://localhost:1884/a/b",
+            url="mqtts://localhost:1884/a/b",
             username='o"brien\\',
             password="pässwörd\t",
             insecure=True,
@@ -149,7 +149,11 @@ def test_config_to_toml_round_trips_through_load_config(tmp_path: Path, cfg: Ser
 
 @settings(max_examples=60, deadline=None)
 # "none" / "null" (any case, any surrounding space) are the documented "unset" words of an optional key
-@given(st.text(max_size=30).filter(lambda s: s.strip().lower() not in ("none", "null")), st.floats(1e-3, 1e6))
+# (an empty or blank string is refused: "none" or leaving the key out unsets it)
+@given(
+    st.text(max_size=30).filter(lambda s: s.strip() and s.strip().lower() not in ("none", "null")),
+    st.floats(1e-3, 1000.0),
+)
 def test_round_trip_of_any_string_and_rate(
     tmp_path_factory: pytest.TempPathFactory, s: str, hz: float
 ) -> None:
@@ -173,8 +177,25 @@ def test_round_trip_of_any_string_and_rate(
         (["estimator.gyro_bias_tau_s=[1, 2]"], r"^estimator\.gyro_bias_tau_s: expected 3 values"),
         (["estimator.enable_mag_aid=yes"], r"^estimator\.enable_mag_aid: expected true or false"),
         (["rates.attitude_hz=fast"], r"^rates\.attitude_hz: expected a number"),
-        (["rates.health_hz=-1"], r"^rates\.health_hz: must be > 0"),
-        (["rates.heartbeat_hz=inf"], r"^rates\.heartbeat_hz: must be > 0"),
+        (["rates.health_hz=-1"], r"^rates\.health_hz: -1\.0 is outside \(0, 100\] Hz$"),
+        (["rates.heartbeat_hz=inf"], r"^rates\.heartbeat_hz: inf is outside \[0\.1, 10\] Hz"),
+        (["rates.heartbeat_hz=1e6"], r"^rates\.heartbeat_hz: 1000000\.0 is outside \[0\.1, 10\] Hz"),
+        (["rates.attitude_hz=1001"], r"^rates\.attitude_hz: .* is outside \(0, 1000\] Hz$"),
+        (["estimator.gyro_range_rad_s=1e-9"], r"^estimator\.gyro_range_rad_s: 1e-09 is outside \[0\.5, "),
+        (["estimator.accel_range_m_s2=1"], r"^estimator\.accel_range_m_s2: 1\.0 is outside \[19\.1"),
+        (["estimator.decimal_year=3000"], r"^estimator\.decimal_year: 3000\.0 is outside \[2025, 2030\] "),
+        (["estimator.decimal_year=2024.9"], r"^estimator\.decimal_year: "),
+        (["estimator.gyro_bias_tau_s=[1, 2, 1e9]"], r"^estimator\.gyro_bias_tau_s: 1000000000\.0 is outside"),
+        (["ingest.time_jump_s=1e9"], r"^ingest\.time_jump_s: .* is outside \(0, 60\] s$"),
+        (["faults.flush_hz=1e6"], r"^faults\.flush_hz: .* is outside \(0, 100\] Hz$"),
+        (["selftest.window_s=1e6"], r"^selftest\.window_s: .* is outside \(0, 600\] s$"),
+        (["input_queue=100000000"], r"^input_queue: .* is outside \[1, 1000000\] messages$"),
+        (['input=""'], r"^input: must not be empty$"),
+        (['input="  "'], r"^input: must not be empty$"),
+        (['outputs=["udpout:127.0.0.1:14550", ""]'], r"^outputs\[1\]: must not be empty$"),
+        (['faults.db=""'], r"^faults\.db: must not be empty \(to unset it"),
+        (['mqtt.url=""'], r"^mqtt\.url: must not be empty"),
+        (['calibration_file=""'], r"^calibration_file: must not be empty"),
         (["system_id=0"], r"^system_id: "),
         (["component_id=300"], r"^component_id: "),
         (["system_id=1.5"], r"^system_id: expected an integer"),

@@ -10,15 +10,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
+import socket
 import subprocess
+import time
+from pathlib import Path
 from typing import Any
 
-from conftest import MAV_AHRS
+import pytest
+from conftest import HOST, MAV_AHRS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs import Estimator, EstimatorParams, HealthFlags
+from mav_ahrs.config import FACTORY_KEY_ENV, ConfigError, config_to_toml, load_config
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder, wire_times
 
 # ---------------------------------------------------------------------------------------- encoders
@@ -197,3 +204,201 @@ def one_line_error(proc: subprocess.CompletedProcess[str], *words: str, status: 
 
 
 QUIET = ("--set", "faults.db=none", "--set", "params_file=none", "--set", "selftest.enabled=false")
+
+
+def start_up_error(proc: subprocess.CompletedProcess[str], *words: str, status: int = 1) -> str:
+    """A start-up failure: exit ``status``, the last stderr line is the one-line error, every other
+    line is an ordinary log record (the service logs "link up" before a later endpoint fails)."""
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == status, (proc.returncode, proc.stderr)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert lines and lines[-1].startswith("mav-ahrs: "), proc.stderr
+    assert all(LOG_LINE.match(ln) for ln in lines[:-1]), proc.stderr
+    for w in words:
+        assert w in lines[-1], (w, lines[-1])
+    return lines[-1]
+
+
+LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ (INFO|WARNING) mav_ahrs\.")
+
+
+# ------------------------------------------------------------------------- config errors: one line
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("--input", ""), ("input: must not be empty",)),
+        (("--out", ""), ("outputs[0]: must not be empty",)),
+        (("--set", "rates.heartbeat_hz=1e6"), ("rates.heartbeat_hz", "[0.1, 10] Hz")),
+        (("--set", "estimator.gyro_range_rad_s=1e-9"), ("estimator.gyro_range_rad_s", "[0.5, 200]")),
+        (("--set", "estimator.decimal_year=3000"), ("estimator.decimal_year", "[2025, 2030]")),
+        (("--input", "udpin:127.0.0.1:70000"), ("input:", "1..65535")),
+    ],
+)
+def test_config_errors_are_one_line_with_exit_status_2(args: tuple[str, ...], words: tuple[str, ...]) -> None:
+    line = one_line_error(run_cli("run", *args, *QUIET), "mav-ahrs: config error: ", *words)
+    assert "14551" not in line or "70000" in line  # '--input ""' is refused, not udpin:0.0.0.0:14551
+
+
+def test_verbose_adds_the_traceback_to_a_config_error() -> None:
+    proc = run_cli("run", "-v", "--set", "rates.heartbeat_hz=0", *QUIET)
+    assert proc.returncode == 2 and "Traceback" in proc.stderr
+    assert proc.stderr.rstrip().splitlines()[-1].startswith("mav-ahrs: config error: rates.heartbeat_hz")
+
+
+# ------------------------------------------------------------------------- the seven start-up cases
+@pytest.fixture()
+def busy_udp_port() -> Any:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((HOST, 0))
+    yield sock.getsockname()[1]
+    sock.close()
+
+
+def test_start_up_non_utf8_config_file(tmp_path: Path) -> None:
+    cfg = tmp_path / "latin1.toml"
+    cfg.write_bytes('sensor_id = "Gerät"\n'.encode("latin-1"))
+    line = one_line_error(run_cli("run", "--config", str(cfg), *QUIET), str(cfg), "not UTF-8", "0xe4")
+    print(line)
+
+
+def test_start_up_unresolvable_input_host() -> None:
+    proc = run_cli("run", "--input", "udpin:no-such-host.invalid:14551", *QUIET)
+    print(start_up_error(proc, "udpin:no-such-host.invalid:14551", "cannot resolve"))
+
+
+def test_start_up_unresolvable_output_host() -> None:
+    args = ("--input", f"udpin:{HOST}:0", "--out", "udpout:no-such-host.invalid:14550")
+    proc = run_cli("run", *args, *QUIET)
+    print(start_up_error(proc, "udpout:no-such-host.invalid:14550", "cannot resolve"))
+
+
+def test_start_up_input_port_in_use(busy_udp_port: int) -> None:
+    args = ("--input", f"udpin:{HOST}:{busy_udp_port}")
+    print(start_up_error(run_cli("run", *args, *QUIET), f"port {busy_udp_port} is already in use"))
+
+
+def test_start_up_non_local_bind_address() -> None:
+    line = start_up_error(run_cli("run", "--input", "udpin:192.0.2.1:14551", *QUIET), "192.0.2.1")
+    assert "not an address of this machine" in line and "0.0.0.0" in line
+    print(line)
+
+
+def test_start_up_missing_mqtt_ca_file(tmp_path: Path) -> None:
+    args = ("--mqtt", "mqtts://127.0.0.1:8883", "--set", f'mqtt.ca_file="{tmp_path / "absent.pem"}"')
+    line = one_line_error(run_cli("run", *args, *QUIET), "mqtt.ca_file", "absent.pem", "No such file")
+    print(line)
+
+
+def test_start_up_mqtt_ca_file_that_is_not_a_certificate(tmp_path: Path) -> None:
+    bad = tmp_path / "garbage.pem"
+    bad.write_text("not a certificate\n")
+    args = ("--input", f"udpin:{HOST}:0", "--mqtt", "mqtts://127.0.0.1:8883")
+    args += ("--set", f'mqtt.ca_file="{bad}"')
+    print(start_up_error(run_cli("run", *args, *QUIET), "mqtt.ca_file", "garbage.pem", "cannot load CA"))
+    # and a directory given as the CA file is a config error naming it
+    args = ("--mqtt", "mqtts://127.0.0.1:8883", "--set", f'mqtt.ca_file="{tmp_path}"')
+    one_line_error(run_cli("run", *args, *QUIET), "mqtt.ca_file", str(tmp_path))
+
+
+# ------------------------------------------------------------------------------ the factory key
+KEY = "a1" * 32
+
+
+def test_factory_key_from_a_0600_file_loads_silently(tmp_path: Path, caplog: Any) -> None:
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY + "\n")
+    key_file.chmod(0o600)
+    cfg = load_config(None, [f'factory_key_file="{key_file}"'])
+    assert cfg.factory_key_hex == KEY and not caplog.records
+    # the TOML writer does not copy the key out of the file, and reads it back from the file
+    text = config_to_toml(cfg)
+    assert KEY not in text and "(from factory_key_file)" in text
+    (tmp_path / "c.toml").write_text(text)
+    assert load_config(str(tmp_path / "c.toml")) == cfg
+
+
+def test_factory_key_file_readable_by_others_warns_once_in_one_line(tmp_path: Path, caplog: Any) -> None:
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY)
+    key_file.chmod(0o644)
+    cfg = load_config(None, [f'factory_key_file="{key_file}"'])
+    assert cfg.factory_key_hex == KEY
+    warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "chmod 600" in warnings[0].getMessage()
+    assert "\n" not in warnings[0].getMessage() and KEY not in warnings[0].getMessage()
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [("abc", "expected 64 hex digits"), (None, "cannot read")],
+)
+def test_bad_factory_key_file_is_a_config_error_without_the_key(
+    tmp_path: Path, content: str | None, message: str
+) -> None:
+    key_file = tmp_path / "key"
+    if content is not None:
+        key_file.write_text(content)
+    with pytest.raises(ConfigError, match=f"^factory_key_file: .*{message}"):
+        load_config(None, [f'factory_key_file="{key_file}"'])
+
+
+def test_factory_key_hex_and_file_together_is_an_error(tmp_path: Path) -> None:
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY)
+    key_file.chmod(0o600)
+    with pytest.raises(ConfigError, match="^factory_key_file: give the key one way"):
+        load_config(None, [f'factory_key_file="{key_file}"', f"factory_key_hex={KEY}"])
+
+
+def test_factory_key_from_the_environment(monkeypatch: Any) -> None:
+    monkeypatch.setenv(FACTORY_KEY_ENV, KEY)
+    cfg = load_config()
+    assert cfg.factory_key_hex == KEY
+    assert KEY not in config_to_toml(cfg)
+    assert load_config(None, ["factory_key_hex=" + "b2" * 32]).factory_key_hex == "b2" * 32  # config wins
+    monkeypatch.setenv(FACTORY_KEY_ENV, "not-a-key")
+    with pytest.raises(ConfigError, match=f"^{FACTORY_KEY_ENV}: expected 64 hex digits"):
+        load_config()
+
+
+def test_world_readable_toml_holding_the_key_warns(tmp_path: Path, caplog: Any) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(f'factory_key_hex = "{KEY}"\n')
+    path.chmod(0o644)
+    assert load_config(str(path)).factory_key_hex == KEY
+    assert [r.getMessage() for r in caplog.records if "readable by group/others" in r.getMessage()]
+    caplog.clear()
+    path.chmod(0o600)
+    load_config(str(path))
+    assert not caplog.records
+
+
+def test_cli_warns_that_a_key_given_with_set_shows_in_proc_cmdline(tmp_path: Path) -> None:
+    env = {**os.environ, FACTORY_KEY_ENV: ""}
+    proc = run_cli("run", "--set", f"factory_key_hex={KEY}", "--print-config", env=env)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and "/proc/PID/cmdline" in lines[0] and KEY not in lines[0]
+    # while a key from the environment is used, not printed, and not warned about
+    env[FACTORY_KEY_ENV] = KEY
+    proc = run_cli("run", "--print-config", env=env)
+    assert proc.returncode == 0 and not proc.stderr and KEY not in proc.stdout
+    assert f"(from {FACTORY_KEY_ENV})" in proc.stdout
+
+
+# -------------------------------------------------------------------------- replay of a non-file
+@pytest.mark.parametrize("kind", ["fifo", "directory", "char device"])
+def test_replay_refuses_a_fifo_a_directory_or_a_device_without_blocking(tmp_path: Path, kind: str) -> None:
+    if kind == "fifo":
+        path = tmp_path / "pipe.tlog"
+        os.mkfifo(path)
+    elif kind == "directory":
+        path = tmp_path / "dir.tlog"
+        path.mkdir()
+    else:
+        path = Path("/dev/null")
+    t0 = time.monotonic()
+    proc = run_cli("replay", str(path), "--out", str(tmp_path / "out"), timeout=120.0)
+    line = one_line_error(proc, "mav-ahrs replay: ", str(path), "not a log file")
+    assert kind.split()[0] in line.lower()
+    assert time.monotonic() - t0 < 120.0

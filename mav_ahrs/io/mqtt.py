@@ -320,8 +320,17 @@ class MqttPublisher:
         self.keepalive_s = int(keepalive_s)
         self._tls_context: ssl.SSLContext | None = None
         if parsed.tls:
-            # Built here (it reads ca_file from disk), so a bad file is a configuration error now.
-            self._tls_context = ssl.create_default_context(ssl.Purpose.SERVER_AUTH, cafile=ca_file)
+            # Built here (it reads ca_file from disk), so a bad file is a start-up error now: one line.
+            try:
+                self._tls_context = ssl.create_default_context(ssl.Purpose.SERVER_AUTH, cafile=ca_file)
+            except (OSError, ssl.SSLError) as exc:
+                from mav_ahrs.config import StartupError
+
+                why = getattr(exc, "strerror", None) or getattr(exc, "reason", None) or exc
+                raise StartupError(
+                    f"mqtt.ca_file {ca_file}: cannot load CA certificates ({why}); "
+                    "give a readable PEM CA bundle, or leave mqtt.ca_file out for the system's CAs"
+                ) from exc
             self._tls_context.check_hostname = not insecure
 
         self.counters: dict[str, int] = dict.fromkeys(_COUNTER_NAMES, 0)

@@ -10,12 +10,13 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import errno
 import logging
 import socket
 from collections.abc import AsyncIterator
 from typing import Any
 
-from mav_ahrs.config import ConnectionSpec, parse_connection
+from mav_ahrs.config import ConnectionSpec, StartupError, parse_connection
 
 log = logging.getLogger("mav_ahrs.link")
 
@@ -113,15 +114,18 @@ class UdpLink(Link):
     async def __aenter__(self) -> UdpLink:
         loop = asyncio.get_running_loop()
         assert self.spec.host is not None and self.spec.port is not None
-        if self.spec.kind == "udpin":
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), local_addr=(self.spec.host, self.spec.port)
-            )
-        else:
-            self._peer = (self.spec.host, self.spec.port)
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), remote_addr=self._peer, family=socket.AF_INET
-            )
+        try:
+            if self.spec.kind == "udpin":
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _UdpProtocol(self), local_addr=(self.spec.host, self.spec.port)
+                )
+            else:
+                self._peer = (self.spec.host, self.spec.port)
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _UdpProtocol(self), remote_addr=self._peer, family=socket.AF_INET
+                )
+        except OSError as exc:
+            raise StartupError(_endpoint_error(self.spec, exc)) from exc
         self._transport = transport
         log.info("link up %s", self.name)
         return self
@@ -155,6 +159,29 @@ class UdpLink(Link):
             return
         self.counters["tx_chunks"] += 1
         self.counters["tx_bytes"] += len(data)
+
+
+def _endpoint_error(spec: ConnectionSpec, exc: OSError) -> str:
+    """One line naming the endpoint, what went wrong and the fix."""
+    where = f"{spec.kind}:{spec.host}:{spec.port}"
+    if isinstance(exc, socket.gaierror):
+        return (
+            f"{where}: cannot resolve host {spec.host!r} ({exc.strerror}); "
+            "use an IP address or a name this machine can resolve"
+        )
+    if exc.errno == errno.EADDRINUSE:
+        return (
+            f"{where}: port {spec.port} is already in use on {spec.host}; "
+            "stop the other program (another mav-ahrs, a GCS) or pick another port"
+        )
+    if exc.errno == errno.EADDRNOTAVAIL:
+        return (
+            f"{where}: {spec.host} is not an address of this machine; "
+            "bind to 0.0.0.0 (all interfaces), 127.0.0.1 or one of this host's addresses"
+        )
+    if exc.errno == errno.EACCES:
+        return f"{where}: permission denied ({exc.strerror}); use a port >= 1024 or run with the right rights"
+    return f"{where}: cannot open ({exc.strerror or exc}); check the host and port"
 
 
 class StreamLink(Link):

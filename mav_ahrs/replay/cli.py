@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import stat
 import sys
 import time
 from pathlib import Path
@@ -94,8 +95,34 @@ def _fleet_progress(done: int, total: int, row: LogSummary) -> None:
     print(f"[{done}/{total}] {Path(row.log).name}: {status}", file=sys.stderr, flush=True)
 
 
+def _not_a_log_file(path: str) -> str | None:
+    """Why ``path`` must not be opened (a FIFO or a device would block the reader forever), or None.
+
+    A missing file is left to the replay, which reports it per log."""
+    try:
+        mode = os.stat(path).st_mode  # stat never blocks, even on a FIFO with no writer
+    except OSError:
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    kind = (
+        "a directory" if stat.S_ISDIR(mode)
+        else "a FIFO (named pipe)" if stat.S_ISFIFO(mode)
+        else "a character device" if stat.S_ISCHR(mode)
+        else "a block device" if stat.S_ISBLK(mode)
+        else "a socket" if stat.S_ISSOCK(mode)
+        else "not a regular file"
+    )  # fmt: skip
+    return f"{path}: is {kind}, not a log file; record the stream to a file first (e.g. a .tlog)"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    for log in args.logs:
+        why = _not_a_log_file(str(log))
+        if why is not None:
+            print(f"mav-ahrs replay: {why}", file=sys.stderr)
+            return 2
     if args.fast:  # before any Estimator exists; local --jobs workers inherit it
         os.environ["MAV_AHRS_KERNELS"] = "numba"
     settings = Settings(
