@@ -45,3 +45,12 @@ def altitude_from_pressure(p_pa: ArrayLike) -> Array:
 def isa_temperature_c(h_m: ArrayLike) -> Array:
     """ISA outside-air temperature (degC) at geometric altitude, troposphere lapse 6.5 K/km."""
     return T0_K - 273.15 - 0.0065 * geopotential_from_geometric(h_m)
+
+
+R_AIR = 287.05287  # J/(kg K), ISA specific gas constant of dry air
+
+
+def density_from_altitude(h_m: ArrayLike) -> Array:
+    """ISA air density (kg/m^3) at geometric altitude: rho = P / (R T)."""
+    t_k = isa_temperature_c(h_m) + 273.15
+    return pressure_from_altitude(h_m) / (R_AIR * t_k)

@@ -32,9 +32,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
-    p.add_argument("--imu-rate", type=float, default=200.0, help="IMU rate Hz, 50-1000 (default 200)")
-    p.add_argument("--mag-rate", type=float, default=50.0, help="magnetometer rate Hz, 10-100 (default 50)")
-    p.add_argument("--baro-rate", type=float, default=25.0, help="barometer rate Hz, 10-50 (default 25)")
+    p.add_argument(
+        "--imu-rate",
+        type=float,
+        default=None,
+        help="IMU rate Hz, 50-1000 (default: the scenario's, else 200)",
+    )
+    p.add_argument(
+        "--mag-rate",
+        type=float,
+        default=None,
+        help="magnetometer rate Hz, 10-100 (default: scenario's, else 50)",
+    )
+    p.add_argument(
+        "--baro-rate",
+        type=float,
+        default=None,
+        help="barometer rate Hz, 10-50 (default: scenario's, else 25)",
+    )
     p.add_argument(
         "--udp", metavar="HOST:PORT", help="send MAVLink over UDP (default 127.0.0.1:14550 if no --tlog)"
     )
@@ -45,9 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compid", type=int, default=1, help="MAVLink component id (default 1)")
     p.add_argument(
         "--messages",
-        default=",".join(DEFAULT_MESSAGES),
-        help=f"comma list of {', '.join(MESSAGE_CHOICES)} "
-        f"(default {','.join(DEFAULT_MESSAGES)}; HEARTBEAT is always sent)",
+        default=None,
+        help=f"comma list of {', '.join(MESSAGE_CHOICES)} (default {','.join(DEFAULT_MESSAGES)} plus "
+        "the GNSS, airspeed and battery messages of scenarios that model them; HEARTBEAT is always sent)",
     )
     p.add_argument("--jitter-ms", type=float, default=0.0, help="timestamp and send-time jitter, ms")
     p.add_argument("--drop-prob", type=float, default=0.0, help="probability a packet is dropped")
@@ -62,7 +77,7 @@ def _check_ranges(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
         ("--mag-rate", a.mag_rate, 10.0, 100.0),
         ("--baro-rate", a.baro_rate, 10.0, 50.0),
     ):
-        if not lo <= val <= hi:
+        if val is not None and not lo <= val <= hi:
             p.error(f"{name} must be in [{lo:g}, {hi:g}] Hz")
     for name, val in (("--drop-prob", a.drop_prob), ("--dup-prob", a.dup_prob)):
         if not 0.0 <= val <= 1.0:
@@ -83,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     _check_ranges(parser, a)
     try:
-        messages = parse_messages(a.messages)
+        messages = parse_messages(a.messages) if a.messages is not None else None
         udp = parse_hostport(a.udp) if a.udp else None
         run = simulate(a.scenario, a.seed, a.imu_rate, a.mag_rate, a.baro_rate, a.duration)
     except (ValueError, KeyError) as e:

@@ -27,6 +27,11 @@ TRUTH_COLUMNS = (
     "vn", "ve", "vd", "gyro_bias_x", "gyro_bias_y", "gyro_bias_z", "accel_bias_x", "accel_bias_y",
     "accel_bias_z", "temperature_c", "mag_disturbed",
 )  # fmt: skip
+# Appended only for scenarios that use an opt-in model (``run.new_models``), so older files are unchanged.
+TRUTH_EXTRA_COLUMNS = (
+    "wind_n", "wind_e", "wind_d", "airspeed_m_s", "throttle", "current_a", "gyro_drift_x", "gyro_drift_y",
+    "gyro_drift_z",
+)  # fmt: skip
 
 
 def parse_hostport(text: str) -> tuple[str, int]:
@@ -93,19 +98,26 @@ def write_tlog(packets: Iterable[Packet], path: str | Path, epoch_us: int = TLOG
         return deliver(packets, [w])
 
 
+def truth_columns(run: SimulationRun) -> tuple[str, ...]:
+    return TRUTH_COLUMNS + (TRUTH_EXTRA_COLUMNS if run.new_models else ())
+
+
 def truth_table(run: SimulationRun) -> np.ndarray:
     tr = run.truth
-    return np.column_stack(
-        [
-            tr.t_s, tr.quat_wxyz, tr.euler_rad, tr.lat_rad, tr.lon_rad, tr.alt_m, tr.vel_ned_m_s,
-            tr.gyro_bias_rad_s, tr.accel_bias_m_s2, tr.temperature_c, tr.mag_disturbed.astype(float),
-        ]
-    )  # fmt: skip
+    cols = [
+        tr.t_s, tr.quat_wxyz, tr.euler_rad, tr.lat_rad, tr.lon_rad, tr.alt_m, tr.vel_ned_m_s,
+        tr.gyro_bias_rad_s, tr.accel_bias_m_s2, tr.temperature_c, tr.mag_disturbed.astype(float),
+    ]  # fmt: skip
+    if run.new_models:
+        cols += [tr.wind_ned_m_s, tr.airspeed_m_s, tr.throttle, tr.current_a, tr.gyro_drift_rad_s]
+    return np.column_stack(cols)
 
 
 def write_truth_csv(run: SimulationRun, path: str | Path) -> int:
     """Truth at the IMU sample times; angles rad, SI units, biases as applied. Returns rows written."""
     table = truth_table(run)
     fmt = ["%.6f"] + ["%.10g"] * 7 + ["%.12f", "%.12f"] + ["%.6f"] * 4 + ["%.8g"] * 6 + ["%.4f", "%d"]
-    np.savetxt(path, table, delimiter=",", header=",".join(TRUTH_COLUMNS), comments="", fmt=fmt)
+    if run.new_models:
+        fmt += ["%.5f"] * 4 + ["%.4f", "%.3f"] + ["%.8g"] * 3
+    np.savetxt(path, table, delimiter=",", header=",".join(truth_columns(run)), comments="", fmt=fmt)
     return len(table)

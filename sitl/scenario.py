@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
-VEHICLES = ("multirotor", "fixedwing")
+VEHICLES = ("multirotor", "fixedwing", "handheld")
 
 # Allowed keys per segment type (besides "type", "duration_s" and "label").
 SEGMENT_KEYS: dict[str, frozenset[str]] = {
@@ -36,11 +36,15 @@ SEGMENT_KEYS: dict[str, frozenset[str]] = {
     # Hand-held calibration motions (an attitude offset on top of the physics attitude, on the ground):
     "orient": frozenset({"roll_deg", "pitch_deg"}),
     "tumble": frozenset({"roll_rate_dps", "pitch_rate_dps", "yaw_rate_dps", "ramp_s"}),
+    # Hand-held shaking: translation sinusoids per NED axis plus a small attitude wobble.
+    "shake": frozenset({"accel_m_s2", "freq_hz", "wobble_deg", "wobble_hz", "ramp_s"}),
 }
+# Segment parameters that are lists of numbers (all others are scalars).
+VECTOR_PARAMS = frozenset({"accel_m_s2", "freq_hz"})
 
 MAG_DISTURBANCE_KEYS = frozenset({"start_s", "duration_s", "ramp_s", "strength_frac", "angle_deg"})
 VIBRATION_KEYS = frozenset(
-    {"start_s", "duration_s", "ramp_s", "lines", "freq_wobble_frac", "wobble_period_s"}
+    {"start_s", "duration_s", "ramp_s", "lines", "freq_wobble_frac", "wobble_period_s", "throttle_scaled"}
 )
 
 
@@ -77,7 +81,7 @@ class Site:
 class Segment:
     kind: str
     duration_s: float
-    params: dict[str, float]
+    params: dict[str, Any]  # floats; tuples of floats for VECTOR_PARAMS
     label: str | None = None
 
 
@@ -111,6 +115,74 @@ class VibrationEvent:
     ramp_s: float = 2.0
     freq_wobble_frac: float = 0.03
     wobble_period_s: float = 7.0
+    # True: motor lines; frequency scales with sqrt(throttle / hover throttle) (rpm, as thrust ~ rpm^2)
+    # and amplitude with throttle / hover throttle (imbalance force ~ rpm^2); zero while disarmed.
+    throttle_scaled: bool = False
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """Mean wind plus smooth turbulence (sum of sinusoids, periods log-spaced), NED, m/s."""
+
+    mean_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence_sigma_m_s: float = 0.0  # horizontal RMS per axis; vertical gets half
+    turbulence_min_period_s: float = 2.0
+    turbulence_max_period_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class GnssConfig:
+    """u-blox M8N-class receiver as an autopilot reports it (GPS_RAW_INT)."""
+
+    enabled: bool = True
+    rate_hz: float = 5.0
+    lag_s: float = 0.1  # fix describes the state lag_s earlier (ArduPilot SIM_GPS_LAG_MS default 100)
+    pos_gm_sigma_h_m: float = 0.5  # slow position error per horizontal axis (GM)
+    pos_gm_sigma_v_m: float = 1.0
+    pos_gm_tau_s: float = 60.0
+    pos_noise_m: float = 0.1  # white, per axis
+    vel_noise_m_s: float = 0.05  # white horizontal per axis; vertical x 1.5
+    h_acc_m: float = 0.8  # reported accuracies
+    v_acc_m: float = 1.4
+    vel_acc_m_s: float = 0.15
+    hdop: float = 0.8
+    vdop: float = 1.3
+    satellites: int = 14
+    fix_type: int = 3  # GPS_FIX_TYPE_3D_FIX
+    outages: tuple[tuple[float, float], ...] = ()  # (start_s, end_s): fix_type 1, no new fixes
+    global_position_rate_hz: float = 10.0  # GLOBAL_POSITION_INT (the autopilot's EKF output)
+    global_heading_error_deg: float = 1.0  # GM sigma of its hdg (tau = pos_gm_tau_s)
+
+
+@dataclass(frozen=True)
+class AirspeedConfig:
+    """Pitot-static differential pressure sensor (MS4525DO class)."""
+
+    enabled: bool = True
+    rate_hz: float = 10.0  # airspeed samples, VFR_HUD and SCALED_PRESSURE2
+    noise_pa: float = 1.0
+    offset_pa: float = 0.0  # residual zero offset after the power-on calibration
+
+
+@dataclass(frozen=True)
+class PowerConfig:
+    """Throttle and battery current of a multirotor (shown in SYS_STATUS, drives mag interference)."""
+
+    hover_throttle: float = 0.4  # ArduCopter MOT_THST_HOVER class value
+    idle_throttle: float = 0.08  # armed on the ground, motors at spin-min
+    hover_current_a: float = 18.0  # at the hover thrust
+    avionics_current_a: float = 0.6
+    battery_voltage_v: float = 16.2  # 4S, loaded
+    internal_resistance_ohm: float = 0.02
+    rate_hz: float = 2.0  # SYS_STATUS
+
+
+@dataclass(frozen=True)
+class DriftConfig:
+    """ArduPilot SITL common-mode gyro drift: a triangle wave of slope speed, half-period time."""
+
+    speed_dps_per_min: float = 0.05  # SIM_DRIFT_SPEED
+    time_min: float = 5.0  # SIM_DRIFT_TIME
 
 
 @dataclass(frozen=True)
@@ -129,6 +201,16 @@ class Scenario:
     initial_heading_deg: float | None = None
     ground_tilt_deg: float = 1.5
     trim_pitch_deg: float = 0.0
+    # Opt-in models (None / 0: off, and the scenario's output is what it was before they existed).
+    drag_k_per_s: float = 0.0  # rotor drag: body-x/y specific force = -k v_air (multirotor)
+    wind: WindConfig | None = None
+    gnss: GnssConfig | None = None
+    airspeed: AirspeedConfig | None = None
+    power: PowerConfig | None = None
+    gyro_drift: DriftConfig | None = None
+    rates: dict[str, float] = field(default_factory=dict)  # default imu_hz / mag_hz / baro_hz
+    field_scale: float = 1.0  # true field strength / the WMM's (site.mag_field_ned_gauss)
+    dip_offset_deg: float = 0.0  # true |inclination| - the WMM's
 
     @property
     def segments_duration_s(self) -> float:
@@ -159,7 +241,11 @@ def _parse_segments(raw: list[Any], where: str) -> list[Segment]:
         dur = float(item.get("duration_s", 0.0))
         if not dur > 0:
             raise ScenarioError(f"{w}: duration_s must be > 0")
-        params = {k: float(v) for k, v in item.items() if k not in ("type", "duration_s", "label")}
+        params: dict[str, Any] = {}
+        for k, v in item.items():
+            if k in ("type", "duration_s", "label"):
+                continue
+            params[k] = tuple(float(x) for x in v) if k in VECTOR_PARAMS else float(v)
         out.append(Segment(kind, dur, params, item.get("label")))
     return out
 
@@ -174,8 +260,22 @@ def _parse_vibration(d: dict[str, Any], where: str) -> VibrationEvent:
             )
         r = [float(v) for v in row]
         lines.append(VibrationLine(r[0], (r[1], r[2], r[3]), (r[4], r[5], r[6])))
-    kw = {k: float(v) for k, v in d.items() if k not in ("type", "lines")}
-    return VibrationEvent(lines=tuple(lines), **kw)
+    kw = {k: float(v) for k, v in d.items() if k not in ("type", "lines", "throttle_scaled")}
+    return VibrationEvent(lines=tuple(lines), throttle_scaled=bool(d.get("throttle_scaled", False)), **kw)
+
+
+def _parse_table(cls: Any, raw: Any, where: str) -> Any:
+    """A TOML table into the frozen config dataclass ``cls`` (unknown keys rejected)."""
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"{where}: expected a table")
+    names = set(cls.__dataclass_fields__)
+    _check_keys(where, raw, names)
+    kw: dict[str, Any] = {}
+    for k, v in raw.items():
+        if isinstance(v, list):
+            v = tuple(tuple(float(y) for y in x) if isinstance(x, list) else float(x) for x in v)
+        kw[k] = v
+    return cls(**kw)
 
 
 def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
@@ -183,6 +283,7 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
     top = {
         "name", "description", "vehicle", "duration_s", "site", "segments", "events", "windows",
         "sensors", "temperature", "initial_heading_deg", "ground_tilt_deg", "trim_pitch_deg",
+        "drag_k_per_s", "wind", "gnss", "airspeed", "power", "gyro_drift", "rates",
     }  # fmt: skip
     _check_keys(name, data, top)
     vehicle = data.get("vehicle", "multirotor")
@@ -190,8 +291,11 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
         raise ScenarioError(f"{name}: vehicle must be one of {VEHICLES}")
     s = data["site"]
     _check_keys(
-        name + ".site", s, {"name", "latitude_deg", "longitude_deg", "altitude_m", "mag_field_ned_gauss"}
-    )
+        name + ".site",
+        s,
+        {"name", "latitude_deg", "longitude_deg", "altitude_m", "mag_field_ned_gauss", "field_scale",
+         "dip_offset_deg"},
+    )  # fmt: skip
     site = Site(
         float(s["latitude_deg"]),
         float(s["longitude_deg"]),
@@ -223,6 +327,22 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
     seg_total = float(sum(sg.duration_s for sg in segments))
     duration = float(data.get("duration_s", seg_total))
     heading = data.get("initial_heading_deg")
+    opt: dict[str, Any] = {}
+    for key, cls in (
+        ("wind", WindConfig), ("gnss", GnssConfig), ("airspeed", AirspeedConfig), ("power", PowerConfig),
+        ("gyro_drift", DriftConfig),
+    ):  # fmt: skip
+        if key in data:
+            opt[key] = _parse_table(cls, data[key], f"{name}.{key}")
+    rates = dict(data.get("rates", {}))
+    _check_keys(name + ".rates", rates, {"imu_hz", "mag_hz", "baro_hz"})
+    if opt.get("wind") is not None and vehicle == "fixedwing":
+        raise ScenarioError(f"{name}: wind is modelled for multirotor and handheld vehicles only")
+    drag = float(data.get("drag_k_per_s", 0.0))
+    if drag and vehicle != "multirotor":
+        raise ScenarioError(f"{name}: drag_k_per_s applies to a multirotor")
+    if any(v.throttle_scaled for v in vib_ev) and "power" not in opt:
+        raise ScenarioError(f"{name}: throttle_scaled vibration needs a [power] table")
     return Scenario(
         name=str(data.get("name", name)),
         description=str(data.get("description", "")),
@@ -238,6 +358,11 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
         initial_heading_deg=None if heading is None else float(heading),
         ground_tilt_deg=float(data.get("ground_tilt_deg", 1.5)),
         trim_pitch_deg=float(data.get("trim_pitch_deg", 0.0)),
+        drag_k_per_s=drag,
+        rates={k: float(v) for k, v in rates.items()},
+        field_scale=float(s.get("field_scale", 1.0)),
+        dip_offset_deg=float(s.get("dip_offset_deg", 0.0)),
+        **opt,
     )
 
 

@@ -13,9 +13,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import rotation as rot
+from .atmosphere import pressure_from_altitude
+from .earth import normal_gravity
 from .scenario import Scenario, VibrationEvent, load_scenario
+from .sensors.airspeed import AirspeedSamples, simulate_airspeed
 from .sensors.baro import BaroConfig, ideal_baro_config, simulate_baro
 from .sensors.common import spawn_rngs
+from .sensors.environment import (
+    Wind,
+    battery_voltage,
+    gyro_drift_rad_s,
+    local_field,
+    lpf2p,
+    throttle_and_current,
+)
+from .sensors.gnss import GlobalPositionSamples, GnssSamples, simulate_global_position, simulate_gnss
 from .sensors.imu import ImuConfig, ImuErrors, draw_imu_errors, ideal_imu_config, simulate_imu
 from .sensors.mag import (
     MagConfig,
@@ -60,6 +72,9 @@ class SiteInfo(_ReadOnly):
     inclination_deg: float
     field_strength_gauss: float
     name: str = ""
+    # The field the vehicle really is in (differs from the WMM value above when a scenario sets
+    # site.field_scale / site.dip_offset_deg).
+    mag_field_true_ned_gauss: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -84,6 +99,8 @@ class BaroData(_ReadOnly):
     temperature_c: Array  # (K,)
     pressure_true_pa: Array  # (K,) ISA pressure at the true altitude
     alt_true_m: Array  # (K,)
+    fresh: NDArray[np.bool_] | None = None  # (K,) False where the value repeats a held reading
+    sample_t_s: Array | None = None  # (K,) when the reported reading was made
 
 
 @dataclass(frozen=True)
@@ -103,6 +120,11 @@ class Truth(_ReadOnly):
     mag_disturbed: NDArray[np.bool_]  # (N,)
     gyro_rad_s: Array  # (N, 3) error-free interval-mean angular rate (rigid body, no vibration)
     accel_m_s2: Array  # (N, 3) error-free interval-mean specific force (rigid body, no vibration)
+    wind_ned_m_s: Array  # (N, 3) air-mass velocity (zeros in still air)
+    airspeed_m_s: Array  # (N,) true airspeed |v - wind|
+    throttle: Array  # (N,) 0..1 (zeros without a [power] model)
+    current_a: Array  # (N,) battery current (zeros without a [power] model)
+    gyro_drift_rad_s: Array  # (N, 3) the common-mode drift ramp (included in gyro_bias_rad_s)
 
 
 @dataclass(frozen=True)
@@ -140,6 +162,14 @@ class SimulationRun:
     windows: list[tuple[str, float, float]]
     sensor_config: SensorConfig
     initial_heading_rad: float = field(default=0.0)
+    gnss: GnssSamples | None = None  # GPS_RAW_INT fixes
+    global_position: GlobalPositionSamples | None = None  # GLOBAL_POSITION_INT (autopilot EKF)
+    airspeed: AirspeedSamples | None = None  # VFR_HUD / SCALED_PRESSURE2
+    power_t_s: Array | None = None  # SYS_STATUS times
+    power_current_a: Array | None = None
+    power_voltage_v: Array | None = None
+    power_throttle: Array | None = None
+    new_models: tuple[str, ...] = ()  # opt-in models this scenario uses (README "Models")
 
     def windows_labelled(self, label: str) -> list[tuple[float, float]]:
         """(start, end) of every window with this label."""
@@ -175,9 +205,9 @@ def _sample_times(rate_hz: float, duration_s: float) -> Array:
 def simulate(
     scenario: str | Path = "maneuver",
     seed: int = 1,
-    imu_rate_hz: float = 200.0,
-    mag_rate_hz: float = 50.0,
-    baro_rate_hz: float = 25.0,
+    imu_rate_hz: float | None = None,
+    mag_rate_hz: float | None = None,
+    baro_rate_hz: float | None = None,
     duration_s: float | None = None,
     *,
     ideal: bool = False,
@@ -190,8 +220,12 @@ def simulate(
     quantisation, vibration) but keeps environmental effects (magnetic disturbances).
     ``overrides`` = {"imu": {...}, "mag": {...}, "baro": {...}, "temperature": {...}} replaces
     config fields after the scenario's own overrides. Deterministic in (scenario, seed).
+    A rate left at None is the scenario's ``[rates]`` value, else 200 / 50 / 25 Hz.
     """
     sc: Scenario = load_scenario(scenario)
+    imu_rate_hz = float(imu_rate_hz if imu_rate_hz is not None else sc.rates.get("imu_hz", 200.0))
+    mag_rate_hz = float(mag_rate_hz if mag_rate_hz is not None else sc.rates.get("mag_hz", 50.0))
+    baro_rate_hz = float(baro_rate_hz if baro_rate_hz is not None else sc.rates.get("baro_hz", 25.0))
     if seed < 0:
         raise ValueError("seed must be >= 0")
     for nm, r in (("imu", imu_rate_hz), ("mag", mag_rate_hz), ("baro", baro_rate_hz)):
@@ -231,19 +265,45 @@ def simulate(
     (r_temp,) = spawn_rngs(s_temp, 1)
     (r_vib,) = spawn_rngs(s_vib, 1)
     (r_dist,) = spawn_rngs(s_dist, 1)
+    # Streams of the opt-in models: spawned after the nine above, so those are unchanged.
+    s_wind, s_gnss, s_gnss_w, s_glob, s_air = root.spawn(5)
 
+    new_models = _new_models(sc, mag_cfg, baro_cfg, imu_cfg)
     m = max(1, math.ceil(truth_rate_hz / imu_rate_hz - 1e-9))
     grid_rate = imu_rate_hz * m
     t_imu = _sample_times(imu_rate_hz, dur)
     n_imu = len(t_imu)
-    tr = build_trajectory(sc, n_imu * m, grid_rate, r_traj)
+    wind_fn = Wind(sc.wind, spawn_rngs(s_wind, 1)[0]) if sc.wind is not None else None
+    tr = build_trajectory(sc, n_imu * m, grid_rate, r_traj, wind_fn)
+    gi = np.arange(1, n_imu + 1) * m
+    site = sc.site
+
+    # Throttle and current on the grid (multirotor [power] model); armed after the first hold.
+    thr_grid = cur_grid = None
+    g_site = float(normal_gravity(math.radians(site.latitude_deg), site.altitude_m))
+    t_arm = sc.segments[0].duration_s
+    if sc.power is not None:
+        if tr.thrust_m_s2 is None:
+            raise ValueError(f"{sc.name}: a [power] model needs a multirotor")
+        armed = (tr.t >= t_arm).astype(float)
+        thr_grid, cur_grid = throttle_and_current(sc.power, tr.thrust_m_s2, tr.ground_weight, armed, g_site)
 
     gyro_sub, accel_sub = kinematic_imu(tr)
     gyro_true = gyro_sub[: n_imu * m].reshape(n_imu, m, 3).mean(axis=1)
     accel_true = accel_sub[: n_imu * m].reshape(n_imu, m, 3).mean(axis=1)
     vib_events = () if ideal else sc.vibrations
-    if vib_events:
-        vib_a, vib_g = vibration_step_means(vib_events, tr.t, r_vib)
+    if imu_cfg.lpf_hz > 0.0:
+        # The autopilot's filter at the truth rate, then a point sample at each output time.
+        g_s, a_s = gyro_sub[: n_imu * m], accel_sub[: n_imu * m]
+        if vib_events:
+            rel = thr_grid / sc.power.hover_throttle if (thr_grid is not None and sc.power) else None
+            vib_a, vib_g = vibration_step_means(vib_events, tr.t, r_vib, rel)
+            g_s, a_s = g_s + vib_g[: n_imu * m], a_s + vib_a[: n_imu * m]
+        gyro_in = lpf2p(g_s, imu_cfg.lpf_hz, grid_rate)[gi - 1]
+        accel_in = lpf2p(a_s, imu_cfg.lpf_hz, grid_rate)[gi - 1]
+    elif vib_events:
+        rel = thr_grid / sc.power.hover_throttle if (thr_grid is not None and sc.power) else None
+        vib_a, vib_g = vibration_step_means(vib_events, tr.t, r_vib, rel)
         gyro_in = gyro_true + vib_g[: n_imu * m].reshape(n_imu, m, 3).mean(axis=1)
         accel_in = accel_true + vib_a[: n_imu * m].reshape(n_imu, m, 3).mean(axis=1)
     else:
@@ -252,21 +312,83 @@ def simulate(
     temp_profile = make_temperature_profile(temp_cfg, r_temp)
     temp_imu = temp_profile(t_imu)
     imu_err = draw_imu_errors(imu_cfg, r_imu_p)
-    imu_out = simulate_imu(imu_cfg, imu_err, imu_rate_hz, gyro_in, accel_in, temp_imu, s_imu_s)
+    drift = (
+        gyro_drift_rad_s(sc.gyro_drift, t_imu)
+        if sc.gyro_drift is not None and not ideal
+        else np.zeros((n_imu, 3))
+    )
+    imu_out = simulate_imu(
+        imu_cfg, imu_err, imu_rate_hz, gyro_in, accel_in, temp_imu, s_imu_s,
+        drift if sc.gyro_drift is not None else None,
+    )  # fmt: skip
 
-    site = sc.site
-    dist = realise_disturbances(sc.mag_disturbances, site.mag_field_ned_gauss, r_dist)
+    field_true = site.mag_field_ned_gauss
+    if sc.field_scale != 1.0 or sc.dip_offset_deg != 0.0:
+        field_true = local_field(site.mag_field_ned_gauss, sc.field_scale, sc.dip_offset_deg)
+    dist = realise_disturbances(sc.mag_disturbances, field_true, r_dist)
     t_mag = _sample_times(mag_rate_hz, dur)
-    m_ned, _ = earth_field(t_mag, site.mag_field_ned_gauss, dist)
+    m_ned, _ = earth_field(t_mag, field_true, dist)
     m_body = rot.rotate_inverse(_interp_quat(tr, t_mag), m_ned)
     mag_err = draw_mag_errors(mag_cfg, r_mag_p)
-    mag_meas = simulate_mag(mag_cfg, mag_err, m_body, r_mag_s)
+    motor = np.asarray(mag_cfg.motor_mgauss_per_a, dtype=float) * 1e-3
+    mag_extra = None
+    if cur_grid is not None and np.any(motor != 0.0):
+        mag_extra = np.interp(t_mag, tr.t, cur_grid)[:, None] * motor
+    mag_meas = simulate_mag(mag_cfg, mag_err, m_body, r_mag_s, mag_extra)
 
     t_baro = _sample_times(baro_rate_hz, dur)
-    alt_baro = np.interp(t_baro, tr.t, tr.alt_m)
-    baro_out = simulate_baro(baro_cfg, baro_rate_hz, alt_baro, temp_profile(t_baro), s_baro)
+    baro_fresh = baro_when = None
+    if baro_cfg.true_rate_hz > 0.0:
+        # Readings at the sensor's own rate, each repeated until the next (zero-order hold).
+        t_read = _sample_times(baro_cfg.true_rate_hz, dur)
+        t_baro = t_baro[t_baro >= t_read[0] - 1e-9]
+        read = simulate_baro(
+            baro_cfg, baro_cfg.true_rate_hz, np.interp(t_read, tr.t, tr.alt_m), temp_profile(t_read), s_baro
+        )
+        j = np.searchsorted(t_read, t_baro + 1e-9, side="right") - 1
+        baro_fresh = np.concatenate([[True], j[1:] != j[:-1]])
+        baro_when = t_read[j]
+        alt_baro = np.interp(t_baro, tr.t, tr.alt_m)
+        baro_p, baro_temp, baro_p_true = (
+            read.pressure_pa[j],
+            read.temperature_c[j],
+            pressure_from_altitude(alt_baro),
+        )
+    else:
+        alt_baro = np.interp(t_baro, tr.t, tr.alt_m)
+        baro_out = simulate_baro(baro_cfg, baro_rate_hz, alt_baro, temp_profile(t_baro), s_baro)
+        baro_p, baro_temp, baro_p_true = (
+            baro_out.pressure_pa,
+            baro_out.temperature_c,
+            baro_out.pressure_true_pa,
+        )
 
-    gi = np.arange(1, n_imu + 1) * m
+    wind_grid = tr.wind_ned if tr.wind_ned is not None else np.zeros_like(tr.vel_ned)
+    tas_grid = np.linalg.norm(tr.vel_ned - wind_grid, axis=1)
+    gnss = glob = air = None
+    if sc.gnss is not None and sc.gnss.enabled:
+        gc = sc.gnss
+        t_fix = _sample_times(gc.rate_hz, dur)
+        t_lag = np.maximum(t_fix - gc.lag_s, 0.0)
+        lagged = _truth_at(tr, t_lag)
+        gnss = simulate_gnss(gc, t_fix, lagged, lagged, spawn_rngs(s_gnss, 1)[0], spawn_rngs(s_gnss_w, 1)[0])
+        t_gp = _sample_times(gc.global_position_rate_hz, dur)
+        glob = simulate_global_position(
+            gc, t_gp, _truth_at(tr, t_gp), site.altitude_m, spawn_rngs(s_glob, 1)[0]
+        )
+    if sc.airspeed is not None and sc.airspeed.enabled:
+        t_air = _sample_times(sc.airspeed.rate_hz, dur)
+        air = simulate_airspeed(
+            sc.airspeed, t_air, np.interp(t_air, tr.t, tas_grid), np.interp(t_air, tr.t, tr.alt_m),
+            spawn_rngs(s_air, 1)[0],
+        )  # fmt: skip
+    pw_t = pw_i = pw_v = pw_thr = None
+    if sc.power is not None and cur_grid is not None and thr_grid is not None:
+        pw_t = _sample_times(sc.power.rate_hz, dur)
+        pw_i = np.interp(pw_t, tr.t, cur_grid)
+        pw_v = battery_voltage(sc.power, pw_i)
+        pw_thr = np.interp(pw_t, tr.t, thr_grid)
+
     q_t = tr.quat[gi]
     _, disturbed = earth_field(t_imu, site.mag_field_ned_gauss, dist)
     truth = Truth(
@@ -285,6 +407,11 @@ def simulate(
         mag_disturbed=np.asarray(disturbed, dtype=bool),
         gyro_rad_s=gyro_true,
         accel_m_s2=accel_true,
+        wind_ned_m_s=wind_grid[gi],
+        airspeed_m_s=tas_grid[gi],
+        throttle=thr_grid[gi] if thr_grid is not None else np.zeros(n_imu),
+        current_a=cur_grid[gi] if cur_grid is not None else np.zeros(n_imu),
+        gyro_drift_rad_s=drift,
     )
 
     t_end = float(t_imu[-1])
@@ -315,11 +442,18 @@ def simulate(
             site.inclination_deg,
             site.field_strength_gauss,
             site.name,
+            field_true,
         ),  # fmt: skip
         imu=ImuData(t_imu, imu_out.gyro_rad_s, imu_out.accel_m_s2, imu_out.temperature_c),
         mag=MagData(t_mag, mag_meas, m_body),
         baro=BaroData(
-            t_baro, baro_out.pressure_pa, baro_out.temperature_c, baro_out.pressure_true_pa, alt_baro
+            t_baro,
+            baro_p,
+            baro_temp,
+            baro_p_true,
+            alt_baro,
+            baro_fresh if baro_fresh is not None else np.ones(len(t_baro), dtype=bool),
+            baro_when if baro_when is not None else t_baro,
         ),
         truth=truth,
         windows=windows,
@@ -336,4 +470,62 @@ def simulate(
             ideal,
         ),  # fmt: skip
         initial_heading_rad=tr.initial_heading_rad,
+        gnss=gnss,
+        global_position=glob,
+        airspeed=air,
+        power_t_s=pw_t,
+        power_current_a=pw_i,
+        power_voltage_v=pw_v,
+        power_throttle=pw_thr,
+        new_models=new_models,
     )
+
+
+def _interp_heading(run: SimulationRun, t: Array) -> Array:
+    """Truth yaw (rad) at times ``t``, nearest IMU sample at or after t."""
+    k = np.minimum(np.searchsorted(run.truth.t_s, t - 1e-9), len(run.truth.t_s) - 1)
+    out: Array = run.truth.euler_rad[k, 2]
+    return out
+
+
+def _truth_at(tr: Trajectory, t: Array) -> dict[str, Array]:
+    """Position, velocity and yaw at arbitrary times (linear in position/velocity, nlerp attitude)."""
+    yaw = rot.quat_to_euler(_interp_quat(tr, t))[:, 2]
+    vel = np.stack([np.interp(t, tr.t, tr.vel_ned[:, i]) for i in range(3)], axis=1)
+    return {
+        "lat": np.interp(t, tr.t, tr.lat_rad),
+        "lon": np.interp(t, tr.t, tr.lon_rad),
+        "alt": np.interp(t, tr.t, tr.alt_m),
+        "vel": vel,
+        "yaw": yaw,
+    }
+
+
+def _new_models(sc: Scenario, mag: MagConfig, baro: BaroConfig, imu: ImuConfig) -> tuple[str, ...]:
+    """The opt-in models a scenario uses: they add MAVLink messages and truth CSV columns."""
+    out = []
+    if sc.drag_k_per_s > 0.0:
+        out.append("rotor_drag")
+    if sc.wind is not None:
+        out.append("wind")
+    if sc.gnss is not None:
+        out.append("gnss" if sc.gnss.enabled else "gnss_off")
+    if sc.airspeed is not None and sc.airspeed.enabled:
+        out.append("airspeed")
+    if sc.power is not None:
+        out.append("power")
+    if sc.gyro_drift is not None:
+        out.append("gyro_drift")
+    if sc.field_scale != 1.0 or sc.dip_offset_deg != 0.0:
+        out.append("field_off_wmm")
+    if any(v != 0.0 for v in mag.motor_mgauss_per_a):
+        out.append("mag_motor_current")
+    if baro.true_rate_hz > 0.0:
+        out.append("baro_held")
+    if imu.lpf_hz > 0.0:
+        out.append("imu_lpf")
+    if sc.vehicle == "handheld":
+        out.append("handheld")
+    if any(v.throttle_scaled for v in sc.vibrations):
+        out.append("motor_vibration")
+    return tuple(out)

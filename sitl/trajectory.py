@@ -15,7 +15,9 @@ Pipeline (all on a uniform grid, default 1 kHz):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +47,8 @@ class Trajectory:
     windows: list[tuple[str, float, float]]
     initial_heading_rad: float
     ground_tilt_rad: tuple[float, float]
+    wind_ned: Array | None = None  # (n, 3) air mass velocity; None: still air
+    thrust_m_s2: Array | None = None  # (n,) multirotor specific thrust along body -Z (None otherwise)
 
 
 def _heading_axes(psi: float) -> tuple[Array, Array]:
@@ -127,12 +131,55 @@ def _segment_profile(
         psi = psi0 + _integrate_from_zero(tl, rate)
     elif k == "orient":
         pass
+    elif k == "shake":
+        vel, psi = _shake_motion(p, T, tl, v0, psi0, rng)
     else:  # pragma: no cover - parse_scenario rejects unknown kinds
         raise ScenarioError(f"unknown segment {k}")
     return vel, psi
 
 
-def _attitude_offset_profile(seg: Segment, tl: Array, off0: Array) -> Array:
+def _shake_motion(
+    p: dict[str, Any], T: float, tl: Array, v0: Array, psi0: float, rng: np.random.Generator
+) -> tuple[Array, Array]:
+    """Hand-held shaking: per NED axis three sinusoids in position with frequencies drawn in
+    ``freq_hz`` = (lo, hi) and an acceleration amplitude (norm over the three) of ``accel_m_s2``,
+    plus a small yaw wobble; windowed, so there is no net displacement or velocity change."""
+    acc = np.asarray(p.get("accel_m_s2", (3.0, 3.0, 2.0)), dtype=float)
+    lo, hi = p.get("freq_hz", (1.0, 3.0))
+    if acc.shape != (3,) or not 0 < lo <= hi:
+        raise ScenarioError("shake: accel_m_s2 = [n, e, d] and freq_hz = [lo, hi] with 0 < lo <= hi")
+    n_sin = 3
+    f = rng.uniform(lo, hi, size=(3, n_sin))
+    wgt = rng.uniform(0.5, 1.0, size=(3, n_sin))
+    ph = rng.uniform(0.0, 2 * math.pi, size=(3, n_sin))
+    y_f = p.get("wobble_hz", 0.7) * rng.uniform(0.7, 1.3, size=2)
+    y_ph = rng.uniform(0.0, 2 * math.pi, size=2)
+    om = 2 * math.pi * f
+    amp = acc[:, None] * wgt / np.linalg.norm(wgt, axis=1, keepdims=True) / om**2
+    arg = om[None] * tl[:, None, None] + ph[None]
+    pos = np.sum(amp * np.sin(arg), axis=2)
+    dpos = np.sum(amp * om * np.cos(arg), axis=2)
+    w, dw = window(tl, T, p.get("ramp_s", 2.0))
+    vel = v0 + dw[:, None] * pos + w[:, None] * dpos
+    y_amp = math.radians(p.get("wobble_deg", 2.0)) / math.sqrt(2.0)
+    yaw = np.sum(y_amp * np.sin(2 * math.pi * y_f * tl[:, None] + y_ph), axis=1)
+    return vel, psi0 + w * yaw
+
+
+def _shake_wobble(p: dict[str, Any], T: float, tl: Array, rng: np.random.Generator) -> Array:
+    """Roll/pitch wobble of a shaken hand-held device (rad, (n, 2)): two sinusoids per axis."""
+    f = p.get("wobble_hz", 0.7) * rng.uniform(0.7, 1.3, size=(2, 2))
+    ph = rng.uniform(0.0, 2 * math.pi, size=(2, 2))
+    amp = math.radians(p.get("wobble_deg", 2.0)) / 2.0
+    w = window(tl, T, p.get("ramp_s", 2.0))[0]
+    wob = np.sum(amp * np.sin(2 * math.pi * f[None] * tl[:, None, None] + ph[None]), axis=2)
+    out: Array = w[:, None] * wob
+    return out
+
+
+def _attitude_offset_profile(
+    seg: Segment, tl: Array, off0: Array, rng: np.random.Generator | None = None
+) -> Array:
     """Hand-held attitude offset (roll, pitch) in rad, (n, 2), applied on top of the physics attitude.
 
     ``orient`` moves it to ``roll_deg`` / ``pitch_deg`` (absolute, reached the short way round;
@@ -152,6 +199,8 @@ def _attitude_offset_profile(seg: Segment, tl: Array, off0: Array) -> Array:
         w = window(tl, T, p.get("ramp_s", 1.0))[0]
         off[:, 0] += _integrate_from_zero(tl, math.radians(p.get("roll_rate_dps", 0.0)) * w)
         off[:, 1] += _integrate_from_zero(tl, math.radians(p.get("pitch_rate_dps", 0.0)) * w)
+    elif seg.kind == "shake" and rng is not None:
+        off = off + _shake_wobble(p, T, tl, rng)
     return off
 
 
@@ -202,15 +251,24 @@ def _default_label(seg: Segment, v0: Array, hagl: float) -> str:
         return "turn"
     if k == "climb":
         return "climb" if seg.params["height_m"] > 0 else "descend"
-    return {"random": "random_motion"}.get(k, k)
+    return {"random": "random_motion", "shake": "shaking"}.get(k, k)
 
 
 def _cumtrapz(y: Array, dt: float) -> Array:
     return np.concatenate([[0.0], np.cumsum(0.5 * (y[1:] + y[:-1]) * dt)])
 
 
-def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.random.Generator) -> Trajectory:
-    """Evaluate the scenario on ``t = k / grid_rate_hz`` for ``k = 0 .. n_steps``."""
+def build_trajectory(
+    sc: Scenario,
+    n_steps: int,
+    grid_rate_hz: float,
+    rng: np.random.Generator,
+    wind_fn: Callable[[Array], Array] | None = None,
+) -> Trajectory:
+    """Evaluate the scenario on ``t = k / grid_rate_hz`` for ``k = 0 .. n_steps``.
+
+    ``wind_fn(t) -> (n, 3)`` NED air-mass velocity; with ``sc.drag_k_per_s`` > 0 a multirotor's
+    attitude follows from thrust along body -Z plus rotor drag -k v_air in body x/y."""
     dt = 1.0 / grid_rate_hz
     n = n_steps + 1
     t = np.arange(n) / grid_rate_hz
@@ -248,7 +306,7 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
         tl = np.append(t[i0:i1] - t0, seg.duration_s)
         v_seg, psi_seg = _segment_profile(seg, tl, v_state, psi_state, g_site, rng)
         vel[i0:i1], psi[i0:i1] = v_seg[:-1], psi_seg[:-1]
-        off_seg = _attitude_offset_profile(seg, tl, off_state)
+        off_seg = _attitude_offset_profile(seg, tl, off_state, rng)
         att_off[i0:i1] = off_seg[:-1]
         seg_starts.append((seg, t0, v_state))
         v_state, psi_state = v_seg[-1].copy(), float(psi_seg[-1])
@@ -276,14 +334,29 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
     f_n = acc + np.cross(w_cor, vel)
     f_n[:, 2] -= earth.normal_gravity(lat, h)
 
+    gw = 1.0 - s7(hagl / GROUND_BLEND_M)
+    wind = wind_fn(t) if wind_fn is not None else None
+    thrust = None
     if sc.vehicle == "multirotor":
-        z_b = -f_n / np.linalg.norm(f_n, axis=1, keepdims=True)
+        # f = -T z_b + D with D = -k (v_air - (v_air.z_b) z_b) (drag in body x/y only), so
+        # f + k v_air is parallel to z_b: the thrust axis in closed form, no iteration.
+        f_t = f_n
+        k_eff = sc.drag_k_per_s * (1.0 - gw)  # no rotor drag while standing on the ground
+        if sc.drag_k_per_s > 0.0:
+            v_air = vel - wind if wind is not None else vel
+            f_t = f_n + k_eff[:, None] * v_air
+        z_b = -f_t / np.linalg.norm(f_t, axis=1, keepdims=True)
+        thrust = np.linalg.norm(f_t, axis=1)
+        if sc.drag_k_per_s > 0.0:
+            thrust = thrust + k_eff * np.sum(v_air * z_b, axis=1)
         c, s = np.cos(psi), np.sin(psi)
         d1 = c * z_b[:, 0] + s * z_b[:, 1]  # body-down axis in the heading frame
         d2 = -s * z_b[:, 0] + c * z_b[:, 1]
         roll = -np.arcsin(np.clip(d2, -1.0, 1.0))
         pitch = np.arctan2(d1, z_b[:, 2])
         q_base = rot.euler_to_quat(roll, pitch, psi)
+    elif sc.vehicle == "handheld":
+        q_base = rot.euler_to_quat(np.zeros(n), np.zeros(n), psi)  # a hand holds it, no physics tilt
     else:
         gamma = np.arctan2(-vel[:, 2], np.sqrt(vel[:, 0] ** 2 + vel[:, 1] ** 2 + 1.0))
         x_b = np.stack([np.cos(psi) * np.cos(gamma), np.sin(psi) * np.cos(gamma), -np.sin(gamma)], axis=1)
@@ -292,9 +365,9 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
         z_b = np.cross(x_b, y_b)
         q_base = rot.dcm_to_quat(np.stack([x_b, y_b, z_b], axis=2))
 
-    gw = 1.0 - s7(hagl / GROUND_BLEND_M)
     trim = math.radians(sc.trim_pitch_deg)
-    q_off = rot.euler_to_quat(tilt[0] * gw, tilt[1] * gw + trim * (1.0 - gw), np.zeros(n))
+    gt = np.ones(n) if sc.vehicle == "handheld" else gw  # a hand never holds it level
+    q_off = rot.euler_to_quat(tilt[0] * gt, tilt[1] * gt + trim * (1.0 - gw), np.zeros(n))
     q_att = rot.quat_mul(q_base, q_off)
     if np.any(att_off != 0.0):  # hand-held calibration motion (orient / tumble segments)
         q_att = rot.quat_mul(q_att, rot.euler_to_quat(att_off[:, 0], att_off[:, 1], np.zeros(n)))
@@ -312,7 +385,9 @@ def build_trajectory(sc: Scenario, n_steps: int, grid_rate_hz: float, rng: np.ra
             windows[-1] = (lab, windows[-1][1], te)
         else:
             windows.append((lab, ts, te))
-    return Trajectory(t, dt, vel, lat, lon, h, quat, gw, windows, psi0, (float(tilt[0]), float(tilt[1])))
+    return Trajectory(
+        t, dt, vel, lat, lon, h, quat, gw, windows, psi0, (float(tilt[0]), float(tilt[1])), wind, thrust
+    )
 
 
 def kinematic_imu(tr: Trajectory) -> tuple[Array, Array]:

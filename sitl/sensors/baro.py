@@ -34,6 +34,9 @@ class BaroConfig:
     temperature_offset_c: float = 0.5  # degC, baro die vs IMU die
     temperature_noise_c: float = 0.02  # degC RMS
     temperature_resolution_c: float = 0.01  # degC LSB
+    # > 0: the sensor makes new readings at this rate and the autopilot repeats the newest at the
+    # output rate (ArduPilot SITL baro at 10 Hz, sent at 50 Hz in SCALED_PRESSURE). 0: all fresh.
+    true_rate_hz: float = 0.0
 
 
 def ideal_baro_config(cfg: BaroConfig) -> BaroConfig:

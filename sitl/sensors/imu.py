@@ -65,6 +65,10 @@ class ImuConfig:
     temp_reference_c: float = 25.0  # degC where the tempco term is zero
     temperature_noise_c: float = 0.02  # degC RMS on the reported die temperature
     temperature_resolution_c: float = 1.0 / 340.0  # degC LSB (MPU-6000: 340 LSB/degC)
+    # 0: integrating output (interval mean). > 0: the autopilot's 2nd-order low-pass at this cutoff
+    # (ArduCopter INS_GYRO_FILTER / INS_ACCEL_FILTER default 20 Hz) run at the truth rate, then
+    # point-sampled at the output rate, as ArduPilot's RAW_IMU is (vibration above Nyquist aliases).
+    lpf_hz: float = 0.0
 
 
 def ideal_imu_config(cfg: ImuConfig) -> ImuConfig:
@@ -87,6 +91,7 @@ def ideal_imu_config(cfg: ImuConfig) -> ImuConfig:
         accel_misalignment_sigma_mrad=0.0,
         temperature_noise_c=0.0,
         temperature_resolution_c=0.0,
+        lpf_hz=0.0,
     )
 
 
@@ -141,6 +146,7 @@ def simulate_imu(
     accel_true: Array,
     temp_c: Array,
     seq: np.random.SeedSequence,
+    extra_gyro_bias_rad_s: Array | None = None,
 ) -> ImuOutput:
     """Apply the error model to interval-mean truth (N, 3). ``seq`` feeds the time series only;
     one child stream per quantity so each series is independent of the others' settings."""
@@ -154,6 +160,8 @@ def simulate_imu(
         + gauss_markov(r_gm_g, n, dt, cfg.gyro_gm_sigma_dps * DEG, cfg.gyro_gm_tau_s)
         + dtemp * err.gyro_tempco_rad_s_per_c
     )
+    if extra_gyro_bias_rad_s is not None:  # e.g. ArduPilot SITL's drift ramp
+        b_g = b_g + extra_gyro_bias_rad_s
     b_a = (
         err.accel_turn_on_bias_m_s2
         + gauss_markov(r_gm_a, n, dt, cfg.accel_gm_sigma_mg * mg, cfg.accel_gm_tau_s)

@@ -40,6 +40,10 @@ class MagConfig:
     hard_iron_gauss: tuple[float, float, float] | None = None  # fixed vector overrides the random one
     soft_iron_diag_sigma: float = 0.02  # fraction
     soft_iron_offdiag_sigma: float = 0.01  # fraction
+    soft_iron: tuple[tuple[float, float, float], ...] | None = None  # fixed 3x3 overrides the random one
+    # Motor/ESC current interference, body frame, mG per amp of battery current (ArduPilot SITL
+    # SIM_MAG_MOT): the field offset grows with throttle.
+    motor_mgauss_per_a: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def ideal_mag_config(cfg: MagConfig) -> MagConfig:
@@ -53,6 +57,8 @@ def ideal_mag_config(cfg: MagConfig) -> MagConfig:
         hard_iron_gauss=None,
         soft_iron_diag_sigma=0.0,
         soft_iron_offdiag_sigma=0.0,
+        soft_iron=None,
+        motor_mgauss_per_a=(0.0, 0.0, 0.0),
     )
 
 
@@ -72,6 +78,8 @@ def draw_mag_errors(cfg: MagConfig, rng: np.random.Generator) -> MagErrors:
     soft[0, 2] = soft[2, 0] = o[1]
     soft[1, 2] = soft[2, 1] = o[2]
     hard = np.array(cfg.hard_iron_gauss, dtype=float) if cfg.hard_iron_gauss is not None else direction * mag
+    if cfg.soft_iron is not None:
+        soft = np.array(cfg.soft_iron, dtype=float).reshape(3, 3)
     return MagErrors(hard, soft)
 
 
@@ -117,12 +125,21 @@ def earth_field(
     return m, disturbed
 
 
-def simulate_mag(cfg: MagConfig, err: MagErrors, field_body: Array, rng: np.random.Generator) -> Array:
+def simulate_mag(
+    cfg: MagConfig,
+    err: MagErrors,
+    field_body: Array,
+    rng: np.random.Generator,
+    extra_gauss: Array | None = None,
+) -> Array:
+    """``extra_gauss`` (M, 3): an additive body-frame field at the sensor (motor current)."""
     n = len(field_body)
     y = (
         field_body @ err.soft_iron.T
         + err.hard_iron_gauss
         + rng.standard_normal((n, 3)) * cfg.noise_mgauss * 1e-3
     )
+    if extra_gauss is not None:
+        y = y + extra_gauss
     y = round_to(y, cfg.resolution_mgauss * 1e-3)
     return np.clip(y, -cfg.range_gauss, cfg.range_gauss)

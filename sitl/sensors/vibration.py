@@ -23,9 +23,15 @@ DEG = math.pi / 180.0
 
 
 def vibration_step_means(
-    events: Sequence[VibrationEvent], t_grid: Array, rng: np.random.Generator
+    events: Sequence[VibrationEvent],
+    t_grid: Array,
+    rng: np.random.Generator,
+    throttle_rel: Array | None = None,
 ) -> tuple[Array, Array]:
-    """Mean vibration (accel m/s^2, gyro rad/s) over each grid step (len(t_grid) - 1, 3)."""
+    """Mean vibration (accel m/s^2, gyro rad/s) over each grid step (len(t_grid) - 1, 3).
+
+    ``throttle_rel`` (len(t_grid),): throttle / hover throttle, for ``throttle_scaled`` events: the
+    line frequency is f sqrt(rel) (thrust ~ rpm^2) and the amplitude a rel (imbalance ~ rpm^2)."""
     n = len(t_grid) - 1
     acc = np.zeros((n, 3))
     gyr = np.zeros((n, 3))
@@ -45,10 +51,17 @@ def vibration_step_means(
             f0, df = line.freq_hz, line.freq_hz * ev.freq_wobble_frac
             # phase = 2 pi * integral of f(t) = f0 (1 + a sin(w t + c)); closed form, no drift.
             phase = 2 * math.pi * (f0 * tg - df / w_om * np.cos(w_om * tg + ph_w))
-            p0, p1 = phase[:-1], phase[1:]
-            dphi = p1 - p0
             sl = slice(idx[0], idx[-1] + 1)
             e = env[sl]
+            if ev.throttle_scaled and throttle_rel is not None:
+                rel = throttle_rel[idx[0] : idx[-1] + 2]
+                f_t = f0 * np.sqrt(rel) * (1.0 + ev.freq_wobble_frac * np.sin(w_om * tg + ph_w))
+                phase = (
+                    2 * math.pi * np.concatenate([[0.0], np.cumsum(0.5 * (f_t[1:] + f_t[:-1]) * np.diff(tg))])
+                )
+                e = e * 0.5 * (rel[1:] + rel[:-1])
+            p0, p1 = phase[:-1], phase[1:]
+            dphi = np.where(np.abs(p1 - p0) > 1e-12, p1 - p0, 1e-12)
             for ax in range(3):
                 m_a = (np.cos(p0 + ph_a[ax]) - np.cos(p1 + ph_a[ax])) / dphi
                 m_g = (np.cos(p0 + ph_g[ax]) - np.cos(p1 + ph_g[ax])) / dphi
