@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mav_ahrs.core.aid_sources.gnss import GnssFix
+
 Vec3 = tuple[float, float, float]
 
 
@@ -30,9 +32,15 @@ class MagSample:
     t_s: float
     field_gauss: Vec3
     source: str = ""
+    held: bool = False
+    """The same value as the previous message of its stream, emitted because the sensor's own
+    update interval has passed (a genuinely unchanged reading): not a new independent measurement
+    between updates (docs/replay.md, held values)."""
+    rate_hz: float = 0.0
+    """The sensor's true update rate estimated from value changes (0: not known yet)."""
 
     def __reduce__(self) -> tuple[type[MagSample], tuple[object, ...]]:
-        return MagSample, (self.t_s, self.field_gauss, self.source)
+        return MagSample, (self.t_s, self.field_gauss, self.source, self.held, self.rate_hz)
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,9 +49,24 @@ class BaroSample:
     pressure_pa: float
     temperature_c: float | None = None
     source: str = ""
+    held: bool = False  # as MagSample.held
+    rate_hz: float = 0.0  # as MagSample.rate_hz
 
     def __reduce__(self) -> tuple[type[BaroSample], tuple[object, ...]]:
-        return BaroSample, (self.t_s, self.pressure_pa, self.temperature_c, self.source)
+        t = (self.t_s, self.pressure_pa, self.temperature_c, self.source, self.held, self.rate_hz)
+        return BaroSample, t
 
 
-Sample = ImuSample | MagSample | BaroSample
+@dataclass(frozen=True, slots=True)
+class GnssSample:
+    """A GNSS receiver solution (the estimator's GnssFix, stamped). Degrees, metres, m/s NED."""
+
+    t_s: float
+    fix: GnssFix
+    source: str = ""
+
+    def __reduce__(self) -> tuple[type[GnssSample], tuple[object, ...]]:
+        return GnssSample, (self.t_s, self.fix, self.source)
+
+
+Sample = ImuSample | MagSample | BaroSample | GnssSample

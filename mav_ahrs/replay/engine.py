@@ -185,6 +185,9 @@ class ReplayResult:
     timing: dict[str, StreamTiming]  # imu / mag / baro: rates, gaps, per-second counts (bounded)
     notes: list[str] = field(default_factory=list)
     streams: dict[str, str] = field(default_factory=dict)  # imu/mag/baro -> source label
+    warnings: list[str] = field(default_factory=list)  # loud: printed, in summary.json, in faults.sqlite
+    sensor_faults: dict[str, int] = field(default_factory=dict)  # e.g. MAG_ALL_REJECTED -> rejections
+    sensor_rates: dict[str, float] = field(default_factory=dict)  # mag/baro true rate from value changes
     cpu_s: float = 0.0
     wall_s: float = 0.0
 
@@ -397,6 +400,9 @@ class _Recorder:
         )  # fmt: skip
 
 
+TRUTH_SOURCES = ("SIMSTATE", "SIM_STATE", "SIM", "groundtruth")  # simulator truth in the logs
+
+
 class _SeriesBuilder:
     def __init__(self) -> None:
         self.att: dict[str, array[float]] = defaultdict(lambda: array("d"))  # t, roll, pitch, yaw
@@ -415,11 +421,13 @@ class _SeriesBuilder:
         for name, rows in self.att.items():
             a = _time_sorted(np.frombuffer(rows, dtype=float).reshape(-1, 4))
             out.append(
-                Series(name, "attitude", a[:, 0], a[:, 1:4], truth=name in ("SIMSTATE", "SIM", "groundtruth"))
+                Series(name, "attitude", a[:, 0], a[:, 1:4], truth=name in TRUTH_SOURCES)
             )
         for name, alt_rows in self.alt.items():
             a = _time_sorted(np.frombuffer(alt_rows, dtype=float).reshape(-1, 2))
-            out.append(Series(name, "altitude", a[:, 0], a[:, 1], absolute=self.alt_absolute[name]))
+            truth = name.split(".")[0] in TRUTH_SOURCES
+            absolute = self.alt_absolute[name]
+            out.append(Series(name, "altitude", a[:, 0], a[:, 1], absolute=absolute, truth=truth))
         return out
 
 
@@ -451,6 +459,7 @@ def replay_log(
 
     ingest_cfg: IngestConfig | None = None
     tlog_unix: float | None = None
+    tlog_survey = None
     if fmt == "tlog":
         from mav_ahrs.io.logs.tlog import survey_tlog
 
@@ -461,7 +470,9 @@ def replay_log(
             for k in user_keys
             if k.startswith("ingest.")
         }
-        ingest_cfg = tsv.ingest_config(**ingest_over)
+        opts, chosen = _tlog_streams(opts, tsv)
+        ingest_cfg = tsv.ingest_config(**chosen, **ingest_over)
+        tlog_survey = tsv
         if tsv.first_wall_us is not None and _decimal_year(tsv.first_wall_us * 1e-6) is not None:
             tlog_unix = tsv.first_wall_us * 1e-6
         if tsv.unix_time_s:
@@ -474,12 +485,64 @@ def replay_log(
     kernels.load()  # compiled kernels load (numba: ~0.5 s) while the child decodes the survey's minute
     try:
         result = _replay(path, fmt, opts, tap, on_output, on_message, ingest_cfg, tlog_unix, replay_source)
+        if tlog_survey is not None:
+            _sensor_warnings(result, tlog_survey.labels())
     finally:
         if replay_source is not None:
             replay_source.close()
     result.cpu_s = _cpu_s() - cpu0
     result.wall_s = time.perf_counter() - wall0
     return result
+
+
+def _tlog_streams(opts: ReplayOptions, tsv: Any) -> tuple[ReplayOptions, dict[str, str]]:
+    """--imu / --mag / --baro on a tlog: any stream the log has, by label (``RAW_IMU[0]``,
+    ``HIGHRES_IMU``, ``SCALED_IMU2``, ``SCALED_PRESSURE``); canonical labels and ingest choices."""
+    from mav_ahrs.io.logs.tlog import parse_stream_label, stream_label
+
+    have = tsv.labels()
+    chosen: dict[str, str] = {}
+    canon: dict[str, str] = {}
+    for role, what in (("imu", "IMU"), ("mag", "magnetometer"), ("baro", "barometer")):
+        label = getattr(opts, role)
+        if label is None:
+            continue
+        mtype, inst = parse_stream_label(label)
+        lab = stream_label(mtype, inst)
+        if lab not in have[role]:
+            raise ValueError(f"{what} {label!r} is not in the log (it has {', '.join(have[role]) or 'none'})")
+        chosen[role] = canon[role] = lab
+    return dataclasses.replace(opts, **canon), chosen
+
+
+def _sensor_warnings(result: ReplayResult, labels: dict[str, list[str]]) -> None:
+    """A sensor the log carries whose every sample was rejected (by ingest or by the estimator) is a
+    loud warning with a named fault, never a quiet "none"."""
+    rc, ec = result.reader_counters, result.estimator_counters
+    for role, what in (("imu", "IMU"), ("mag", "magnetometer"), ("baro", "barometer")):
+        rate = next((r for r in result.rates if r.name == role), None)
+        emitted = rate.count if rate is not None else 0
+        benign = (f"{role}_stale", f"{role}_held", "mag_unit_rescaled")
+        reasons = {k: v for k, v in rc.items() if k.startswith(role + "_") and v and k not in benign}
+        reasons.update({k: v for k, v in ec.items() if k.startswith(role + "_rejected") and v})
+        accepted = ec.get(f"{role}_accepted", emitted) if result.verdict.ok else emitted
+        source = result.streams.get(role, "-")
+        where = source if source != "-" else "streams " + ", ".join(labels.get(role, []))
+        if accepted == 0 and (labels.get(role) or reasons):
+            why = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) or "no sample emitted"
+            result.sensor_faults[f"{role.upper()}_ALL_REJECTED"] = int(sum(reasons.values()))
+            result.warnings.append(
+                f"{what}: every sample rejected ({where}: {why}); the solution runs without it"
+            )
+            continue
+        aid = {"mag": 1, "baro": 2}.get(role)
+        fused = result.solution.fused
+        if aid is not None and accepted > 0 and fused.shape[0] and not fused[:, aid].any():
+            result.sensor_faults[f"{role.upper()}_NEVER_FUSED"] = accepted
+            result.warnings.append(
+                f"{what}: {accepted} samples of {where} accepted but none ever fused "
+                f"({AID_NAMES[aid]} gated or rejected throughout)"
+            )
 
 
 def _cpu_s() -> float:
@@ -586,6 +649,8 @@ def _replay(
     t_first_imu: float | None = None
     t_last_imu = 0.0
     total = max(path.stat().st_size, 1)
+    held_n = {"mag": 0, "baro": 0}  # unchanged values emitted as genuine readings (mav_ahrs.io.held)
+    sensor_rates: dict[str, float] = {}
     n = 0
     for item in itertools.chain(kept, stream):
         n += 1
@@ -609,12 +674,18 @@ def _replay(
             if item.source != mag_label:
                 continue
             mag_t.add(item.t_s)
+            held_n["mag"] += item.held
+            if item.rate_hz:
+                sensor_rates["mag"] = item.rate_hz
             if est is not None:
                 est.push_mag(item.t_s, corrected_mag(cal, item) if cal_mag else item.field_gauss)
         elif isinstance(item, BaroSample):
             if item.source != baro_label:
                 continue
             baro_t.add(item.t_s)
+            held_n["baro"] += item.held
+            if item.rate_hz:
+                sensor_rates["baro"] = item.rate_hz
             if est is not None:
                 est.push_baro(item.t_s, item.pressure_pa, item.temperature_c)
         elif isinstance(item, RefAttitude | RefAltitude):
@@ -684,6 +755,11 @@ def _replay(
         )
     if getattr(source, "units_checked", None):
         notes.append("units: " + ", ".join(f"{k} {v}" for k, v in source.units_checked.items()))
+    for key, rate in sensor_rates.items():
+        notes.append(
+            f"{key}: the sensor updates at {rate:.1f} Hz (from value changes); {held_n[key]} unchanged "
+            "values kept as genuine readings, repeats within an update dropped"
+        )
     t0 = t_first_imu if t_first_imu is not None else 0.0
     t_end = t_last_imu
     if rec.decimations:
@@ -710,6 +786,7 @@ def _replay(
         timing={"imu": imu_t, "mag": mag_t, "baro": baro_t},
         notes=notes,
         streams={"imu": imu_label or "-", "mag": mag_label or "-", "baro": baro_label or "-"},
+        sensor_rates=sensor_rates,
     )
 
 

@@ -26,10 +26,15 @@ FLEET_COLUMNS = (
     "log", "status", "format", "records", "skipped", "duration_s", "imu_rate_hz", "verdict", "attitude_ref",
     "roll_rmse_deg", "pitch_rmse_deg", "heading_rmse_deg", "altitude_ref", "altitude_rmse_m", "error",
 )  # fmt: skip
-_ATT_PRIORITY = ("truth", "SIMSTATE", "SIM", "groundtruth", "XKQ[0]", "NKQ[0]", "XKF1[0]", "NKF1[0]", "EKF1",
-                 "vehicle_attitude", "ATTITUDE_QUATERNION", "ATTITUDE", "ATT", "AHRS2", "AHR2")  # fmt: skip
-_ALT_PRIORITY = ("truth.alt_m", "XKF1[0].PD", "NKF1[0].PD", "EKF1.PD", "CTUN.Alt", "vehicle_local_position.z",
-                 "ALTITUDE.altitude_amsl", "GLOBAL_POSITION_INT.relative_alt", "VFR_HUD.alt")  # fmt: skip
+_ATT_PRIORITY = (
+    "truth", "SIM_STATE", "SIMSTATE", "SIM", "groundtruth", "XKQ[0]", "NKQ[0]", "XKF1[0]", "NKF1[0]", "EKF1",
+    "vehicle_attitude", "ATTITUDE_QUATERNION", "ATTITUDE", "ATT", "AHRS2", "AHR2",
+)  # fmt: skip
+_ALT_PRIORITY = (
+    "truth.alt_m", "SIM_STATE.alt", "XKF1[0].PD", "NKF1[0].PD", "EKF1.PD", "CTUN.Alt",
+    "vehicle_local_position.z",
+    "ALTITUDE.altitude_amsl", "GLOBAL_POSITION_INT.relative_alt", "VFR_HUD.alt",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)

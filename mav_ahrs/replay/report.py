@@ -97,6 +97,9 @@ def summary_dict(result: ReplayResult, rows: list[Row]) -> dict[str, Any]:
         "rates": [r.__dict__ for r in result.rates],
         "references": sorted({s.name for s in result.references}),
         "notes": result.notes,
+        "warnings": result.warnings,
+        "sensor_faults": result.sensor_faults,
+        "sensor_rates_hz": result.sensor_rates,
         "rows": [r.as_dict() for r in rows],
         "duration_s": result.t_end_s - result.t0_s,
         "wall_s": result.wall_s,
@@ -119,7 +122,9 @@ def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) 
     ]
     for r in result.rates:
         if r.count == 0:
-            lines.append(f"input      {r.name:4s} none")
+            faulted = any(k.startswith(r.name.upper() + "_") for k in result.sensor_faults)
+            what = "NONE USED (see WARNING)" if faulted else "none in the log"
+            lines.append(f"input      {r.name:4s} {what}")
             continue
         gap = f", {r.gaps} gaps > {r.gap_threshold_s:g} s (longest {r.max_gap_s:.2f} s)" if r.gaps else ""
         lines.append(f"input      {r.name:4s} {r.source}: {r.count} samples, {r.rate_hz:.1f} Hz median{gap}")
@@ -134,7 +139,30 @@ def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) 
     else:
         lines.append(f"verdict    NO SOLUTION: {result.verdict.reason}")
     lines += [f"note       {n}" for n in result.notes]
+    lines += [f"WARNING    {w}" for w in result.warnings]
     return lines
+
+
+def write_faults(result: ReplayResult, out_dir: Path) -> Path | None:
+    """The replay's sensor faults as fault-log entries (faults.sqlite, mav_ahrs.faultlog's schema)."""
+    path = out_dir / "faults.sqlite"
+    for p in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
+        p.unlink(missing_ok=True)
+    if not result.sensor_faults:
+        return None
+    import time
+
+    from mav_ahrs.bit import FaultEvent
+    from mav_ahrs.faultlog import FaultLog
+
+    now = time.time()
+    events = [
+        FaultEvent(name, 3, "occurrence", result.t0_s, now, count, {"log": str(result.path), "warning": w})
+        for (name, count), w in zip(result.sensor_faults.items(), result.warnings, strict=False)
+    ]
+    with FaultLog(path) as log:
+        log.write(events)
+    return path
 
 
 # ---------------------------------------------------------------------------- plots
@@ -472,6 +500,9 @@ def write_all(
     files = {"estimate": out_dir / "estimate.csv", "summary": out_dir / "summary.csv"}
     write_estimate_csv(result, files["estimate"])
     write_summary(result, rows, out_dir)
+    faults = write_faults(result, out_dir)
+    if faults is not None:
+        files["faults"] = faults
     names = write_plots(result, out_dir, recording_interval_s, window_s) if plots else []
     files["report"] = write_html(result, rows, out_dir, names, window_s)
     for n in names:

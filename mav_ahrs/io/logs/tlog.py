@@ -172,7 +172,8 @@ class MavlinkRefs:
 
     Only the autopilot's own component counts (the first HEARTBEAT that names a real autopilot and
     is not a GCS): camera, companion and GCS components have clocks and estimates of their own.
-    Messages without a timestamp (AHRS2, VFR_HUD, SIMSTATE, HEARTBEAT) take the newest autopilot time.
+    Messages without a timestamp (AHRS2, VFR_HUD, SIMSTATE, HEARTBEAT) take the newest autopilot time;
+    SIM_STATE takes the newest ATTITUDE's (ArduPilot sends them in the same scheduler slot).
     """
 
     def __init__(self) -> None:
@@ -182,6 +183,7 @@ class MavlinkRefs:
         self.unix_time_s: float | None = None
         self._armed: bool | None = None
         self._mode: int | None = None
+        self._attitude_t: float | None = None
 
     def feed(self, msg: Any) -> list[Item]:
         mtype = msg.get_type()
@@ -202,6 +204,7 @@ class MavlinkRefs:
             return []
         out: list[Item] = []
         if mtype == "ATTITUDE":
+            self._attitude_t = t
             out.append(RefAttitude(t, "ATTITUDE", msg.roll, msg.pitch, msg.yaw))
         elif mtype == "ATTITUDE_QUATERNION":
             r, p, y = quat_to_euler((msg.q1, msg.q2, msg.q3, msg.q4))
@@ -210,6 +213,12 @@ class MavlinkRefs:
             out.append(RefAttitude(t, mtype, msg.roll, msg.pitch, msg.yaw))
         elif mtype == "SIMSTATE":
             out.append(RefAttitude(t, "SIMSTATE", msg.roll, msg.pitch, msg.yaw))
+        elif mtype == "SIM_STATE":
+            # ArduPilot SITL truth: no timestamp; sent in ATTITUDE's 20 ms bucket, so it takes that time.
+            ts = self._attitude_t if self._attitude_t is not None else t
+            r, p, y = quat_to_euler((msg.q1, msg.q2, msg.q3, msg.q4))
+            out.append(RefAttitude(ts, "SIM_STATE", r, p, y))
+            out.append(RefAltitude(ts, "SIM_STATE.alt", msg.alt, True))
         elif mtype == "GLOBAL_POSITION_INT":
             if msg.lat != 0 or msg.lon != 0:
                 out.append(RefAltitude(t, "GLOBAL_POSITION_INT.alt", msg.alt * 1e-3, True))
@@ -240,29 +249,85 @@ class MavlinkRefs:
 
 
 # ---------------------------------------------------------------------------- survey
-_IMU_PREFERENCE = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+# Tie-break only: streams are ranked by a usable magnetometer first, then by rate (message count).
+_IMU_PREFERENCE = ("RAW_IMU", "HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 _BARO_PREFERENCE = ("SCALED_PRESSURE", "HIGHRES_IMU", "SCALED_PRESSURE2", "SCALED_PRESSURE3")
+_HR_MAG = 0x01C0
+_HR_PRESSURE = 0x0200
+
+
+def stream_label(mtype: str, instance: int = 0) -> str:
+    """The label a stream has in replay (``RAW_IMU[0]``; SCALED_IMUn and SCALED_PRESSUREn have none)."""
+    return f"{mtype}[{instance}]" if mtype in ("RAW_IMU", "HIGHRES_IMU") else mtype
+
+
+def parse_stream_label(label: str) -> tuple[str, int]:
+    """``RAW_IMU[1]`` -> ("RAW_IMU", 1); ``SCALED_IMU2`` -> ("SCALED_IMU2", 0); ValueError otherwise."""
+    text = label.strip()
+    mtype, sep, rest = text.partition("[")
+    inst = 0
+    if sep:
+        if not rest.endswith("]") or not rest[:-1].isdigit():
+            raise ValueError(f"stream label {label!r}: expected e.g. RAW_IMU[0]")
+        inst = int(rest[:-1])
+    return mtype.strip().upper(), inst
 
 
 @dataclass
 class TlogSurvey:
-    """What the start of a tlog holds: which messages carry the sensors, and the site and date."""
+    """What the start of a tlog holds: which messages carry the sensors, and the site and date.
+
+    Counts are per stream label (``RAW_IMU[0]``, ``HIGHRES_IMU[1]``, ``SCALED_IMU2``,
+    ``SCALED_PRESSURE``), over the same stretch of the log, so they compare as rates."""
 
     counts: Counter[str] = field(default_factory=Counter)
     nonzero_imu: Counter[str] = field(default_factory=Counter)  # accel or gyro not all zero
-    nonzero_mag: Counter[str] = field(default_factory=Counter)
+    nonzero_mag: Counter[str] = field(default_factory=Counter)  # a field (HIGHRES_IMU: flagged updated)
+    baro: Counter[str] = field(default_factory=Counter)  # messages carrying a pressure
     first_wall_us: int | None = None
     position: Position | None = None
     unix_time_s: float | None = None
+    autopilot: int | None = None  # MAV_AUTOPILOT of the source's HEARTBEAT
     bytes_surveyed: int = 0
 
-    def ingest_config(self, **overrides: Any) -> IngestConfig:
-        imu = next((m for m in _IMU_PREFERENCE if self.nonzero_imu[m]), "RAW_IMU")
-        mag = (
-            imu if self.nonzero_mag[imu] else next((m for m in _IMU_PREFERENCE if self.nonzero_mag[m]), None)
-        )
-        baro = next((m for m in _BARO_PREFERENCE if self.counts[m]), "SCALED_PRESSURE")
-        kwargs: dict[str, Any] = {"imu_message": imu, "mag_message": mag, "baro_message": baro}
+    def imu_ranking(self) -> list[str]:
+        """IMU stream labels, best first: with a magnetometer, then the highest rate."""
+
+        def key(label: str) -> tuple[int, int, int, int]:
+            mtype, inst = parse_stream_label(label)
+            pref = _IMU_PREFERENCE.index(mtype) if mtype in _IMU_PREFERENCE else len(_IMU_PREFERENCE)
+            return (-int(self.nonzero_mag[label] > 0), -self.nonzero_imu[label], inst, pref)
+
+        return sorted((lb for lb in self.nonzero_imu if self.nonzero_imu[lb]), key=key)
+
+    def labels(self) -> dict[str, list[str]]:
+        """Every stream the surveyed stretch has, per role (what --imu / --mag / --baro accept)."""
+        return {
+            "imu": sorted(lb for lb in self.counts if self.counts[lb]),
+            "mag": sorted(lb for lb in self.nonzero_mag if self.nonzero_mag[lb]),
+            "baro": sorted(lb for lb in self.baro if self.baro[lb]),
+        }
+
+    def ingest_config(
+        self, imu: str | None = None, mag: str | None = None, baro: str | None = None, **overrides: Any
+    ) -> IngestConfig:
+        """The ingest configuration for the best streams, or for the labels given."""
+        ranking = self.imu_ranking()
+        imu_label = imu or (ranking[0] if ranking else "RAW_IMU[0]")
+        if mag is None:
+            with_mag = [lb for lb in ranking if self.nonzero_mag[lb]]
+            mag = imu_label if self.nonzero_mag[imu_label] else (with_mag[0] if with_mag else None)
+        if baro is None:
+            order = {m: i for i, m in enumerate(_BARO_PREFERENCE)}
+            have = [lb for lb in self.baro if self.baro[lb]]
+            have.sort(key=lambda lb: (order.get(parse_stream_label(lb)[0], 99), parse_stream_label(lb)[1]))
+            baro = have[0] if have else "SCALED_PRESSURE"
+        imu_m, imu_i = parse_stream_label(imu_label)
+        kwargs: dict[str, Any] = {"imu_message": imu_m, "imu_instance": imu_i}
+        if mag is not None:
+            mag_m, mag_i = parse_stream_label(mag)
+            kwargs.update(mag_message=mag_m, mag_instance=mag_i)
+        kwargs["baro_message"] = parse_stream_label(baro)[0]
         kwargs.update(overrides)
         return IngestConfig(**kwargs)
 
@@ -284,21 +349,25 @@ def survey_tlog(
         for item in refs.feed(msg):
             if isinstance(item, Position) and sv.position is None:
                 sv.position = item
+        if mtype == "HEARTBEAT" and sv.autopilot is None and refs.autopilot is not None:
+            sv.autopilot = int(msg.autopilot)
         if mtype in _IMU_PREFERENCE:
             if refs.autopilot is not None and (msg.get_srcSystem(), msg.get_srcComponent()) != refs.autopilot:
                 continue
-            if mtype in ("RAW_IMU", "HIGHRES_IMU") and getattr(msg, "id", 0) != 0:
-                continue
-            sv.counts[mtype] += 1
+            label = stream_label(mtype, getattr(msg, "id", 0))
+            sv.counts[label] += 1
             if any((msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)):
-                sv.nonzero_imu[mtype] += 1
+                sv.nonzero_imu[label] += 1
                 t = refs.t_s or 0.0
                 imu_t0 = t if imu_t0 is None else imu_t0
                 imu_t1 = t
-            if any((msg.xmag, msg.ymag, msg.zmag)):
-                sv.nonzero_mag[mtype] += 1
+            mag_flagged = mtype != "HIGHRES_IMU" or msg.fields_updated & _HR_MAG == _HR_MAG
+            if mag_flagged and any((msg.xmag, msg.ymag, msg.zmag)):
+                sv.nonzero_mag[label] += 1
+            if mtype == "HIGHRES_IMU" and msg.fields_updated & _HR_PRESSURE:
+                sv.baro[label] += 1
         elif mtype.startswith("SCALED_PRESSURE"):
-            sv.counts[mtype] += 1
+            sv.baro[mtype] += 1
         long_enough = imu_t0 is not None and imu_t1 - imu_t0 >= imu_span_s
         if long_enough and (sv.position is not None or not wait_for_fix):
             break
@@ -344,4 +413,12 @@ class TlogSource(ReaderSource):
             yield from refs.feed(msg)
 
 
-__all__ = ["MavlinkRefs", "TlogReader", "TlogSource", "TlogSurvey", "survey_tlog"]
+__all__ = [
+    "MavlinkRefs",
+    "TlogReader",
+    "TlogSource",
+    "TlogSurvey",
+    "parse_stream_label",
+    "stream_label",
+    "survey_tlog",
+]
