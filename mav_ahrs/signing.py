@@ -69,9 +69,7 @@ def frame_timestamp(buf: bytes | bytearray) -> int:
 class SigningState:
     """Verifies signed frames; ``verdict(buf, system, component)`` -> one of :data:`VERDICTS`."""
 
-    def __init__(
-        self, key: bytes, state_file: str | Path | None = None, clock: Any = time.time
-    ) -> None:
+    def __init__(self, key: bytes, state_file: str | Path | None = None, clock: Any = time.time) -> None:
         self.key = key
         self.state_file = Path(state_file) if state_file is not None else None
         self.clock = clock
