@@ -406,3 +406,53 @@ def test_new_keys_are_validated(tmp_path: Path) -> None:
         p.write_text(body + site, encoding="utf-8")
         with pytest.raises(ScenarioError, match=match):
             load_scenario(p)
+
+
+# ---------------------------------------------------------------- CLI, tlog and mavutil
+def test_cli_tlog_of_a_new_scenario_reads_back_with_mavutil(tmp_path: Path) -> None:
+    import os
+
+    from sitl.cli import main
+
+    tlog = tmp_path / "fw.tlog"
+    assert (
+        main(["--scenario", "fw_turns", "--duration", "20", "--tlog", str(tlog), "--speed", "0", "--quiet"])
+        == 0
+    )
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil  # type: ignore[import-untyped, unused-ignore]
+
+    conn = mavutil.mavlink_connection(str(tlog))
+    counts: dict[str, int] = {}
+    while (msg := conn.recv_match()) is not None:
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+    conn.close()
+    assert counts == {
+        "HEARTBEAT": 21, "RAW_IMU": 4000, "SCALED_PRESSURE": 500, "GPS_RAW_INT": 100,
+        "GLOBAL_POSITION_INT": 200, "VFR_HUD": 200, "SCALED_PRESSURE2": 200,
+    }  # fmt: skip
+    header = (tmp_path / "fw.truth.csv").read_text().splitlines()[0].split(",")
+    assert header[-9:] == list(TRUTH_EXTRA_COLUMNS)
+    # The scenario's [rates] set the CLI defaults; explicit options still win.
+    tl2 = tmp_path / "hb.tlog"
+    assert (
+        main(["--scenario", "held_baro", "--duration", "5", "--tlog", str(tl2), "--speed", "0", "--quiet"])
+        == 0
+    )
+    assert main(["--scenario", "held_baro", "--duration", "5", "--baro-rate", "25", "--tlog",
+                 str(tmp_path / "hb25.tlog"), "--speed", "0", "--quiet"]) == 0  # fmt: skip
+    n50 = sum(1 for m in _parse_tlog(tl2) if m.get_type() == "SCALED_PRESSURE")
+    n25 = sum(1 for m in _parse_tlog(tmp_path / "hb25.tlog") if m.get_type() == "SCALED_PRESSURE")
+    assert (n50, n25) == (246, 123)  # from the first 10 Hz reading at 0.1 s on
+
+
+def _parse_tlog(path: Path) -> list[mavlink2.MAVLink_message]:
+    data = path.read_bytes()
+    parser = mavlink2.MAVLink(None)
+    out: list[mavlink2.MAVLink_message] = []
+    i = 0
+    while i < len(data):
+        n = data[i + 9] + 12 + (13 if data[i + 10] & 1 else 0)  # 8-byte stamp, then v2 header + payload
+        out += parser.parse_buffer(data[i + 8 : i + 8 + n]) or []
+        i += 8 + n
+    return out
