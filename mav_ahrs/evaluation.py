@@ -219,16 +219,9 @@ def evaluate_ardupilot(
 
     path = ardupilot_log(name, cache)
     col = TruthCollector()
-    peers = None
-    if compare:
-        from mav_ahrs.replay.compare import PeerRunner
-
-        peers = PeerRunner(compare)
     wall0 = time.perf_counter()
-    result = replay_log(
-        path, ReplayOptions(overrides=tuple(overrides)), on_message=col.on_message,
-        tap=peers.tap if peers is not None else None,
-    )  # fmt: skip
+    opts = ReplayOptions(overrides=tuple(overrides), compare=tuple(compare))
+    result = replay_log(path, opts, on_message=col.on_message)
     wall = time.perf_counter() - wall0
     truth = col.finish()
     sol = result.solution
@@ -243,9 +236,8 @@ def evaluate_ardupilot(
         if result.rates and next(r for r in result.rates if r.name == key).count == 0:
             ours.notes.append(f"no {key} samples used")
     rows = [ours, score_ekf(truth, name)]
-    if peers is not None:
-        for pname, (t, q) in peers.results().items():
-            rows.append(score_attitude(truth, t, q, None, name, pname, label))
+    for pname, peer in result.peers.items():
+        rows.append(score_attitude(truth, peer.t_s, peer.quat_wxyz, None, name, pname, label))
     return rows
 
 

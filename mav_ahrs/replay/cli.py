@@ -65,6 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--min-imu-rate", type=float, default=20.0, help="sparse-input threshold, Hz (default 20)")
     p.add_argument(
+        "--compare", metavar="NAMES",
+        help="also run open filters on the same samples, beside ours in the tables and plots: vqf,fusion "
+        "(pip install mav-ahrs[bench])",
+    )  # fmt: skip
+    p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="estimator.KEY=VALUE or ingest.KEY=VALUE override (TOML value; repeatable)",
     )  # fmt: skip
@@ -125,10 +130,17 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if args.fast:  # before any Estimator exists; local --jobs workers inherit it
         os.environ["MAV_AHRS_KERNELS"] = "numba"
+    from mav_ahrs.replay.compare import parse_compare
+
+    try:
+        compare = parse_compare(args.compare)
+    except ValueError as exc:
+        print(f"mav-ahrs replay: {exc}", file=sys.stderr)
+        return 2
     settings = Settings(
         rate_hz=args.rate, min_imu_rate_hz=args.min_imu_rate, imu=args.imu, mag=args.mag, baro=args.baro,
         window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots, tlog_out=args.tlog_out,
-        calibration=args.calibration,
+        calibration=args.calibration, compare=compare,
     )  # fmt: skip
     if args.realtime:
         from mav_ahrs.replay.realtime import rebroadcast

@@ -47,9 +47,10 @@ from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format
 from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
 from mav_ahrs.replay import background
 from mav_ahrs.replay.timing import StreamTiming
+from mav_ahrs.survey import plausible_position
 
 MIN_IMU_RATE_HZ = 20.0
 SURVEY_MAX_BYTES = 64 << 20
@@ -86,6 +87,8 @@ class ReplayOptions:
     background: bool | None = None
     """Decode in a second process while this one fuses (mav_ahrs.replay.background). None: when there
     are two cores, no per-message hook, and this is not a daemonic worker (a fleet's)."""
+    compare: tuple[str, ...] = ()
+    """Open filters run on the same samples beside ours (mav_ahrs.replay.compare): "vqf", "fusion"."""
 
 
 # ---------------------------------------------------------------------------- results
@@ -188,6 +191,7 @@ class ReplayResult:
     warnings: list[str] = field(default_factory=list)  # loud: printed, in summary.json, in faults.sqlite
     sensor_faults: dict[str, int] = field(default_factory=dict)  # e.g. MAG_ALL_REJECTED -> rejections
     sensor_rates: dict[str, float] = field(default_factory=dict)  # mag/baro true rate from value changes
+    peers: dict[str, Any] = field(default_factory=dict)  # --compare: name -> compare.PeerSeries
     cpu_s: float = 0.0
     wall_s: float = 0.0
 
@@ -244,7 +248,12 @@ def survey(
             sv.mag_sources[item.source] += 1
         elif isinstance(item, BaroSample):
             sv.baro_sources[item.source] += 1
-        elif isinstance(item, Position) and item.fix_3d and sv.position is None:
+        elif (
+            isinstance(item, Position)
+            and item.fix_3d
+            and sv.position is None
+            and plausible_position(item.lat_deg, item.lon_deg)
+        ):
             sv.position = item
             if item.unix_time_s is not None:
                 sv.unix_time_s = item.unix_time_s - item.t_s
@@ -639,6 +648,11 @@ def _replay(
 
     # Replay pass.
     est = Estimator(params) if verdict.ok else None
+    peers = None
+    if opts.compare and verdict.ok:
+        from mav_ahrs.replay.compare import Peers
+
+        peers = Peers(opts.compare, med_imu, opts.rate_hz)
     rec = _Recorder(opts.rate_hz)
     refs = _SeriesBuilder()
     events: list[Event] = []
@@ -664,6 +678,8 @@ def _replay(
                 t_first_imu = mag_t.t0_s = baro_t.t0_s = imu_t.t0_s = item.t_s
             t_last_imu = item.t_s
             gyro, accel = corrected_imu(cal, item) if cal_imu else (item.gyro_rad_s, item.accel_m_s2)
+            if peers is not None:
+                peers.imu(item.t_s, gyro, accel)
             if est is not None and est.push_imu(item.t_s, gyro, accel, item.temperature_c):
                 if rec.due(item.t_s):
                     out = est.output()
@@ -677,8 +693,11 @@ def _replay(
             held_n["mag"] += item.held
             if item.rate_hz:
                 sensor_rates["mag"] = item.rate_hz
+            mag_field = corrected_mag(cal, item) if cal_mag else item.field_gauss
+            if peers is not None:
+                peers.mag(mag_field)
             if est is not None:
-                est.push_mag(item.t_s, corrected_mag(cal, item) if cal_mag else item.field_gauss)
+                est.push_mag(item.t_s, mag_field)
         elif isinstance(item, BaroSample):
             if item.source != baro_label:
                 continue
@@ -688,11 +707,20 @@ def _replay(
                 sensor_rates["baro"] = item.rate_hz
             if est is not None:
                 est.push_baro(item.t_s, item.pressure_pa, item.temperature_c)
+        elif isinstance(item, GnssSample):
+            if est is not None:
+                est.push_gnss(item.t_s, item.fix)
         elif isinstance(item, RefAttitude | RefAltitude):
             refs.add(item)
         elif isinstance(item, Event):
             events.append(item)
-        elif isinstance(item, Position) and learn_site and item.fix_3d and est is not None:
+        elif (
+            isinstance(item, Position)
+            and learn_site
+            and item.fix_3d
+            and est is not None
+            and plausible_position(item.lat_deg, item.lon_deg)
+        ):
             learn_site = False
             try:
                 when = params.decimal_year if year is None else year
@@ -787,7 +815,22 @@ def _replay(
         notes=notes,
         streams={"imu": imu_label or "-", "mag": mag_label or "-", "baro": baro_label or "-"},
         sensor_rates=sensor_rates,
+        peers=peers.series(_declination_rad(params)) if peers is not None else {},
     )
+
+
+def _declination_rad(params: EstimatorParams) -> float:
+    """The WMM declination at the replay's site and date (0 with no site: all headings magnetic)."""
+    if params.declination_deg is not None:
+        return math.radians(params.declination_deg)
+    if params.latitude_deg is None or params.longitude_deg is None:
+        return 0.0
+    from mav_ahrs.core.wmm import geomagnetic_field
+
+    f = geomagnetic_field(
+        params.latitude_deg, params.longitude_deg, params.altitude_m or 0.0, params.decimal_year
+    )
+    return math.radians(f.declination_deg)
 
 
 def _verdict(

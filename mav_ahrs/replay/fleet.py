@@ -55,12 +55,14 @@ class Settings:
     """A calibration store file applied to the samples as the live service does (ReplayOptions)."""
     background: bool | None = None
     """Decode in a second process (ReplayOptions.background); a fleet's parallel jobs set it False."""
+    compare: tuple[str, ...] = ()
+    """Open filters beside ours on the same samples (ReplayOptions.compare): vqf, fusion."""
 
     def options(self, progress: Callable[[float], None] | None = None) -> ReplayOptions:
         return ReplayOptions(
             rate_hz=self.rate_hz, min_imu_rate_hz=self.min_imu_rate_hz, imu=self.imu, mag=self.mag,
             baro=self.baro, window_s=self.window_s, overrides=self.overrides, progress=progress,
-            calibration=self.calibration, background=self.background,
+            calibration=self.calibration, background=self.background, compare=self.compare,
         )  # fmt: skip
 
     @property
@@ -130,6 +132,11 @@ def replay_to_dir(
     console = describe(result, settings.window_s)
     if rows:
         console.append(format_table(rows))
+    if result.peers:
+        from mav_ahrs.replay.compare import compare_rows, format_compare
+
+        console.append("")
+        console.append(format_compare(compare_rows(result, result.peers)))
     return LogSummary(
         log=str(path),
         status="ok" if result.verdict.ok else "no solution",

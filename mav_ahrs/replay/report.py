@@ -22,7 +22,15 @@ ESTIMATE_COLUMNS = (
     "gyro_bias_y_deg_s", "gyro_bias_z_deg_s", "flags", "flag_names", "test_ratio_gravity",
     "test_ratio_mag_heading", "test_ratio_baro_height",
 )  # fmt: skip
-PLOTS = ("attitude.png", "errors.png", "test_ratios.png", "flags.png", "inputs.png")
+PLOTS = ("attitude.png", "errors.png", "test_ratios.png", "flags.png", "inputs.png", "compare.png")
+
+
+def _compare(result: ReplayResult) -> list[Any]:
+    if not result.peers:
+        return []
+    from mav_ahrs.replay.compare import compare_rows
+
+    return compare_rows(result, result.peers)
 _FLAG_ORDER = [f for f in HealthFlags if f.value and f.name]
 
 
@@ -97,6 +105,7 @@ def summary_dict(result: ReplayResult, rows: list[Row]) -> dict[str, Any]:
         "rates": [r.__dict__ for r in result.rates],
         "references": sorted({s.name for s in result.references}),
         "notes": result.notes,
+        "compare": [r.as_dict() for r in _compare(result)],
         "warnings": result.warnings,
         "sensor_faults": result.sensor_faults,
         "sensor_rates_hz": result.sensor_rates,
@@ -361,7 +370,40 @@ def write_plots(
     fig.savefig(out_dir / "inputs.png", dpi=90)
     plt.close(fig)
     written.append("inputs.png")
+    if result.peers:
+        written.append(_compare_plot(plt, result, sol, out_dir, colors))
     return written
+
+
+def _compare_plot(plt: Any, result: ReplayResult, sol: Any, out_dir: Path, colors: list[str]) -> str:
+    """Roll, pitch and heading error of ours and each peer against the best attitude reference."""
+    from mav_ahrs.replay.compare import euler_at
+
+    refs = [s for s in result.references if s.kind == "attitude"]
+    ref = next((s for s in refs if s.truth), refs[0] if refs else None)
+    t0 = result.t0_s
+    fig, axes = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
+    if ref is not None:
+        ests = [("mav-ahrs", sol.t_s, sol.euler_rad)]
+        ests += [(n, p.t_s, p.euler_rad) for n, p in result.peers.items()]
+        ests += [(s.name, s.t_s, s.values) for s in refs if s is not ref and s.name != "ATTITUDE_QUATERNION"]
+        for i, (name, t, e) in enumerate(ests):
+            vals, ok = euler_at(t, e, ref.t_s, 0.2)
+            err = (vals - np.degrees(ref.values) + 180.0) % 360.0 - 180.0
+            color = "tab:blue" if i == 0 else colors[(i - 1) % len(colors)]
+            for k, ax in enumerate(axes):
+                ax.plot(ref.t_s[ok] - t0, err[ok, k], ".", ms=1.2, color=color, label=name)
+    for k, (ax, q) in enumerate(zip(axes, ("roll", "pitch", "heading"), strict=True)):
+        ax.set_ylabel(f"{q} error [deg]")
+        ax.grid(alpha=0.3)
+        if k == 0 and ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper left", fontsize=7, markerscale=6, ncol=5)
+    axes[0].set_title(f"each estimator minus {ref.name if ref is not None else 'reference'} (every sample)")
+    axes[-1].set_xlabel("s from the first IMU sample")
+    fig.tight_layout()
+    fig.savefig(out_dir / "compare.png", dpi=90)
+    plt.close(fig)
+    return "compare.png"
 
 
 def _aligned_only(sol: Any) -> Any:
@@ -441,6 +483,23 @@ def rows_table_html(rows: list[Row]) -> str:
     return f"<table>{head1}{head2}{''.join(body)}</table>{foot}"
 
 
+def _compare_html(result: ReplayResult) -> str:
+    rows = _compare(result)
+    if not rows:
+        return ""
+    body = "".join(
+        f"<tr><td class=l>{html.escape(r.estimator)}</td><td class=l>{html.escape(r.reference)}</td>"
+        f"<td class=l>{r.phase}</td><td>{r.n}</td><td>{_fmt(r.roll_rmse_deg)}</td>"
+        f"<td>{_fmt(r.pitch_rmse_deg)}</td><td>{_fmt(r.heading_rmse_deg)}</td></tr>"
+        for r in rows
+    )
+    head = _head("estimator", "vs reference", "phase", "N", "roll RMSE", "pitch RMSE", "heading RMSE")
+    return (
+        "<h2>Beside the open filters (deg; the same samples, every sample)</h2>"
+        f"<table>{head}{body}</table>"
+    )
+
+
 def write_html(
     result: ReplayResult,
     rows: list[Row],
@@ -475,6 +534,7 @@ def write_html(
 <pre>{html.escape(chr(10).join(describe(result, window_s)))}</pre>
 <h2>Summary: ours minus each reference (deg; altitude m)</h2>
 {rows_table_html(rows) if rows else "<p>No comparison: no solution, or no reference overlaps it.</p>"}
+{_compare_html(result)}
 <h2>Input streams</h2>
 <table>{rates_head}{rates}</table>
 {imgs}
