@@ -2,7 +2,7 @@
 across a ``kill -9`` of the service.
 
 The end-to-end case runs the real thing over loopback: the SITL feeder flies ``magdisturb`` (a 20 s
-external magnetic disturbance from t = 50 s) at 10x into ``mav-ahrs run`` with a fault-log database,
+external magnetic disturbance from t = 50 s) at 4x into ``mav-ahrs run`` with a fault-log database,
 an MQTT broker and a ground-station socket. The disturbance must appear on all four outputs
 (STATUSTEXT, SYS_STATUS mag health bit, ESTIMATOR_STATUS mag_ratio >= 1, the MQTT health ``faults``
 list); then the service is SIGKILLed and its database still holds the ``set`` event, which
@@ -116,7 +116,7 @@ def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(
     gcs = Gcs(gcs_port)
     mqtt = MqttCollector(broker.port, "bit")
     mqtt.start()
-    assert mqtt.ready.wait(5.0)
+    assert mqtt.ready.wait(30.0)
     site = site_overrides(SimpleNamespace(site=load_scenario("magdisturb").site))
     svc: ServiceProcess = start_service(
         "--input",
@@ -131,31 +131,45 @@ def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(
         "rates.health_hz=5",
         *site,
     )
-    time.sleep(0.8)  # the service binds its port
+    # The service is up (input bound, outputs open) once it logs so: no fixed sleep.
+    deadline = time.monotonic() + 60.0
+    while "service up:" not in svc.log_text() and svc.alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert "service up:" in svc.log_text(), svc.log_text()[-3000:]
+    # 4x, not 10x: on a loaded 2-core machine a 10x feeder (2000 IMU samples/s) outran the service,
+    # whose input queue then shed samples (IMU time jumps) and the fault came too late. Every wait
+    # below is on a condition with a generous deadline; none depends on the feeder keeping real time.
     feeder = subprocess.Popen(
-        [sys.executable, "-m", "sitl", "--scenario", "magdisturb", "--duration", "60", "--speed", "10"]
+        [sys.executable, "-m", "sitl", "--scenario", "magdisturb", "--duration", "75", "--speed", "4"]
         + ["--udp", f"{HOST}:{in_port}", "--quiet"]
     )
     try:
-        # WHEN the external disturbance starts (t = 50 s of flight, 5 s of wall clock at 10x)
+        # WHEN the external disturbance starts (t = 50 s of flight, 12.5 s of wall clock at 4x)
         def fault_text(m: Any) -> bool:
             return bool(m.get_type() == "STATUSTEXT" and m.text == "AHRS BIT: est_mag_disturbed FAULT")
 
-        assert gcs.pump(20.0, until=fault_text), [m.text for m in gcs.of("STATUSTEXT")]
-        seen = time.monotonic()
-        gcs.pump(1.0)
-        # THEN SYS_STATUS shows the mag unhealthy and ESTIMATOR_STATUS its ratio at the limit
-        sys_status = gcs.of("SYS_STATUS", since=seen)
-        assert sys_status and all(
-            m.onboard_control_sensors_health & SCOPE_SYS_STATUS["mag"] == 0 for m in sys_status
-        )
-        assert any(m.mag_ratio >= 1.0 for m in gcs.of("ESTIMATOR_STATUS", since=seen))
+        assert gcs.pump(180.0, until=fault_text), [m.text for m in gcs.of("STATUSTEXT")]
+        after = len(gcs.received)  # what the service sent after the fault text, in its order
+        # THEN the next SYS_STATUS shows the mag unhealthy and ESTIMATOR_STATUS its ratio at the limit
+        assert gcs.pump(60.0, until=lambda m: m.get_type() == "SYS_STATUS"), "no SYS_STATUS after the fault"
+        sys_status = [m for m in gcs.received[after:] if m.get_type() == "SYS_STATUS"]
+        assert sys_status[0].onboard_control_sensors_health & SCOPE_SYS_STATUS["mag"] == 0
+        assert gcs.pump(
+            60.0, until=lambda m: m.get_type() == "ESTIMATOR_STATUS" and m.mag_ratio >= 1.0
+        ), [m.mag_ratio for m in gcs.received[after:] if m.get_type() == "ESTIMATOR_STATUS"]
+
         # AND the MQTT health payload lists the fault
-        health = [p for t, p in mqtt.messages if t == "bit/health"]
-        assert any("est_mag_disturbed" in {f["name"] for f in p.get("faults", [])} for p in health)
+        def mqtt_lists_fault() -> bool:
+            health = [p for t, p in list(mqtt.messages) if t == "bit/health"]
+            return any("est_mag_disturbed" in {f["name"] for f in p.get("faults", [])} for p in health)
+
+        deadline = time.monotonic() + 60.0
+        while not mqtt_lists_fault() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert mqtt_lists_fault()
         # WHEN the service is killed with SIGKILL
         svc.proc.kill()
-        svc.proc.wait(5.0)
+        svc.proc.wait(30.0)
     finally:
         stop_process(feeder)
         mqtt.stop.set()

@@ -20,6 +20,11 @@ from mav_ahrs.config import ConnectionSpec, StartupError, parse_connection
 
 log = logging.getLogger("mav_ahrs.link")
 
+UDP_RCVBUF_BYTES = 4 << 20
+"""Kernel receive buffer asked for on UDP sockets. The default (~208 KiB) holds only ~250 datagrams
+(each costs ~800 bytes of kernel memory): 0.25 s of a 1 kHz autopilot stream, so a short stall of a
+loaded machine lost samples (IMU time jumps). Linux caps it at net.core.rmem_max."""
+
 
 class _Inbox:
     """Bounded FIFO of received chunks with an awaitable 'not empty'."""
@@ -127,6 +132,10 @@ class UdpLink(Link):
         except OSError as exc:
             raise StartupError(_endpoint_error(self.spec, exc)) from exc
         self._transport = transport
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
         log.info("link up %s", self.name)
         return self
 
