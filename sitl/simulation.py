@@ -371,7 +371,7 @@ def simulate(
         t_fix = _sample_times(gc.rate_hz, dur)
         t_lag = np.maximum(t_fix - gc.lag_s, 0.0)
         lagged = _truth_at(tr, t_lag)
-        gnss = simulate_gnss(gc, t_fix, lagged, lagged, spawn_rngs(s_gnss, 1)[0], spawn_rngs(s_gnss_w, 1)[0])
+        gnss = simulate_gnss(gc, t_fix, lagged, spawn_rngs(s_gnss, 1)[0], spawn_rngs(s_gnss_w, 1)[0])
         t_gp = _sample_times(gc.global_position_rate_hz, dur)
         glob = simulate_global_position(
             gc, t_gp, _truth_at(tr, t_gp), site.altitude_m, spawn_rngs(s_glob, 1)[0]

@@ -124,11 +124,13 @@ def test_rotor_drag_steady_cruise_has_only_drag_specific_force() -> None:
     assert np.all(tr.throttle[tr.t_s < 14.9] == 0.0) and 0.05 < tr.throttle[tr.t_s > 15.0][0] < 0.1
 
 
-def test_rotor_drag_imu_reintegrates_to_truth() -> None:
-    """The IMU truth of the drag model is consistent rigid-body motion (independent strapdown)."""
+@pytest.mark.parametrize("name", ["copter_drag", "handheld"])
+def test_new_dynamics_imu_reintegrates_to_truth(name: str) -> None:
+    """The IMU truth of the drag and hand-held models is consistent rigid-body motion (independent
+    strapdown over the ideal IMU)."""
     from test_sitl import _strapdown
 
-    run = simulate("copter_drag", seed=4, imu_rate_hz=100.0, duration_s=70.0, ideal=True)
+    run = simulate(name, seed=4, imu_rate_hz=100.0, duration_s=70.0, ideal=True)
     qs, vs = _strapdown(run, len(run.truth.t_s))
     err = np.degrees(
         np.linalg.norm(rot.quat_to_rotvec(rot.quat_mul(rot.quat_conj(run.truth.quat_wxyz), qs)), axis=1)

@@ -60,12 +60,11 @@ def _offset_latlon(lat: Array, lon: Array, h: Array, dn: Array, de: Array) -> tu
 def simulate_gnss(
     cfg: GnssConfig,
     t_fix: Array,
-    truth_at: dict[str, Array],
     truth_lagged: dict[str, Array],
     rng_gm: np.random.Generator,
     rng_white: np.random.Generator,
 ) -> GnssSamples:
-    """``truth_lagged`` holds lat/lon/alt/vel at t_fix - lag; ``truth_at`` is unused but for shape."""
+    """``truth_lagged``: lat/lon/alt (rad, rad, m) and vel (n, 3) at ``t_fix - lag``."""
     n = len(t_fix)
     dt = 1.0 / cfg.rate_hz
     gm = gauss_markov(rng_gm, n, dt, 1.0, cfg.pos_gm_tau_s)
