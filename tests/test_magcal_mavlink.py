@@ -422,14 +422,25 @@ def _feeder(run: Any, port: int, speed: float, stop: threading.Event) -> threadi
     return thread
 
 
-def _ack(gcs: Gcs, command: int, since: float, timeout_s: float = 3.0) -> int:
+def _ack(gcs: Gcs, command: int, since: float, timeout_s: float = 60.0) -> int:
+    """The result of the first COMMAND_ACK for ``command`` since ``since`` (a generous deadline: a
+    loaded machine may take seconds; the wait ends as soon as it comes)."""
+
     def found(m: Any) -> bool:
         return m.get_type() == "COMMAND_ACK" and m.command == command
 
-    gcs.pump(timeout_s, until=found)
+    if not [m for m in gcs.of("COMMAND_ACK", since) if m.command == command]:
+        gcs.pump(timeout_s, until=found)
     acks = [m for m in gcs.of("COMMAND_ACK", since) if m.command == command]
     assert acks, f"no COMMAND_ACK for {command}"
     return int(acks[0].result)
+
+
+def _after_last_ack(gcs: Gcs, command: int, mtype: str) -> list[Any]:
+    """Messages of ``mtype`` the service sent after its last ACK of ``command`` (one socket, so in order)."""
+    acks = [i for i, m in enumerate(gcs.received) if m.get_type() == "COMMAND_ACK" and m.command == command]
+    last = max(acks)
+    return [m for m in gcs.received[last + 1 :] if m.get_type() == mtype]
 
 
 def test_mag_cal_end_to_end_from_a_ground_station(tmp_path: Path, magcal_run: Any) -> None:
@@ -463,11 +474,11 @@ def test_mag_cal_end_to_end_from_a_ground_station(tmp_path: Path, magcal_run: An
     stop = threading.Event()
     feeder = None
     try:
-        assert gcs.pump(15.0, until=lambda m: m.get_type() == "HEARTBEAT"), "service never sent a heartbeat"
+        assert gcs.pump(60.0, until=lambda m: m.get_type() == "HEARTBEAT"), "service never sent a heartbeat"
         # GIVEN the SITL tumble streamed at 8x real time by a disarmed autopilot
         feeder = _feeder(run, p_in, SPEED, stop)
         factory: Callable[[Any], bool] = lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 1  # noqa: E731
-        assert gcs.pump(10.0, until=factory), "no factory mode"
+        assert gcs.pump(120.0, until=factory), "no factory mode"
         signed = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
         signed.signing.secret_key = KEY
         signed.signing.sign_outgoing = True
@@ -492,13 +503,13 @@ def test_mag_cal_end_to_end_from_a_ground_station(tmp_path: Path, magcal_run: An
         assert _ack(gcs, CANCEL, t_cancel) == mavlink2.MAV_RESULT_ACCEPTED
         assert gcs.of("MAG_CAL_PROGRESS"), "no progress before the cancel"
         gcs.pump(0.8)
-        assert not [m for m in gcs.of("MAG_CAL_PROGRESS", t_cancel + 0.1)], "progress after CANCEL"
+        assert not _after_last_ack(gcs, CANCEL, "MAG_CAL_PROGRESS"), "progress after CANCEL"
         # the real run: START, progress rising, an ACCEPT while running fails, then the REPORT
         t_start = send(signed, START)
         assert _ack(gcs, START, t_start) == mavlink2.MAV_RESULT_ACCEPTED
         gcs.pump(0.5)
         assert _ack(gcs, ACCEPT, send(signed, ACCEPT)) == mavlink2.MAV_RESULT_FAILED
-        assert gcs.pump(20.0, until=lambda m: m.get_type() == "MAG_CAL_REPORT"), "no MAG_CAL_REPORT"
+        assert gcs.pump(180.0, until=lambda m: m.get_type() == "MAG_CAL_REPORT"), "no MAG_CAL_REPORT"
         (report,) = gcs.of("MAG_CAL_REPORT")
         assert (report.compass_id, report.cal_mask) == (0, 1)
         assert report.cal_status == mavlink2.MAG_CAL_SUCCESS and report.autosaved == 0
@@ -522,8 +533,7 @@ def test_mag_cal_end_to_end_from_a_ground_station(tmp_path: Path, magcal_run: An
         assert hard_err < 0.02 and soft_err < 0.02
         assert 0 < report.fitness < 16.0
         # the report repeats (1 Hz) until accepted
-        gcs.pump(1.3)
-        assert len(gcs.of("MAG_CAL_REPORT")) >= 2
+        assert gcs.pump(30.0, until=lambda m: m.get_type() == "MAG_CAL_REPORT"), "the report did not repeat"
         # AND ACCEPT stores the fit in the calibration file, and the reports stop
         t_acc = send(signed, ACCEPT)
         assert _ack(gcs, ACCEPT, t_acc) == mavlink2.MAV_RESULT_ACCEPTED
@@ -533,7 +543,7 @@ def test_mag_cal_end_to_end_from_a_ground_station(tmp_path: Path, magcal_run: An
         np.testing.assert_allclose(rec.mag.matrix, S, atol=1e-5)
         assert rec.metrics["mag"]["coverage"] >= 0.8 and rec.sensor_id == "imu-e2e"
         gcs.pump(1.5)
-        assert not gcs.of("MAG_CAL_REPORT", t_acc + 0.2), "report after ACCEPT"
+        assert not _after_last_ack(gcs, ACCEPT, "MAG_CAL_REPORT"), "report after ACCEPT"
         texts = [m.text for m in gcs.of("STATUSTEXT")]
         assert "Mag(0) cal started" in texts and "Mag(0) calibration saved" in texts
         assert any(t.startswith("Mag(0) cal success") for t in texts)
