@@ -286,6 +286,9 @@ class _Stream:
     reorder_score: float = 0.0  # decays per accepted sample: many reorders = someone runs ahead
     two_clocks: bool = False  # reported for this episode
     reboot_hint: bool = False  # SYSTEM_TIME said the source rebooted: follow the new clock at once
+    rate: float = 1.0  # stream seconds per wall second (a log fed at 6x real time: 6)
+    win_t_us: int | None = None  # the start of the window that measures ``rate``
+    win_wall: float = 0.0
 
 
 class Ingest:
@@ -478,8 +481,8 @@ class Ingest:
                 c[f"{stream}_reboots"] += 1
                 st.last_raw = None
             return self._accept(st, t_us, now)
-        if d > 0 and st.last_wall is not None and (now - st.last_wall) * 1e6 >= 0.5 * d:
-            c[f"{stream}_gaps"] += 1  # as much wall time passed: an outage, not a jump
+        if d > 0 and st.last_wall is not None and d <= (now - st.last_wall) * 1.5e6 * st.rate + 50_000:
+            c[f"{stream}_gaps"] += 1  # as much wall time passed (at the stream's pace): an outage
             return self._accept(st, t_us, now)
         return self._candidate_clock(stream, st, t_us, now, back=d < 0)
 
@@ -513,6 +516,15 @@ class Ingest:
         st.reorder_score *= 0.99
         st.last_t_us = t_us
         st.last_wall = now
+        if now is not None:
+            # The stream's pace over >= 2 s windows of accepted samples (a stream fed faster than real
+            # time has longer honest steps after a loss); clamped, so that no pace excuses an hour.
+            if st.win_t_us is None or t_us < st.win_t_us:
+                st.win_t_us, st.win_wall = t_us, now
+            elif now - st.win_wall >= 2.0:
+                pace = (t_us - st.win_t_us) * 1e-6 / (now - st.win_wall)
+                st.rate = min(max(pace, 1.0), 50.0)
+                st.win_t_us, st.win_wall = t_us, now
         return True
 
     def _decode(self, stream: str, mtype: str, msg: Any, now: float | None = None) -> Sample | None:
