@@ -283,6 +283,7 @@ class _Stream:
     cand_t_us: int | None = None  # a clock that does not continue ours: its last stamp
     cand_n: int = 0  # its consistent samples so far
     est_hits: int = 0  # our clock's samples accepted since the candidate appeared
+    cand_quiet: int = 0  # ...and since the candidate's last sample
     reorder_score: float = 0.0  # decays per accepted sample: many reorders = someone runs ahead
     two_clocks: bool = False  # reported for this episode
     reboot_hint: bool = False  # SYSTEM_TIME said the source rebooted: follow the new clock at once
@@ -464,7 +465,8 @@ class Ingest:
         if 0 < d <= jump_us:
             if st.cand_t_us is not None:
                 st.est_hits += 1
-                if st.est_hits > 4 * self.cfg.clock_confirm_n:
+                st.cand_quiet += 1
+                if st.cand_quiet > 4 * self.cfg.clock_confirm_n:
                     st.cand_t_us, st.cand_n, st.two_clocks = None, 0, False  # the other clock stopped
             return self._accept(st, t_us, now)
         if d < 0 and -d <= self._reboot_us:
@@ -495,7 +497,7 @@ class Ingest:
             st.cand_n += 1
         else:
             st.cand_n, st.est_hits = 1, 0
-        st.cand_t_us = t_us
+        st.cand_t_us, st.cand_quiet = t_us, 0
         if (back and st.reboot_hint) or (st.cand_n >= cfg.clock_confirm_n and st.est_hits == 0):
             # Our clock went silent and the new one is consistent: a reboot (or a restarted feeder).
             c[f"{stream}_reboots" if back else f"{stream}_clock_changes"] += 1
