@@ -5,8 +5,8 @@ A repeat is not a new measurement, but an unchanged value is not always a repeat
 or noise-free sensor measures the same value again. So, per stream:
 
 * a value that differs from the previous message's is a new reading: emitted (``held=False``);
-* the true update interval is estimated from the times between value changes (a low percentile
-  of the recent ones, since a genuinely unchanged reading makes one interval a multiple of it);
+* the true update interval is estimated from the times between value changes (the 10th percentile
+  of the last 512, since a genuinely unchanged reading makes one interval a multiple of it);
 * an unchanged value is dropped as a repeat until ``HOLD_FACTOR`` true intervals have passed since
   the last emitted sample; then the sensor has surely updated, the reading is genuine and it is
   emitted with ``held=True``, at most once per true interval (never as an extra measurement).
@@ -22,8 +22,8 @@ from collections import deque
 
 HOLD_FACTOR = 1.5
 HOLD_MAX_S = 1.0
-WINDOW = 64  # change intervals kept
-PERCENTILE = 0.25
+WINDOW = 512  # change intervals kept (a long memory: a still sensor makes long ones)
+PERCENTILE = 0.10
 
 
 class HeldTracker:

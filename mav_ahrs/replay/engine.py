@@ -536,7 +536,7 @@ def _sensor_warnings(result: ReplayResult, labels: dict[str, list[str]]) -> None
         reasons.update({k: v for k, v in ec.items() if k.startswith(role + "_rejected") and v})
         accepted = ec.get(f"{role}_accepted", emitted) if result.verdict.ok else emitted
         source = result.streams.get(role, "-")
-        where = source if source != "-" else "streams " + ", ".join(labels.get(role, []))
+        where = source if source != "-" else ", ".join(labels.get(role, [])) or "-"
         if accepted == 0 and (labels.get(role) or reasons):
             why = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) or "no sample emitted"
             result.sensor_faults[f"{role.upper()}_ALL_REJECTED"] = int(sum(reasons.values()))
