@@ -152,6 +152,13 @@ class ServiceProcess:
     def log_text(self) -> str:
         return self.log_path.read_text(errors="replace")
 
+    def wait_up(self, timeout_s: float = 60.0) -> None:
+        """Until the service logs 'service up' (its links are bound): a loaded machine may take seconds."""
+        deadline = time.monotonic() + timeout_s
+        while "service up:" not in self.log_text() and self.alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "service up:" in self.log_text(), self.log_text()[-3000:]
+
     def final_counters(self) -> dict[str, dict[str, int]]:
         """The ``service down: counters={...} estimator={...} ...`` line logged at shutdown, as dicts."""
         lines = [line for line in self.log_text().splitlines() if "service down:" in line]

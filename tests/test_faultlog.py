@@ -131,11 +131,7 @@ def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(
         "rates.health_hz=5",
         *site,
     )
-    # The service is up (input bound, outputs open) once it logs so: no fixed sleep.
-    deadline = time.monotonic() + 60.0
-    while "service up:" not in svc.log_text() and svc.alive() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert "service up:" in svc.log_text(), svc.log_text()[-3000:]
+    svc.wait_up()  # its port is bound (no fixed sleep: a loaded machine may take longer)
     # 4x, not 10x: on a loaded 2-core machine a 10x feeder (2000 IMU samples/s) outran the service,
     # whose input queue then shed samples (IMU time jumps) and the fault came too late. Every wait
     # below is on a condition with a generous deadline; none depends on the feeder keeping real time.

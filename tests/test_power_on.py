@@ -108,10 +108,10 @@ def _run_e2e(
         *mqtt_args,
         *args,
     )
-    time.sleep(1.0)  # the service binds its port
+    svc.wait_up()  # its port is bound (no fixed sleep: a loaded machine may take longer)
     feeder = start_feeder(p_in, duration_s=duration_s, speed=4.0, extra=feeder_extra)
     try:
-        end = time.monotonic() + duration_s / 4.0 + 10.0
+        end = time.monotonic() + duration_s / 4.0 + 120.0  # the feeder ends first; a loaded machine is slow
         while feeder.poll() is None and time.monotonic() < end:
             gcs.pump(0.1)
         gcs.pump(0.6)

@@ -41,10 +41,10 @@ def _run(
         f"params_file={json.dumps(str(tmp_path / 'params.json'))}",
         *args,
     )
-    time.sleep(1.0)  # the service binds its port
+    svc.wait_up()  # its port is bound (no fixed sleep: a loaded machine may take longer)
     feeder = start_feeder(p_in, duration_s=duration_s, speed=4.0)
     try:
-        end = time.monotonic() + 15.0
+        end = time.monotonic() + duration_s / 4.0 + 120.0  # the feeder ends first; a loaded machine is slow
         while feeder.poll() is None and time.monotonic() < end:
             gcs.pump(0.1)
         gcs.pump(0.5)
