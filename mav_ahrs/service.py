@@ -47,7 +47,7 @@ from mav_ahrs.core.wmm import geomagnetic_field
 from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample
+from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample, Sample
 from mav_ahrs.io.transports import Link, open_link
 from mav_ahrs.magcal import COUNTERS as MAGCAL_COUNTERS
 from mav_ahrs.magcal import MagCalLink
@@ -491,6 +491,8 @@ class Service:
             if self.selftest.collecting:
                 self.selftest.baro(sample)
             self.estimator.push_baro(sample.t_s, sample.pressure_pa, sample.temperature_c)
+        elif isinstance(sample, GnssSample):
+            self.estimator.push_gnss(sample.t_s, sample.fix)
 
     # ------------------------------------------------------------------ outputs
     @property

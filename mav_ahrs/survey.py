@@ -46,6 +46,18 @@ def distance_km(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     return 2.0 * EARTH_RADIUS_KM * math.asin(min(1.0, math.sqrt(a)))
 
 
+NULL_ISLAND_DEG = 0.01  # an autopilot without a fix sends 0, 0 (ArduPlane: 0.00000, 0.00012)
+
+
+def plausible_position(lat_deg: float, lon_deg: float) -> bool:
+    """A real position: finite, in range, and not the (0, 0) an autopilot sends before its first fix."""
+    if not (math.isfinite(lat_deg) and math.isfinite(lon_deg)):
+        return False
+    if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
+        return False
+    return not (abs(lat_deg) < NULL_ISLAND_DEG and abs(lon_deg) < NULL_ISLAND_DEG)
+
+
 class SiteLearner:
     def __init__(self, params: EstimatorParams) -> None:
         self.enabled = params.latitude_deg is None or params.longitude_deg is None
@@ -65,7 +77,7 @@ class SiteLearner:
             return None
         if not all(map(math.isfinite, (lat_deg, lon_deg, alt_m))) or not -90.0 <= lat_deg <= 90.0:
             return None
-        if not -180.0 <= lon_deg <= 180.0 or (lat_deg == 0.0 and lon_deg == 0.0):
+        if not plausible_position(lat_deg, lon_deg):
             return None
         old = self.site
         if (

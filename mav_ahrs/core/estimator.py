@@ -20,7 +20,7 @@ import numpy as np
 from mav_ahrs.core import baro as baro_model
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core import kernels
-from mav_ahrs.core.aid_sources import baro_height, gravity, horizontal_constraint, mag_heading
+from mav_ahrs.core.aid_sources import baro_height, gnss, gravity, horizontal_constraint, mag_heading
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
 from mav_ahrs.core.error_model import error_dynamics, process_noise_diagonal, transition_matrix
 from mav_ahrs.core.health import HealthFlags
@@ -84,11 +84,16 @@ class _F:
     NO_MAG = int(HealthFlags.NO_MAG)
     NO_BARO = int(HealthFlags.NO_BARO)
     COVARIANCE_RESET = int(HealthFlags.COVARIANCE_RESET)
+    GNSS_AIDING = int(HealthFlags.GNSS_AIDING)
 
 
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
-AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint")
+AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss")
 RECENT_EVENT_S = 1.0
+DISRUPT_RANGE_FRACTION = 0.8  # an IMU sample this near full scale invalidates the attitude until re-aided
+GAP_RATE_MARGIN_RAD_S = 0.5  # over an IMU gap the vehicle may have turned this fast beyond its last rate
+REBOOT_TILT_SIGMA_RAD = math.radians(10.0)  # attitude uncertainty added at an autopilot reboot
+REBOOT_YAW_SIGMA_RAD = math.radians(30.0)
 TIME_RESET_S = 1.0  # a step back in time larger than this is an autopilot reboot, not a glitch
 MAG_ABSURD_GAUSS = 20.0
 BARO_MIN_PA, BARO_MAX_PA = 1000.0, 120000.0
@@ -110,6 +115,9 @@ _COUNTER_NAMES = (
     "baro_rejected_range",
     "baro_rejected_time",
     "baro_overwritten",
+    "gnss_accepted",
+    "gnss_rejected_time",
+    "gnss_overwritten",
     "filter_steps",
     "covariance_resets",
 )
@@ -173,6 +181,10 @@ class EstimatorState:
     interval_rate_sq_sum: float = 0.0
     pending_mag: tuple[float, Vec3] | None = None
     pending_baro: tuple[float, float] | None = None
+    pending_gnss: tuple[float, gnss.GnssFix] | None = None
+    last_gnss_s: float | None = None
+    gnss_position_reset: bool = False
+    accel_ned_m_s2: Vec3 = (0.0, 0.0, 0.0)  # mean over the last filter interval, gravity removed
     last_mag_s: float | None = None
     last_mag_fused_input_s: float | None = None
     last_constraint_s: float = -math.inf
@@ -189,12 +201,17 @@ class EstimatorState:
     gravity: gravity.GravityControl | None = None
     mag: mag_heading.MagHeadingControl | None = None
     baro: baro_height.BaroHeightControl | None = None
+    gnss: gnss.GnssControl | None = None
     status: dict[str, AidStatus] = field(default_factory=lambda: {n: AidStatus(n) for n in AID_NAMES})
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNTER_NAMES, 0))
     last_bad_input_s: float = -math.inf
     last_time_jump_s: float = -math.inf
     last_clip_s: float = -math.inf
     covariance_reset_s: float = -math.inf
+    disrupted_s: float = -math.inf  # last gap / reboot / near-full-scale IMU / covariance reset
+    heading_sigma_ok_since_s: float | None = None
+    aligned_s: float = -math.inf
+    aligned_with_mag_s: float = -math.inf
 
 
 class Estimator:
@@ -213,6 +230,7 @@ class Estimator:
         s.gravity = gravity.GravityControl(p)
         s.mag = mag_heading.MagHeadingControl(p)
         s.baro = baro_height.BaroHeightControl(p)
+        s.gnss = gnss.GnssControl(p)
         s.nominal.latitude_rad = self.coeffs.latitude_rad
         s.nominal.longitude_rad = math.radians(p.longitude_deg) if p.longitude_deg is not None else 0.0
         s.nominal.height_m = p.altitude_m if p.altitude_m is not None else 0.0
@@ -357,6 +375,9 @@ class Estimator:
         if g_max >= 0.999 * p.gyro_range_rad_s or f_max >= 0.999 * p.accel_range_m_s2:
             c["imu_clipped"] += 1
             s.last_clip_s = t
+        near = DISRUPT_RANGE_FRACTION
+        if g_max >= near * p.gyro_range_rad_s or f_max >= near * p.accel_range_m_s2:
+            s.disrupted_s = t  # near full scale: the integrated attitude is no longer to be trusted
         prev = s.imu_time_s
         if prev is not None:
             dt = t - prev
@@ -365,7 +386,9 @@ class Estimator:
                     # Autopilot reboot: restart the time base, keep the solution.
                     c["imu_time_resets"] += 1
                     s.imu_time_s = t
-                    s.last_time_jump_s = t
+                    s.last_time_jump_s = s.disrupted_s = t
+                    if s.aligned:
+                        self._inflate_attitude(REBOOT_TILT_SIGMA_RAD, REBOOT_YAW_SIGMA_RAD)
                     s.last_mag_s = s.last_baro_s = None
                     s.pending_mag = s.pending_baro = None
                     return False
@@ -383,9 +406,13 @@ class Estimator:
         dt = t - prev
         if dt > p.imu_max_dt_s:
             c["imu_time_jumps"] += 1
-            s.last_time_jump_s = t
-            # Not integrated: the attitude change over the gap is unknown. Grow P for the gap.
+            s.last_time_jump_s = s.disrupted_s = t
+            # Not integrated: the attitude change over the gap is unknown. Grow P for the gap, and
+            # the attitude by what the last rate (plus a margin) could have turned it meanwhile.
             self._propagate_covariance(min(dt, 5.0))
+            lr = s.last_rate_rad_s
+            turn = (math.sqrt(lr[0] * lr[0] + lr[1] * lr[1] + lr[2] * lr[2]) + GAP_RATE_MARGIN_RAD_S) * dt
+            self._inflate_attitude(min(turn, math.pi), min(turn, math.pi))
             s.sigma_cache = None
             s.prev_dtheta = s.prev_dvel = (0.0, 0.0, 0.0)
             return True
@@ -447,6 +474,35 @@ class Estimator:
         s.pending_baro = (t, height)
         return True
 
+    def push_gnss(self, t_s: float, fix: gnss.GnssFix) -> bool:
+        """A receiver solution; the newest is fused at the next filter step (quality checked there)."""
+        s = self._s
+        c = s.counters
+        try:
+            t = float(t_s)
+        except (TypeError, ValueError):
+            return self._bad(c, "gnss_rejected_time", t_s)
+        if not math.isfinite(t) or _repeats_or_steps_back(s.last_gnss_s, t):
+            return self._bad(c, "gnss_rejected_time", t)
+        s.last_gnss_s = t
+        c["gnss_accepted"] += 1
+        if not s.aligned:
+            return True
+        if s.pending_gnss is not None:
+            c["gnss_overwritten"] += 1
+        s.pending_gnss = (t, fix)
+        return True
+
+    def gnss_in_use(self) -> bool:
+        s = self._s
+        st = s.status["gnss"]
+        t = s.imu_time_s
+        return (
+            st.time_last_fused_s is not None
+            and t is not None
+            and t - st.time_last_fused_s <= self.params.gnss_timeout_s
+        )
+
     def _bad(self, counters: dict[str, int], name: str, t: object) -> bool:
         counters[name] += 1
         if isinstance(t, int | float) and math.isfinite(t):
@@ -501,6 +557,9 @@ class Estimator:
         s.sigma_cache = None
         s.aligned = True
         s.alignment = a
+        s.aligned_s = t
+        if a.mean_mag is not None:
+            s.aligned_with_mag_s = t
         # The levelling and the heading are measurements: fusing them (residual 0 by construction)
         # gives P the right tilt/accel-bias and heading/hard-iron correlations.
         obs = gravity.observe(
@@ -565,7 +624,10 @@ class Estimator:
         dt = s.interval_s
         n = s.interval_n
         fs = s.interval_fned_sum
-        self._propagate_covariance(dt, (fs[0] / dt, fs[1] / dt, fs[2] / dt), s.interval_rate_sq_sum / dt)
+        f_ned_mean = (fs[0] / dt, fs[1] / dt, fs[2] / dt)
+        self._propagate_covariance(dt, f_ned_mean, s.interval_rate_sq_sum / dt)
+        assert s.earth is not None
+        s.accel_ned_m_s2 = (f_ned_mean[0], f_ned_mean[1], f_ned_mean[2] + s.earth.gravity_m_s2)
         mean_accel = (s.interval_accel_sum[0] / n, s.interval_accel_sum[1] / n, s.interval_accel_sum[2] / n)
         s.mag.update_rotation_rate(s.interval_yaw_rate_sum / dt, dt)
         s.interval_s = 0.0
@@ -577,6 +639,10 @@ class Estimator:
         s.counters["filter_steps"] += 1
         s.filt.time_s = t
         s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
+
+        if s.pending_gnss is not None:
+            self._fuse_gnss(t)
+        gnss_in_use = self.gnss_in_use()
 
         # Gravity / level.
         status = s.status["gravity"]
@@ -602,7 +668,13 @@ class Estimator:
             status.active = p.enable_mag_aid
             corrected_m = _sub(m, x.mag_bias_gauss)
             _, pitch, _ = quat_to_euler(x.quat_wxyz)
-            reason = s.mag.precheck(x.quat_wxyz, corrected_m, pitch) if p.enable_mag_aid else "disabled"
+            sig_roll, sig_pitch, _ = self._sigmas()
+            tilt_trusted = max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad
+            reason = (
+                s.mag.precheck(x.quat_wxyz, corrected_m, pitch, t_mag, tilt_trusted)
+                if p.enable_mag_aid
+                else "disabled"
+            )
             if reason:
                 reject(status, reason)
             else:
@@ -615,7 +687,8 @@ class Estimator:
                 # Unobservable hard iron stays a Schmidt "consider" state: no gain, but its
                 # correlation with heading is kept, so its uncertainty stays in the heading sigma.
                 mask = None if s.mag.bias_observable else _MASK_NO_MAG_BIAS
-                self._gate_and_fuse(status, obs, s.mag.gate, t, mask)
+                if self._gate_and_fuse(status, obs, s.mag.gate, t, mask):
+                    s.mag.confirm()
 
         # Barometric height, at the baro's own rate.
         if s.pending_baro is not None:
@@ -641,11 +714,65 @@ class Estimator:
 
         if (
             p.enable_horizontal_constraint
+            and not gnss_in_use
             and t - s.last_constraint_s >= 1.0 / p.horizontal_constraint_rate_hz - 1e-6
         ):
             s.last_constraint_s = t
             self._horizontal_constraint(t)
         self._check_covariance(t)
+
+    def _horizontal_offset(self, latitude_rad: float, longitude_rad: float) -> tuple[float, float]:
+        """Nominal horizontal position north/east of a point, in metres (small-offset, local radii)."""
+        s = self._s
+        x = s.nominal
+        assert s.earth is not None
+        north = (x.latitude_rad - latitude_rad) * (s.earth.meridian_radius_m + x.height_m)
+        east = math.remainder(x.longitude_rad - longitude_rad, 2.0 * math.pi) * (
+            (s.earth.transverse_radius_m + x.height_m) * s.earth.cos_latitude
+        )
+        return north, east
+
+    def _fuse_gnss(self, t: float) -> None:
+        s = self._s
+        p = self.params
+        x = s.nominal
+        assert s.pending_gnss is not None and s.gnss is not None
+        _, fix = s.pending_gnss
+        s.pending_gnss = None
+        status = s.status["gnss"]
+        status.active = p.enable_gnss_aid
+        reason = s.gnss.precheck(fix) if p.enable_gnss_aid else "disabled"
+        if reason:
+            reject(status, reason)
+            return
+        lat, lon = math.radians(fix.latitude_deg), math.radians(fix.longitude_deg)
+        if not self.gnss_in_use():
+            # (Re)start: take the fix's horizontal position rather than fuse a jump of kilometres.
+            x.latitude_rad, x.longitude_rad = lat, lon
+            cov = s.filt.covariance
+            for i in (POS.start, POS.start + 1):
+                cov[i, :] = 0.0
+                cov[:, i] = 0.0
+                cov[i, i] = s.gnss.position_var(fix)
+        north, east = self._horizontal_offset(lat, lon)
+        obs = gnss.observe(
+            fix,
+            north,
+            east,
+            x.velocity_ned_m_s,
+            s.accel_ned_m_s2,
+            s.gnss.delay_s,
+            s.gnss.velocity_var(fix),
+            s.gnss.position_var(fix),
+            fuse_position=True,
+        )
+        sm, _, ratio = gate(obs, s.filt.covariance, s.gnss.gate_sigma)
+        record(status, obs, sm, ratio)
+        if ratio > 1.0 and self.gnss_in_use():
+            reject(status, "innovation gate")
+            return
+        self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_NO_MAG_BIAS))
+        accept(status, t)
 
     def _horizontal_constraint(self, t: float) -> None:
         """Bounds P; corrects only position and velocity."""
@@ -720,6 +847,15 @@ class Estimator:
         if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
             kernels.reset_attitude(s.filt.covariance, ATT.start, phi)
 
+    def _inflate_attitude(self, tilt_sigma_rad: float, yaw_sigma_rad: float) -> None:
+        """Add independent attitude uncertainty (a gap, a reboot): honest sigma until the aids return."""
+        cov = self._s.filt.covariance
+        a = ATT.start
+        cov[a, a] += tilt_sigma_rad**2
+        cov[a + 1, a + 1] += tilt_sigma_rad**2
+        cov[a + 2, a + 2] += yaw_sigma_rad**2
+        self._s.sigma_cache = None
+
     def _check_covariance(self, t: float) -> None:
         """Keep P symmetric positive definite; rebuild the diagonal if it is not (flagged)."""
         cov = self._s.filt.covariance
@@ -728,7 +864,7 @@ class Estimator:
         if math.isfinite(float(cov.sum())) and float(diag.min()) > 0.0:
             return
         self._s.counters["covariance_resets"] += 1
-        self._s.covariance_reset_s = t
+        self._s.covariance_reset_s = self._s.disrupted_s = t
         safe = np.where(np.isfinite(diag) & (diag > 0.0), diag, 1.0)
         self._s.filt.covariance = np.diag(safe)
 
@@ -763,9 +899,29 @@ class Estimator:
         if s.alignment is not None and not s.alignment.stationary:
             f |= _F.ALIGNED_IN_MOTION
         sig_roll, sig_pitch, sig_yaw = sigmas
-        if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad:
+        # Valid = honest sigma small enough AND an aid has confirmed the solution since the last
+        # disruption (gap, reboot, near-full-scale IMU, covariance reset): sigma alone can be small
+        # while the state is wrong.
+        since = s.disrupted_s
+        tilt_aid_s = max(
+            _or_neg_inf(s.status["gravity"].time_last_fused_s),
+            _or_neg_inf(s.status["gnss"].time_last_fused_s),
+            s.aligned_s,  # the alignment's levelling is a gravity measurement too
+        )
+        if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad and tilt_aid_s > since:
             f |= _F.ATTITUDE_VALID
-        if sig_yaw < p.heading_valid_sigma_rad and mag_status.time_last_fused_s is not None:
+        mag_fused_s = max(_or_neg_inf(mag_status.time_last_fused_s), s.aligned_with_mag_s)
+        if sig_yaw < p.heading_valid_sigma_rad:
+            if s.heading_sigma_ok_since_s is None:
+                s.heading_sigma_ok_since_s = t
+        else:
+            s.heading_sigma_ok_since_s = None
+        if (
+            s.heading_sigma_ok_since_s is not None
+            and t - s.heading_sigma_ok_since_s >= p.heading_valid_confirm_s
+            and mag_fused_s > since
+            and t - mag_fused_s <= p.heading_gyro_only_max_s
+        ):
             f |= _F.HEADING_VALID
         if mag_status.time_last_fused_s is None or t - mag_status.time_last_fused_s > 5.0:
             f |= _F.HEADING_GYRO_ONLY
@@ -776,6 +932,8 @@ class Estimator:
             f |= _F.ACCEL_DYNAMIC
         if s.mag is not None and s.mag.bias_observable and mag_status.fused:
             f |= _F.MAG_BIAS_LEARNING
+        if self.gnss_in_use():
+            f |= _F.GNSS_AIDING
         baro_status = s.status["baro_height"]
         if (
             baro_status.time_last_fused_s is not None
@@ -850,6 +1008,10 @@ def _mask(keep: list[slice]) -> FloatArray:
 # otherwise move it through its correlation with heading.
 _MASK_NO_MAG_BIAS = _mask([slice(0, MAG_BIAS.start)])
 _MASK_HORIZONTAL = _mask([horizontal_constraint.CORRECTABLE])
+
+
+def _or_neg_inf(t: float | None) -> float:
+    return -math.inf if t is None else t
 
 
 def _repeats_or_steps_back(last_s: float | None, t: float) -> bool:

@@ -43,3 +43,5 @@ class HealthFlags(enum.IntFlag):
     """No barometer data has been received (or none recently)."""
     COVARIANCE_RESET = enum.auto()
     """The covariance lost symmetry or positive definiteness and was rebuilt."""
+    GNSS_AIDING = enum.auto()
+    """GNSS velocity/position is in use (a fix was fused within gnss_timeout_s)."""

@@ -50,10 +50,15 @@ class EstimatorParams:
     """Unmodelled gyro scale-factor and axis-misalignment error (fraction; the SITL IMU has 0.3 %
     and 2 mrad). Adds attitude process noise in proportion to the rotation rate, so that long
     turns keep sigma honest."""
-    gyro_bias_tau_s: Vec3 = (200.0, 200.0, 200.0)
-    """Gauss-Markov correlation time of the gyro bias, per axis."""
-    gyro_bias_sigma_rad_s: Vec3 = (3.5e-4, 3.5e-4, 3.5e-4)
-    """Steady-state sigma of the Gauss-Markov gyro bias, per axis (0.02 deg/s)."""
+    gyro_bias_tau_s: Vec3 = (1000.0, 1000.0, 1000.0)
+    """Gauss-Markov correlation time of the gyro bias, per axis. Long, so that the model does not
+    pull a real bias back toward zero: ArduPilot SITL's common-mode drift ramps at 0.05 deg/s per
+    minute to 0.25 deg/s, and with 200 s the estimate lagged it by 0.05-0.14 deg/s."""
+    gyro_bias_sigma_rad_s: Vec3 = (5e-3, 5e-3, 5e-3)
+    """Steady-state sigma of the Gauss-Markov gyro bias, per axis (0.29 deg/s): turn-on bias plus
+    in-run drift of an uncalibrated MEMS gyro. Its driving noise sigma * sqrt(2 / tau) =
+    2.2e-4 rad/s/sqrt(s) lets the estimate follow a 0.05 deg/s/min ramp (8.7e-4 rad/s a minute).
+    Tuned on the ArduPilot SITL logs: cruise total attitude RMSE 7.9 -> 1.0 deg with GNSS."""
     accel_bias_tau_s: Vec3 = (3000.0, 3000.0, 3000.0)
     """Gauss-Markov correlation time of the accelerometer bias, per axis. Long, because the bias
     is mostly a turn-on offset that stays put, with slow in-run wander."""
@@ -110,6 +115,14 @@ class EstimatorParams:
     """Reject the magnetometer when its field norm differs from the reference by more than this fraction."""
     mag_inclination_tolerance_deg: float = 5.0
     """Reject the magnetometer when its inclination differs from the reference by more than this."""
+    mag_reference_learn_s: float = 30.0
+    """Time constant with which the field norm and dip reference follow accepted samples."""
+    mag_reference_new_s: float = 20.0
+    """A field off the reference that holds steady this long becomes the new reference (a lasting
+    change, not a passing disturbance): the longest a steady disturbance is rejected."""
+    mag_reference_first_s: float = 5.0
+    """The same, before any sample confirmed the prior (WMM or alignment): a prior that is off is
+    given up quickly."""
     mag_bias_initial_gauss: Vec3 = (0.0, 0.0, 0.0)
     """Hard-iron offset seed (from a factory calibration), body frame, gauss."""
     mag_bias_initial_sigma_gauss: float = 0.03
@@ -141,6 +154,25 @@ class EstimatorParams:
     horizontal_position_sigma_m: float = 500.0
     """Weak position-hold pseudo-measurement: bounds the horizontal position covariance."""
 
+    # --- GNSS aid (velocity and horizontal position) ----------------------------------------
+    gnss_velocity_noise_m_s: float = 0.3
+    """1-sigma noise floor of GNSS horizontal velocity (the receiver's speed accuracy wins if larger)."""
+    gnss_position_noise_m: float = 2.0
+    """1-sigma noise floor of GNSS horizontal position (the receiver's hAcc wins if larger)."""
+    gnss_delay_s: float = 0.1
+    """Age of a GNSS solution at its stamp (receiver plus link latency). ArduPilot SITL measures
+    0.1 s against its own truth; EKF3's EK3_GPS_DELAY default for a real receiver is 0.22 s."""
+    gnss_gate_sigma: float = 5.0
+    """Innovation gate for GNSS, in sigmas."""
+    gnss_min_satellites: int = 6
+    """Fewer satellites than this (where reported) and the fix is not used."""
+    gnss_max_horizontal_accuracy_m: float = 5.0
+    """A fix whose reported hAcc exceeds this is not used."""
+    gnss_max_speed_accuracy_m_s: float = 1.0
+    """A fix whose reported speed accuracy exceeds this is not used."""
+    gnss_timeout_s: float = 2.0
+    """GNSS counts as in use while a fix was fused within this; past it the no-GNSS aids take over."""
+
     # --- Aid switches (all off = the paper's "pure SINS" baseline) ---------------------------
     enable_gravity_aid: bool = True
     """Fuse the accelerometer's gravity vector (roll, pitch)."""
@@ -149,7 +181,10 @@ class EstimatorParams:
     enable_baro_aid: bool = True
     """Fuse barometric height."""
     enable_horizontal_constraint: bool = True
-    """Fuse the weak zero-velocity / position-hold pseudo-measurement."""
+    """Fuse the weak zero-velocity / position-hold pseudo-measurement (only while GNSS is not in use)."""
+    enable_gnss_aid: bool = True
+    """Fuse GNSS velocity and position when the autopilot sends them. Off gives an estimator that is
+    dissimilar to the autopilot's (no shared GNSS errors)."""
 
     # --- Input checks -----------------------------------------------------------------------
     imu_max_dt_s: float = 0.1
@@ -163,7 +198,13 @@ class EstimatorParams:
     attitude_valid_sigma_rad: float = math.radians(5.0)
     """Roll/pitch are valid only while their 1-sigma is below this."""
     heading_valid_sigma_rad: float = math.radians(15.0)
-    """Heading is valid only while its 1-sigma is below this."""
+    """Heading is valid only while its 1-sigma is below this (for heading_valid_confirm_s)."""
+    heading_valid_confirm_s: float = 3.0
+    """The yaw sigma must have stayed below heading_valid_sigma_rad this long: a sigma that has
+    just collapsed (take-off, the first turns) has not yet pulled a wrong heading in."""
+    heading_gyro_only_max_s: float = 30.0
+    """Heading stays valid at most this long without a fused magnetometer (gyro-only heading drifts
+    and the sigma does not see a disturbance that made the compass rejected)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -209,6 +250,9 @@ class EstimatorParams:
                 "mag_norm_tolerance",
                 "mag_inclination_tolerance_deg",
                 "mag_bias_initial_sigma_gauss",
+                "mag_reference_learn_s",
+                "mag_reference_new_s",
+                "mag_reference_first_s",
                 "mag_bias_noise_gauss_sqrt_s",
                 "baro_noise_m",
                 "baro_gate_sigma",
@@ -216,13 +260,25 @@ class EstimatorParams:
                 "horizontal_velocity_sigma_m_s",
                 "horizontal_constraint_rate_hz",
                 "horizontal_position_sigma_m",
+                "gnss_velocity_noise_m_s",
+                "gnss_position_noise_m",
+                "gnss_gate_sigma",
+                "gnss_max_horizontal_accuracy_m",
+                "gnss_max_speed_accuracy_m_s",
+                "gnss_timeout_s",
                 "imu_max_dt_s",
                 "gyro_range_rad_s",
                 "accel_range_m_s2",
                 "attitude_valid_sigma_rad",
                 "heading_valid_sigma_rad",
+                "heading_valid_confirm_s",
+                "heading_gyro_only_max_s",
             ],
         )
+        if not 0.0 <= self.gnss_delay_s <= 1.0:
+            raise ValueError(f"gnss_delay_s: {self.gnss_delay_s} is outside [0, 1]")
+        if self.gnss_min_satellites < 0:
+            raise ValueError("gnss_min_satellites: must be >= 0")
         if self.mag_bias_learn_min_rate_rad_s < 0:
             raise ValueError("mag_bias_learn_min_rate_rad_s: must be >= 0")
         if self.latitude_deg is not None and not -90.0 <= self.latitude_deg <= 90.0:

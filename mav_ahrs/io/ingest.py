@@ -29,8 +29,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
+from mav_ahrs.core.aid_sources.gnss import GnssFix
 from mav_ahrs.io.held import HeldTracker
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample, Vec3
+from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample, Sample, Vec3
 
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
 BARO_MESSAGES = ("SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3", "HIGHRES_IMU")
@@ -63,6 +64,8 @@ COUNTER_NAMES = (
     "mag_unit_rescaled",  # HIGHRES_IMU mag in a non-spec unit (ArduPilot), converted to gauss
     "wrong_source",
     "other_instance",
+    "gnss",  # GNSS fixes emitted
+    "gnss_unstamped",  # a GNSS fix before any IMU time to stamp it with
     "ignored_type",
     "source_changes",  # provisional source lock replaced by an autopilot heartbeat
     # Clock validation (live: ``feed(msg, now=...)``): named rejections, never a new time base.
@@ -359,7 +362,7 @@ class Ingest:
             self._heartbeat(msg, now)
             return []
         roles = self._roles.get(mtype)
-        if roles is None and mtype != "SYSTEM_TIME":
+        if roles is None and mtype not in ("SYSTEM_TIME", "GPS_RAW_INT"):
             self.counters["ignored_type"] += 1
             return []
         if self.require_signed and not signed:
@@ -378,6 +381,8 @@ class Ingest:
             return []
         self._source_heard(now)
         if roles is None:
+            if mtype == "GPS_RAW_INT":
+                return self._gnss(msg)
             self._system_time(msg)
             return []
         out: list[Sample] = []
@@ -435,6 +440,19 @@ class Ingest:
         self._streams = {s: _Stream() for s in STREAMS}  # its clock starts fresh
         self._boot_ms = None
         self._source_heard(now)
+
+    def _gnss(self, msg: Any) -> list[Sample]:
+        """GPS_RAW_INT -> GnssSample. Its time_usec may be UNIX time (the spec allows either): a stamp
+        that is not on the IMU's boot clock (more than 10 s from it) takes the newest IMU time."""
+        imu_us = self._streams["imu"].last_t_us
+        if imu_us is None:
+            self.counters["gnss_unstamped"] += 1
+            return []
+        t_us = int(msg.time_usec)
+        if abs(t_us - imu_us) > 10_000_000:
+            t_us = imu_us
+        self.counters["gnss"] += 1
+        return [GnssSample(t_us * 1e-6, gnss_fix_from_gps_raw_int(msg), "GPS_RAW_INT")]
 
     def _system_time(self, msg: Any) -> None:
         """SYSTEM_TIME from the source: time_boot_ms going back is a reboot, so follow the new clock."""
@@ -634,6 +652,28 @@ class Ingest:
         if held:
             self.counters["baro_held"] += 1
         return BaroSample(t_s, pressure_pa, temp_c, _label(mtype, msg), held, tracker.rate_hz)
+
+
+def gnss_fix_from_gps_raw_int(msg: Any) -> GnssFix:
+    """GPS_RAW_INT in SI: degE7, mm, cm/s and cdeg on the wire; UINT16_MAX / 0 mean "not sent"."""
+    speed = msg.vel * 0.01 if msg.vel != 65535 else math.nan
+    cog = math.radians(msg.cog * 0.01) if msg.cog != 65535 else 0.0
+    sats = msg.satellites_visible if msg.satellites_visible != 255 else None
+
+    def accuracy(value: int, scale: float) -> float | None:
+        return value * scale if value > 0 else None  # 0 on the wire: the receiver did not say
+
+    return GnssFix(
+        fix_type=int(msg.fix_type),
+        latitude_deg=msg.lat * 1e-7,
+        longitude_deg=msg.lon * 1e-7,
+        altitude_m=msg.alt * 1e-3,
+        velocity_ned_m_s=(speed * math.cos(cog), speed * math.sin(cog), None),
+        satellites=sats,
+        horizontal_accuracy_m=accuracy(getattr(msg, "h_acc", 0), 1e-3),
+        vertical_accuracy_m=accuracy(getattr(msg, "v_acc", 0), 1e-3),
+        speed_accuracy_m_s=accuracy(getattr(msg, "vel_acc", 0), 1e-3),
+    )
 
 
 def _finite(*values: float) -> bool:

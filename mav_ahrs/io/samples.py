@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mav_ahrs.core.aid_sources.gnss import GnssFix
+
 Vec3 = tuple[float, float, float]
 
 
@@ -55,4 +57,16 @@ class BaroSample:
         return BaroSample, t
 
 
-Sample = ImuSample | MagSample | BaroSample
+@dataclass(frozen=True, slots=True)
+class GnssSample:
+    """A GNSS receiver solution (the estimator's GnssFix, stamped). Degrees, metres, m/s NED."""
+
+    t_s: float
+    fix: GnssFix
+    source: str = ""
+
+    def __reduce__(self) -> tuple[type[GnssSample], tuple[object, ...]]:
+        return GnssSample, (self.t_s, self.fix, self.source)
+
+
+Sample = ImuSample | MagSample | BaroSample | GnssSample

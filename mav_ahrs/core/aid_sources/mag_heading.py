@@ -11,6 +11,13 @@ not the earth's field), when pitch is too steep for a heading, or by the gate; h
 on the gyro (HEADING_GYRO_ONLY after a while, MAG_DISTURBED now). The hard-iron states learn only
 while the vehicle rotates enough to make them observable; otherwise their gain rows are zeroed,
 so a steady heading error cannot be absorbed into a fake offset.
+
+The reference is learned, not fixed: the WMM (or the field measured at alignment) is only its prior.
+While the filter trusts its tilt, accepted samples pull the reference toward what the compass
+really reads (a calibrated compass that reads 13 % low, a dip 6 deg off the model). A field that
+departs from the reference is a disturbance, but only for a bounded time: a candidate reference
+follows the samples, and once it has held steady for ``mag_reference_new_s`` (the first time:
+``mag_reference_first_s``) it becomes the reference (as VQF's magnetic disturbance rejection does).
 """
 
 from __future__ import annotations
@@ -87,22 +94,67 @@ class MagHeadingControl:
         self.reference_norm_gauss: float | None = None
         self.reference_inclination_rad: float | None = None
         self.rotation_rate_lp_rad_s = 0.0
+        self.learn_tau_s = params.mag_reference_learn_s
+        self.new_reference_s = params.mag_reference_new_s
+        self.first_reference_s = params.mag_reference_first_s
+        self.reference_confirmed = False  # a reference has been accepted from the data once
+        self.reference_changes = 0
+        self._candidate: tuple[float, float] | None = None
+        self._candidate_since_s = 0.0
+        self._last_t_s: float | None = None
 
     def set_reference(self, norm_gauss: float, inclination_rad: float) -> None:
         self.reference_norm_gauss = norm_gauss
         self.reference_inclination_rad = inclination_rad
 
-    def precheck(self, quat_wxyz: Quat, corrected_gauss: Vec3, pitch_rad: float) -> str:
+    def _off(self, norm: float, inclination: float, ref: tuple[float | None, float | None]) -> str:
+        ref_norm, ref_incl = ref
+        if ref_norm is not None and abs(norm / ref_norm - 1.0) > self.norm_tolerance:
+            return "field norm off reference"
+        if ref_incl is not None and abs(inclination - ref_incl) > self.inclination_tolerance_rad:
+            return "inclination off reference"
+        return ""
+
+    def precheck(
+        self,
+        quat_wxyz: Quat,
+        corrected_gauss: Vec3,
+        pitch_rad: float,
+        time_s: float = 0.0,
+        tilt_trusted: bool = True,
+    ) -> str:
+        """Empty if usable, else why not. Learns the reference from usable samples (see the docstring)."""
         if abs(pitch_rad) > MAX_PITCH_FOR_HEADING_RAD:
             return "pitch too steep for heading"
         norm, inclination = field_norm_and_inclination(quat_wxyz, corrected_gauss)
-        if self.reference_norm_gauss is not None:
-            if abs(norm / self.reference_norm_gauss - 1.0) > self.norm_tolerance:
-                return "field norm off reference"
-        if self.reference_inclination_rad is not None:
-            if abs(inclination - self.reference_inclination_rad) > self.inclination_tolerance_rad:
-                return "inclination off reference"
-        return ""
+        dt = 0.0 if self._last_t_s is None else max(0.0, time_s - self._last_t_s)
+        self._last_t_s = time_s
+        cand = self._candidate
+        if cand is None or self._off(norm, inclination, cand):
+            self._candidate, self._candidate_since_s = (norm, inclination), time_s
+        else:
+            a = min(1.0, dt / 2.0)
+            self._candidate = (cand[0] + a * (norm - cand[0]), cand[1] + a * (inclination - cand[1]))
+        reason = self._off(norm, inclination, (self.reference_norm_gauss, self.reference_inclination_rad))
+        if not reason:
+            ref_norm, ref_incl = self.reference_norm_gauss, self.reference_inclination_rad
+            if tilt_trusted and ref_norm is not None and ref_incl is not None:
+                a = min(1.0, dt / self.learn_tau_s)
+                self.reference_norm_gauss = ref_norm + a * (norm - ref_norm)
+                self.reference_inclination_rad = ref_incl + a * (inclination - ref_incl)
+            return ""
+        hold_s = self.new_reference_s if self.reference_confirmed else self.first_reference_s
+        if tilt_trusted and self._candidate is not None and time_s - self._candidate_since_s >= hold_s:
+            # A lasting change (another site, a new installation, a model that is off): adopt it.
+            self.reference_norm_gauss, self.reference_inclination_rad = self._candidate
+            self.reference_confirmed = True
+            self.reference_changes += 1
+            return ""
+        return reason
+
+    def confirm(self) -> None:
+        """A sample was fused against the reference: it now stands on data, not on the prior alone."""
+        self.reference_confirmed = True
 
     def update_rotation_rate(self, yaw_rate_rad_s: float, dt_s: float, tau_s: float = 5.0) -> None:
         alpha = min(1.0, dt_s / tau_s)

@@ -38,6 +38,7 @@ from mav_ahrs.io.logs.records import (
     RefAttitude,
     refill,
 )
+from mav_ahrs.survey import plausible_position
 
 _V1, _V2 = 0xFE, 0xFD
 _PLAUSIBLE_STEP_US = 86_400 * 1_000_000  # a resync candidate's timestamp within a day of the last good one
@@ -347,7 +348,8 @@ def survey_tlog(
             sv.first_wall_us = wall_us
         mtype = msg.get_type()
         for item in refs.feed(msg):
-            if isinstance(item, Position) and sv.position is None:
+            plausible = isinstance(item, Position) and plausible_position(item.lat_deg, item.lon_deg)
+            if plausible and sv.position is None:
                 sv.position = item
         if mtype == "HEARTBEAT" and sv.autopilot is None and refs.autopilot is not None:
             sv.autopilot = int(msg.autopilot)

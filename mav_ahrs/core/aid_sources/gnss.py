@@ -1,0 +1,115 @@
+"""GNSS aid: NED velocity and horizontal position from a GNSS receiver (GPS_RAW_INT and the like).
+
+Fusion: the receiver's velocity and horizontal position describe the vehicle ``delay_s`` before the
+sample's stamp (measurement and transport latency). The nominal state is taken back to that time to
+first order (v - a dt, r - v dt, with a the mean NED acceleration of the last filter interval) and
+the error is assumed constant over the delay, as the output predictors of PX4 EKF2 and ArduPilot
+EKF3 do with a buffer. Residual = z - h(x); H picks the velocity and position error states, so
+tilt and heading become observable through the velocity dynamics (-[f^n x] phi): the accelerometer
+no longer has to be trusted as a gravity reference during sustained acceleration.
+
+Control: a sample is usable only with a 3-D fix, enough satellites and accuracies (where the
+receiver reports them) below the configured limits. Vertical velocity is fused only when the
+receiver sends it (GPS_RAW_INT does not); height stays the barometer's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mav_ahrs.core.kalman import Observation
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.rotation import Vec3
+from mav_ahrs.core.state import ERROR_STATE_SIZE, POS, VEL
+
+
+@dataclass(frozen=True, slots=True)
+class GnssFix:
+    """One receiver solution in SI: degrees for lat/lon, metres, m/s. None = not reported."""
+
+    fix_type: int
+    latitude_deg: float
+    longitude_deg: float
+    altitude_m: float
+    velocity_ned_m_s: tuple[float, float, float | None]
+    satellites: int | None = None
+    horizontal_accuracy_m: float | None = None
+    vertical_accuracy_m: float | None = None
+    speed_accuracy_m_s: float | None = None
+
+
+def observe(
+    fix: GnssFix,
+    offset_north_m: float,
+    offset_east_m: float,
+    velocity_ned_m_s: Vec3,
+    accel_ned_m_s2: Vec3,
+    delay_s: float,
+    velocity_var: float,
+    position_var: float,
+    fuse_position: bool,
+) -> Observation:
+    """``offset_*``: the nominal position relative to the fix's own origin (see the estimator)."""
+    vn, ve, vd = velocity_ned_m_s
+    an, ae, ad = accel_ned_m_s2
+    zn, ze, zd = fix.velocity_ned_m_s
+    rows: list[tuple[int, float, float]] = [
+        (VEL.start, zn - (vn - an * delay_s), velocity_var),
+        (VEL.start + 1, ze - (ve - ae * delay_s), velocity_var),
+    ]
+    if zd is not None:
+        rows.append((VEL.start + 2, zd - (vd - ad * delay_s), 2.0 * velocity_var))
+    if fuse_position:
+        rows.append((POS.start, -(offset_north_m - vn * delay_s), position_var))
+        rows.append((POS.start + 1, -(offset_east_m - ve * delay_s), position_var))
+    h = np.zeros((len(rows), ERROR_STATE_SIZE))
+    for i, (col, _, _) in enumerate(rows):
+        h[i, col] = 1.0
+    return Observation(
+        residual=np.array([r[1] for r in rows]),
+        jacobian=h,
+        noise_variance=np.array([r[2] for r in rows]),
+    )
+
+
+class GnssControl:
+    """Quality checks and the noise model of the GNSS aid."""
+
+    def __init__(self, params: EstimatorParams) -> None:
+        self.min_satellites = params.gnss_min_satellites
+        self.max_horizontal_accuracy_m = params.gnss_max_horizontal_accuracy_m
+        self.max_speed_accuracy_m_s = params.gnss_max_speed_accuracy_m_s
+        self.velocity_noise_m_s = params.gnss_velocity_noise_m_s
+        self.position_noise_m = params.gnss_position_noise_m
+        self.gate_sigma = params.gnss_gate_sigma
+        self.delay_s = params.gnss_delay_s
+
+    def precheck(self, fix: GnssFix) -> str:
+        """Empty if usable, else why not."""
+        if fix.fix_type < 3:
+            return "no 3-D fix"
+        if fix.satellites is not None and fix.satellites < self.min_satellites:
+            return "too few satellites"
+        hacc = fix.horizontal_accuracy_m
+        if hacc is not None and hacc > self.max_horizontal_accuracy_m:
+            return "horizontal accuracy too poor"
+        sacc = fix.speed_accuracy_m_s
+        if sacc is not None and sacc > self.max_speed_accuracy_m_s:
+            return "speed accuracy too poor"
+        values = (fix.latitude_deg, fix.longitude_deg, fix.velocity_ned_m_s[0], fix.velocity_ned_m_s[1])
+        if not all(map(math.isfinite, values)) or abs(fix.latitude_deg) > 90.0:
+            return "non-finite fix"
+        return ""
+
+    def velocity_var(self, fix: GnssFix) -> float:
+        sacc = fix.speed_accuracy_m_s
+        sigma = max(self.velocity_noise_m_s, sacc if sacc is not None else 0.0)
+        return sigma * sigma
+
+    def position_var(self, fix: GnssFix) -> float:
+        hacc = fix.horizontal_accuracy_m
+        sigma = max(self.position_noise_m, hacc if hacc is not None else 0.0)
+        return sigma * sigma
