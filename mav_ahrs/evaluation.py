@@ -169,7 +169,7 @@ ARDUPILOT_DIR = REPO_ROOT / ".." / "shared" / "data" / "ardupilot-sitl"
 ARDUPILOT_LOGS = ("cruise", "compass", "vibe", "plane")
 ARDUPILOT_CACHE = REPO_ROOT / "out" / "cache"
 # Issue 11's targets. Tilt and heading targets are for the GNSS aid switched off (run with --set).
-ARDUPILOT_TARGETS = {
+ARDUPILOT_TARGETS: dict[str, Any] = {
     "tilt_rmse_deg": {"cruise": 0.5, "compass": 0.5, "vibe": 0.5, "plane": 1.0},
     "heading_rmse_deg": {"cruise": 2.0, "vibe": 2.0, "plane": 2.0},
     "heading_after60_rmse_deg": {"compass": 5.0},

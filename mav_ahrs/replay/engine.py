@@ -521,7 +521,8 @@ def _tlog_streams(opts: ReplayOptions, tsv: Any) -> tuple[ReplayOptions, dict[st
         if lab not in have[role]:
             raise ValueError(f"{what} {label!r} is not in the log (it has {', '.join(have[role]) or 'none'})")
         chosen[role] = canon[role] = lab
-    return dataclasses.replace(opts, **canon), chosen
+    new = dataclasses.replace(opts, imu=canon.get("imu", opts.imu), mag=canon.get("mag", opts.mag))
+    return dataclasses.replace(new, baro=canon.get("baro", opts.baro)), chosen
 
 
 def _sensor_warnings(result: ReplayResult, labels: dict[str, list[str]]) -> None:

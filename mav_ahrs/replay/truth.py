@@ -89,11 +89,11 @@ class TruthCollector:
         tb = getattr(msg, "time_boot_ms", None)
         if tb is not None:
             self._t = tb * 1e-3
-        if mtype == "ATTITUDE":
+        if mtype == "ATTITUDE" and tb is not None:
             self._att.append((wall_us, tb * 1e-3, msg.roll, msg.pitch, msg.yaw))
         elif mtype == "SIM_STATE":
             self._sim.append((wall_us, msg.q1, msg.q2, msg.q3, msg.q4, msg.alt))
-        elif mtype == "SCALED_PRESSURE":
+        elif mtype == "SCALED_PRESSURE" and tb is not None:
             self._baro.append((tb * 1e-3, msg.press_abs * 100.0))
         elif mtype == "HEARTBEAT" and self._t is not None and src == self._src:
             armed = bool(msg.base_mode & _ARMED)
@@ -188,7 +188,8 @@ def interp_quat(
 
 def _interp(t: FloatArray, v: FloatArray, at: FloatArray) -> FloatArray:
     if v.ndim == 1:
-        return np.interp(at, t, v)
+        out: FloatArray = np.interp(at, t, v)
+        return out
     return np.column_stack([np.interp(at, t, v[:, k]) for k in range(v.shape[1])])
 
 
