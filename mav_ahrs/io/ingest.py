@@ -342,7 +342,8 @@ class Ingest:
 
     def is_source(self, msg: Any) -> bool:
         """The message comes from the sensor source (its system and component)."""
-        return bool(msg.get_srcSystem() == self._locked_system and msg.get_srcComponent() == self._locked_component)
+        system, component = msg.get_srcSystem(), msg.get_srcComponent()
+        return bool(system == self._locked_system and component == self._locked_component)
 
     @property
     def two_clocks(self) -> list[str]:
