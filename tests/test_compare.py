@@ -35,6 +35,24 @@ def test_parse_compare() -> None:
         parse_compare("vqf,madgwick")
 
 
+@pytest.mark.parametrize("name", ["vqf", "fusion"])
+def test_peer_converges_to_a_tilted_attitude_from_level(name: str) -> None:
+    # A sensor held still at roll 30, pitch -10 (FRD specific force = minus gravity in the body)
+    from mav_ahrs.replay.compare import Peers
+
+    phi, th = math.radians(30.0), math.radians(-10.0)
+    gravity_body = 9.80665 * np.array(
+        [-math.sin(th), math.sin(phi) * math.cos(th), math.cos(phi) * math.cos(th)]
+    )
+    mag_body = np.array([0.2, 0.0, 0.45])  # any; heading is not checked here
+    peers = Peers([name], 0.005, 0.0)
+    peers.mag(mag_body)
+    for k in range(6000):  # 30 s
+        peers.imu(k * 0.005, (0.0, 0.0, 0.0), tuple(-gravity_body))
+    e = np.degrees(peers.series()[name].euler_rad[-1])
+    assert e[0] == pytest.approx(30.0, abs=0.5) and e[1] == pytest.approx(-10.0, abs=0.5), e
+
+
 def test_peer_frames_agree_with_ours_when_still(still_log: Path) -> None:
     res = replay_log(still_log, ReplayOptions(compare=("vqf", "fusion")))
     assert set(res.peers) == {"vqf", "fusion"}

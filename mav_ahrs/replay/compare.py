@@ -11,7 +11,9 @@ per gyro step). Conventions, converted here once:
   ``q_enu<-frd`` (w, x, y, z) becomes ``q_ned<-frd = q_ned<-enu * q`` with
   ``q_ned<-enu = (0, 1/sqrt2, 1/sqrt2, 0)``.
 * **Fusion** (x-io, package ``imufusion``): gyro deg/s, accel in g, mag any unit, convention NED
-  (FRD sensor: specific force -1 g on z when level), the sample period set from every interval.
+  with an FRD sensor. With NED, Fusion's accelerometer is the gravity direction (+1 g on z when
+  level), so it gets minus our specific force (tested: fed the specific force itself, upright is an
+  unstable equilibrium and it turns upside down). The sample period is set from every interval.
   Its quaternion (w, x, y, z) is already ``q_ned<-frd``. Settings: x-io's documented example
   (gain 0.5, rejection 10 deg, recovery timeout 5 s).
 * Both headings are magnetic: the local declination (the WMM at the replay's site and date, as
@@ -118,7 +120,7 @@ class FusionPeer(_Peer):
 
     def imu(self, t_s: float, gyro: Any, accel: Any, dt_s: float) -> None:
         g = np.degrees(np.asarray(gyro, dtype=float))
-        a = np.asarray(accel, dtype=float) / G0
+        a = np.asarray(accel, dtype=float) / -G0  # NED: gravity direction, not specific force
         self.f.set_sample_period(dt_s)
         if self.mag is None:
             self.f.update_no_magnetometer(g, a)
