@@ -86,6 +86,7 @@ def _run_e2e(
     feeder_extra: tuple[str, ...] = (),
     duration_s: float = 12.0,
     mqtt: MqttCollector | None = None,
+    wait_selftest: bool = False,
 ) -> tuple[Any, Gcs, Path]:
     """SITL feeder (``maneuver``: 15 s still on the ground) -> ``mav-ahrs run`` -> GCS socket."""
     run = simulate("maneuver", seed=3, duration_s=5.0)
@@ -115,11 +116,26 @@ def _run_e2e(
         while feeder.poll() is None and time.monotonic() < end:
             gcs.pump(0.1)
         gcs.pump(0.6)
+        if wait_selftest:  # the verdict comes window_s after the first sample, on the wall clock
+
+            def verdict(m: Any) -> bool:
+                done = ("AHRS: selftest pass", "AHRS: selftest FAIL:")
+                return m.get_type() == "STATUSTEXT" and m.text.startswith(done)
+
+            seen = any(verdict(m) for m in gcs.received)
+            assert seen or gcs.pump(60.0, until=verdict), "no self-test verdict"
+            gcs.pump(0.6)
     finally:
         stop_process(feeder)
         gcs.close()
     assert svc.stop() == 0, svc.log_text()[-3000:]
     return svc, gcs, db
+
+
+# The self-test window opens at the first sample or window_s after start: on a loaded machine the feeder
+# process (numpy, the simulation) can take seconds to send its first packet, so these take a long window
+# and wait for the verdict rather than racing a 1.5 s one.
+SELFTEST_LONG = ("--set", "selftest.window_s=8")
 
 
 def _texts(gcs: Gcs) -> list[str]:
@@ -351,10 +367,13 @@ def test_selftest_without_baro_input_fails_baro(
     pytest.importorskip("aiomqtt")
     mqtt = MqttCollector(broker.port, "st")
     mqtt.start()
-    assert mqtt.ready.wait(5.0)
+    assert mqtt.ready.wait(30.0)
     try:
         # GIVEN an autopilot that sends RAW_IMU but no SCALED_PRESSURE
-        svc, gcs, db = _run_e2e(start_service, tmp_path, feeder_extra=("--messages", "raw_imu"), mqtt=mqtt)
+        svc, gcs, db = _run_e2e(
+            start_service, tmp_path, *SELFTEST_LONG, feeder_extra=("--messages", "raw_imu"), mqtt=mqtt,
+            wait_selftest=True,
+        )  # fmt: skip
     finally:
         mqtt.stop.set()
         mqtt.join(5.0)
@@ -377,7 +396,7 @@ def test_selftest_without_baro_input_fails_baro(
 
 
 def test_selftest_passes_with_full_sitl_input(tmp_path: Path, start_service: Callable[..., Any]) -> None:
-    svc, gcs, db = _run_e2e(start_service, tmp_path)
+    svc, gcs, db = _run_e2e(start_service, tmp_path, *SELFTEST_LONG, wait_selftest=True)
     rows = _rows(db)
     assert not [r for r in rows if r["name"].startswith("selftest_")], rows
     (summary,) = [r for r in rows if r["name"] == "selftest"]
@@ -498,7 +517,8 @@ def running_service(tmp_path: Path) -> Iterator[Callable[..., tuple[Service, Aut
         thread.start()
         ap = Autopilot(p_in)
         started.append((thread, loop, stop, ap, gcs))
-        time.sleep(0.3)  # bound
+        # bound: its links are open (no fixed sleep: a loaded machine may take longer)
+        assert _wait(lambda: len(service._outputs) == len(cfg.outputs) and bool(service._inputs), 60.0)
         ap.heartbeat()
         return service, ap, gcs
 
@@ -511,7 +531,7 @@ def running_service(tmp_path: Path) -> Iterator[Callable[..., tuple[Service, Aut
         gcs.close()
 
 
-def _wait(cond: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+def _wait(cond: Callable[[], bool], timeout_s: float = 30.0) -> bool:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if cond():
@@ -544,12 +564,14 @@ def test_site_and_declination_learned_from_global_position_int(
     flags = service.estimator.output().flags
     assert not flags & (HealthFlags.SITE_UNKNOWN | HealthFlags.HEADING_MAGNETIC)
     # AND a STATUSTEXT says so
-    assert gcs.pump(3.0, until=lambda m: m.get_type() == "STATUSTEXT" and "site from GPS" in m.text)
+    assert gcs.pump(30.0, until=lambda m: m.get_type() == "STATUSTEXT" and "site from GPS" in m.text)
     assert f"decl {expected:+.1f}" in gcs.of("STATUSTEXT")[-1].text
     # WHEN the vehicle reports a position 10 km away, and a GPS_RAW_INT with a 2-D fix far away
+    n = service.stats.counters["rx_messages"]
     ap.position(47.4877, 8.5456, 488.0)
     ap.send(ap.mav.gps_raw_int_encode(0, 2, int(-35e7), int(149e7), 0, 0, 0, 0, 0, 8))
-    time.sleep(0.3)
+    ap.heartbeat()  # handled after both: once it is counted, they were handled
+    assert _wait(lambda: service.stats.counters["rx_messages"] >= n + 3)
     assert service.stats.counters["site_learned"] == 1  # nothing relearned
     # WHEN it is more than 50 km from the site (a 3-D fix in Canberra)
     ap.send(ap.mav.gps_raw_int_encode(0, 3, int(-35.3632 * 1e7), int(149.1652 * 1e7), 584000, 0, 0, 0, 0, 8))
@@ -565,8 +587,7 @@ def test_configured_site_wins_over_gps(
     service, ap, _ = running_service("estimator.latitude_deg=-35.36", "estimator.longitude_deg=149.17")
     before = service.estimator._s.declination_rad
     ap.position(47.3977, 8.5456, 488.0)
-    time.sleep(0.4)
-    assert service.stats.counters["rx_messages"] >= 2  # it did arrive
+    assert _wait(lambda: service.stats.counters["rx_messages"] >= 2)  # it did arrive
     assert service.stats.counters["site_learned"] == 0
     assert service.estimator._s.declination_rad == before
     assert service.estimator.params.latitude_deg == -35.36
