@@ -103,7 +103,7 @@ def test_factory_mode_records_a_tlog_that_replays(tmp_path: Path, start_service:
     assert counters["record_refused"] == 0 and counters["record_errors"] == 0
 
 
-def test_arming_ends_factory_mode_and_the_recording(
+def test_unsigned_arming_holds_writes_and_the_recording_goes_on(
     tmp_path: Path, start_service: Callable[..., Any]
 ) -> None:
     # GIVEN a feed that arms at 15 s (the end of the maneuver's ground hold) and goes on to 22 s
@@ -119,13 +119,16 @@ def test_arming_ends_factory_mode_and_the_recording(
         duration_s=22.0,
     )
     texts = [m.text for m in gcs.of("STATUSTEXT")]
-    assert "AHRS: factory mode left: vehicle armed" in texts
-    assert "AHRS: recording stopped: factory mode left" in texts
+    # THEN the SITL's arming HEARTBEAT is unsigned (anyone can send one): it holds writes but does not
+    # end the factory session (issue #9; a signed one does, tests/test_signing.py), so the recording
+    # goes on to the end
+    assert "AHRS: unsigned armed heartbeat: writes held" in texts
+    assert "AHRS: factory mode left: vehicle armed" not in texts
+    assert gcs.of("HEARTBEAT")[-1].custom_mode == 1
     counters = svc.final_counters()["counters"]
     recorded = len(_records(tlog))
-    # THEN nothing after the arming is recorded: 15 s of the 22
-    assert recorded == counters["record_frames"]
-    assert 0.62 < recorded / counters["rx_messages"] < 0.74
+    assert recorded == counters["record_frames"] and counters["factory_arm_unsigned"] == 1
+    assert recorded / counters["rx_messages"] > 0.9
 
 
 def test_normal_mode_refuses_recording(tmp_path: Path, start_service: Callable[..., Any]) -> None:
