@@ -175,6 +175,12 @@ BOUNDS: dict[str, tuple[float, float, bool, str]] = {
     "selftest.imu_rate_hz": (0.0, 10_000.0, True, "Hz"),
     "selftest.mag_rate_hz": (0.0, 10_000.0, True, "Hz"),
     "selftest.baro_rate_hz": (0.0, 10_000.0, True, "Hz"),
+    "streams.imu_hz": (0.0, 1000.0, True, "Hz (ArduPilot and PX4 send IMU messages at up to ~400 Hz)"),
+    "streams.baro_hz": (0.0, 200.0, True, "Hz"),
+    "streams.gps_hz": (0.0, 50.0, False, "Hz (0: not asked for)"),
+    "streams.attitude_hz": (0.0, 400.0, False, "Hz (0: not asked for)"),
+    "streams.check_after_s": (0.0, 600.0, True, "s"),
+    "streams.ack_timeout_s": (0.0, 30.0, True, "s"),
     "input_queue": (1, 1_000_000, False, "messages"),
     "record_max_mb": (0.0, 1_000_000.0, True, "MB"),
     "mqtt.queue_size": (1, 1_000_000, False, "messages"),
@@ -347,6 +353,36 @@ class SelftestConfig:
                 raise ValueError(f"{name}: must be in [0, 1) (got {v!r})")
 
 
+@dataclass(frozen=True)
+class StreamsConfig:
+    """What the service asks the autopilot to send (mav_ahrs/io/stream_requests.py, docs/autopilot.md).
+
+    At start-up and after an autopilot reboot, each input message is asked for with
+    MAV_CMD_SET_MESSAGE_INTERVAL; what is refused or not acknowledged is asked for again with
+    REQUEST_DATA_STREAM (ArduPilot's SRn_* groups). ``check_after_s`` later the rates received are
+    logged in one line, with what to set on the autopilot when they fall short. The messages are the
+    configured ``ingest.imu_message`` / ``mag_message`` / ``baro_message``, plus GPS_RAW_INT (the site
+    and the GNSS aid), ATTITUDE (the autopilot's own estimate, for comparison) and SYSTEM_TIME (1 Hz)."""
+
+    request: bool = True
+    """Ask the autopilot for the streams (false: take what it sends, e.g. when a router's GCS sets them)."""
+    imu_hz: float = 200.0
+    """Rate asked for the IMU message (and the magnetometer's, if it comes in another message)."""
+    baro_hz: float = 25.0
+    """Rate asked for the barometer message (not asked separately when it is HIGHRES_IMU)."""
+    gps_hz: float = 5.0
+    """Rate asked for GPS_RAW_INT (0: not asked for)."""
+    attitude_hz: float = 10.0
+    """Rate asked for the autopilot's ATTITUDE (0: not asked for)."""
+    check_after_s: float = 5.0
+    """Seconds of received messages judged, once the requests are answered, before the one-line verdict."""
+    ack_timeout_s: float = 1.0
+    """Wait this long for each COMMAND_ACK (the command is sent twice before it counts as unanswered)."""
+
+    def __post_init__(self) -> None:
+        check_bounds("streams", self)
+
+
 def _id_ok(v: int | None, lo: int = 1) -> bool:
     return v is None or lo <= v <= 255
 
@@ -391,6 +427,7 @@ class ServiceConfig:
     mqtt: MqttConfig = field(default_factory=MqttConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
     selftest: SelftestConfig = field(default_factory=SelftestConfig)
+    streams: StreamsConfig = field(default_factory=StreamsConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
 
@@ -428,6 +465,7 @@ SECTIONS: dict[str, type] = {
     "mqtt": MqttConfig,
     "faults": FaultsConfig,
     "selftest": SelftestConfig,
+    "streams": StreamsConfig,
     "ingest": IngestConfig,
     "estimator": EstimatorParams,
 }
@@ -743,6 +781,7 @@ __all__ = [
     "SelftestConfig",
     "ServiceConfig",
     "StartupError",
+    "StreamsConfig",
     "config_to_toml",
     "load_config",
     "parse_connection",

@@ -48,6 +48,7 @@ from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
 from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample, Sample
+from mav_ahrs.io.stream_requests import StreamRequester, reboot_count
 from mav_ahrs.io.transports import Link, open_link
 from mav_ahrs.magcal import COUNTERS as MAGCAL_COUNTERS
 from mav_ahrs.magcal import MagCalLink
@@ -140,6 +141,7 @@ class ServiceStats:
                 "reply_rate_limited",
                 "factory_arm_unsigned",
                 "input_stale",
+                "stream_requests",
                 *signing.VERDICTS,
                 *MAGCAL_COUNTERS,
             ),
@@ -187,6 +189,7 @@ class Service:
         self.estimator = Estimator(cfg.estimator)
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
+        self.streams = StreamRequester(cfg.streams, cfg.ingest, time.monotonic())  # asks the autopilot
         # One signature verifier for every link (a frame replayed on another link is a replay), its
         # state next to the params file so that frames of an earlier session stay refused.
         self.signing: signing.SigningState | None = None
@@ -299,6 +302,7 @@ class Service:
                     ("health", self._health),
                     ("bit", self._bit_task),
                     ("magcal", self.magcal.run),
+                    ("streams", self._stream_requests),
                 ]
                 tasks = [tg.create_task(self._supervised(name, body), name=name) for name, body in bodies]
                 await stop.wait()
@@ -408,10 +412,12 @@ class Service:
             self._follow_source()
             if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and self.ingest.is_source(msg):
                 self._count_source_seq(msg)
+                self.streams.observe(msg, now)
                 self._source_heartbeat(msg, signed)
             return
         if self.ingest.is_source(msg):
             self._count_source_seq(msg)
+            self.streams.observe(msg, now)
         if mtype == "COMMAND_LONG":
             self._on_command(msg, link)
             return
@@ -704,6 +710,21 @@ class Service:
             except Exception as e:  # counted and logged; the next heartbeat comes anyway
                 self.unexpected("heartbeat", e)
             await asyncio.sleep(period)
+
+    async def _stream_requests(self) -> None:
+        """Ask the autopilot for our input streams, over the input links (mav_ahrs/io/stream_requests.py)."""
+        while True:
+            await asyncio.sleep(0.1)
+            enc = self.encoder
+            if enc is not None:
+                self.streams.own = (enc.system_id, enc.component_id)
+            for msg in self.streams.poll(time.monotonic(), reboot_count(self.ingest.counters)):
+                if enc is None:
+                    continue
+                data = enc._pack(msg)
+                for link in self._inputs:
+                    link.send(data)
+                self.stats.counters["stream_requests"] += 1
 
     async def _health(self) -> None:
         next_tick = time.monotonic()
