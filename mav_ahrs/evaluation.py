@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from mav_ahrs.core.batch import BatchResult, run_batch
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray
+from mav_ahrs.pipeline.batch import BatchResult, run_batch
 
 # Targets from the foundation issue, for the default MEMS error levels.
 TARGETS = {

@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from mav_ahrs.core.batch import BatchResult
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.evaluation import Metrics, score
+from mav_ahrs.pipeline.batch import BatchResult
 
 # How each health flag is drawn: the good, the informative and the bad.
 GOOD_FLAGS = HealthFlags.ATTITUDE_VALID | HealthFlags.HEADING_VALID | HealthFlags.ALTITUDE_VALID

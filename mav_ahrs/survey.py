@@ -61,18 +61,25 @@ def plausible_position(lat_deg: float, lon_deg: float) -> bool:
 class SiteLearner:
     def __init__(self, params: EstimatorParams) -> None:
         self.enabled = params.latitude_deg is None or params.longitude_deg is None
+        self.default_decimal_year = params.decimal_year
         self.site: Site | None = None
         self.unix_time_s: float | None = None  # the autopilot's, from SYSTEM_TIME
 
     def system_time(self, time_unix_usec: int) -> None:
-        t = time_unix_usec * 1e-6
-        if t > MIN_PLAUSIBLE_UNIX_S:
-            self.unix_time_s = t
+        self.clock(time_unix_usec * 1e-6)
+
+    def clock(self, unix_s: float) -> None:
+        """The autopilot's own UNIX time (SYSTEM_TIME, a fix's GPS time): used for the date if plausible."""
+        if unix_s > MIN_PLAUSIBLE_UNIX_S:
+            self.unix_time_s = unix_s
 
     def position(
-        self, lat_deg: float, lon_deg: float, alt_m: float, source: str, wall_unix_s: float
+        self, lat_deg: float, lon_deg: float, alt_m: float, source: str, wall_unix_s: float | None
     ) -> Site | None:
-        """A position fix; returns the site to apply, or None (not learning, implausible, not moved)."""
+        """A position fix; returns the site to apply, or None (not learning, implausible, not moved).
+
+        The date is the autopilot's time if it sent one, else ``wall_unix_s`` (the receiver's clock),
+        else the configured ``decimal_year``."""
         if not self.enabled:
             return None
         if not all(map(math.isfinite, (lat_deg, lon_deg, alt_m))) or not -90.0 <= lat_deg <= 90.0:
@@ -86,5 +93,6 @@ class SiteLearner:
         ):
             return None
         unix_s = self.unix_time_s if self.unix_time_s is not None else wall_unix_s
-        self.site = Site(lat_deg, lon_deg, alt_m, decimal_year(unix_s), source)
+        year = decimal_year(unix_s) if unix_s is not None else self.default_decimal_year
+        self.site = Site(lat_deg, lon_deg, alt_m, year, source)
         return self.site

@@ -55,7 +55,7 @@ from sitl import simulate
 G0 = 9.80665  # m/s^2 per g (the unit imufusion wants)
 TARGET_RATIO = 3.0  # ours must cost no more than this many times imufusion per sample
 CHECK_SKIP_S = 5.0  # start-up transient left out of the tilt check
-IMU, MAG, BARO = 2, 0, 1  # at equal timestamps mag and baro go first, as in mav_ahrs.core.batch
+IMU, MAG, BARO = 2, 0, 1  # at equal timestamps mag and baro go first, as in mav_ahrs.pipeline.batch
 
 
 # ---------------------------------------------------------------------------- data preparation

@@ -224,9 +224,9 @@ def fit_six_position(
         return SixPositionReport(None, poses, gravity_m_s2, math.nan, False, tuple(reasons))
     yp = np.array([poses[POSE_NAMES[2 * i]].mean_accel_m_s2 for i in range(3)])  # row i: axis i at +g
     ym = np.array([poses[POSE_NAMES[2 * i + 1]].mean_accel_m_s2 for i in range(3)])
-    b = np.mean((yp + ym) / 2.0, axis=0)
+    b = np.asarray(np.mean((yp + ym) / 2.0, axis=0), dtype=np.float64)
     M = ((yp - ym) / (2.0 * gravity_m_s2)).T  # column i from the axis-i pair
-    C = np.linalg.inv(M)
+    C = np.asarray(np.linalg.inv(M), dtype=np.float64)
     cal = AccelCalibration(b, C)
     corrected = cal.apply(np.vstack([yp, ym]))
     res = np.linalg.norm(corrected, axis=1) - gravity_m_s2

@@ -58,9 +58,11 @@ class Corrector:
             out: FloatArray = self.gyro_thermal.apply(y, temperature_c)
             return out
         if self.gyro_bias_rad_s is not None:
-            return y - self.gyro_bias_rad_s
+            at_rest: FloatArray = y - self.gyro_bias_rad_s
+            return at_rest
         if self.gyro_thermal is not None:
-            return y - self.gyro_thermal.bias(self.gyro_thermal.t_ref_c)
+            at_ref: FloatArray = y - self.gyro_thermal.bias(self.gyro_thermal.t_ref_c)
+            return at_ref
         return y
 
     def correct_accel(self, raw_m_s2: FloatArray, temperature_c: Temp = None) -> FloatArray:

@@ -31,7 +31,17 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 
 from mav_ahrs.core.aid_sources.gnss import GnssFix
 from mav_ahrs.io.held import HeldTracker
-from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample, Sample, Vec3
+from mav_ahrs.io.samples import (
+    BaroSample,
+    GnssSample,
+    ImuSample,
+    MagSample,
+    Position,
+    Sample,
+    SiteSample,
+    SystemTime,
+    Vec3,
+)
 
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
 BARO_MESSAGES = ("SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3", "HIGHRES_IMU")
@@ -677,6 +687,20 @@ def gnss_fix_from_gps_raw_int(msg: Any) -> GnssFix:
     )
 
 
+def site_sample(msg: Any, t_s: float) -> SiteSample | None:
+    """What a message says for the site (mav_ahrs.survey.SiteLearner), stamped ``t_s``:
+    GLOBAL_POSITION_INT with a position (not 0, 0) and GPS_RAW_INT with a 3-D fix -> Position (degE7
+    and mm on the wire), SYSTEM_TIME with a UNIX time -> SystemTime; anything else None."""
+    mtype = msg.get_type()
+    if mtype == "GLOBAL_POSITION_INT" or (mtype == "GPS_RAW_INT" and msg.fix_type >= 3):
+        if msg.lat == 0 and msg.lon == 0:
+            return None
+        return Position(t_s, mtype, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, True)
+    if mtype == "SYSTEM_TIME" and msg.time_unix_usec > 0:
+        return SystemTime(t_s, msg.time_unix_usec * 1e-6)
+    return None
+
+
 def _finite(*values: float) -> bool:
     return all(map(math.isfinite, values))
 
@@ -693,4 +717,5 @@ __all__ = [
     "IngestConfig",
     "orientation_names",
     "sensor_rotation_matrix",
+    "site_sample",
 ]

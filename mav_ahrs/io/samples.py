@@ -69,4 +69,27 @@ class GnssSample:
         return GnssSample, (self.t_s, self.fix, self.source)
 
 
+@dataclass(frozen=True, slots=True)
+class Position:
+    """A position fix (a 3-D GNSS fix, or the autopilot's own position solution): the site for
+    gravity, earth rate and declination (mav_ahrs.survey.SiteLearner), never fused. Degrees, m AMSL."""
+
+    t_s: float
+    source: str
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    fix_3d: bool
+    unix_time_s: float | None = None  # from the fix's own clock when it has one
+
+
+@dataclass(frozen=True, slots=True)
+class SystemTime:
+    """The autopilot's UNIX time (SYSTEM_TIME): the date for the magnetic model when a site is learned."""
+
+    t_s: float
+    unix_time_s: float
+
+
 Sample = ImuSample | MagSample | BaroSample | GnssSample
+SiteSample = Position | SystemTime

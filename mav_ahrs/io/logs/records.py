@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.samples import Position as Position  # re-exported: the readers yield it
+from mav_ahrs.io.samples import SystemTime as SystemTime
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,19 +37,6 @@ class RefAltitude:
 
 
 @dataclass(frozen=True, slots=True)
-class Position:
-    """A GNSS fix, used for the site (gravity, earth rate, declination), never fused."""
-
-    t_s: float
-    source: str
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
-    fix_3d: bool
-    unix_time_s: float | None = None  # from the fix's own clock when it has one
-
-
-@dataclass(frozen=True, slots=True)
 class Event:
     """Something the log marks: ``armed`` / ``disarmed`` / ``mode`` (value = mode name) / ``text``."""
 
@@ -56,7 +45,7 @@ class Event:
     value: str = ""
 
 
-Item = ImuSample | MagSample | BaroSample | RefAttitude | RefAltitude | Position | Event
+Item = ImuSample | MagSample | BaroSample | RefAttitude | RefAltitude | Position | SystemTime | Event
 
 
 class ReaderSource:

@@ -27,7 +27,7 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs.core.rotation import quat_to_euler
-from mav_ahrs.io.ingest import Ingest, IngestConfig
+from mav_ahrs.io.ingest import Ingest, IngestConfig, site_sample
 from mav_ahrs.io.logs.records import (
     Event,
     Item,
@@ -221,21 +221,25 @@ class MavlinkRefs:
             out.append(RefAttitude(ts, "SIM_STATE", r, p, y))
             out.append(RefAltitude(ts, "SIM_STATE.alt", msg.alt, True))
         elif mtype == "GLOBAL_POSITION_INT":
-            if msg.lat != 0 or msg.lon != 0:
+            fix = site_sample(msg, t)
+            if fix is not None:
                 out.append(RefAltitude(t, "GLOBAL_POSITION_INT.alt", msg.alt * 1e-3, True))
-                out.append(Position(t, mtype, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, True))
+                out.append(fix)
             out.append(RefAltitude(t, "GLOBAL_POSITION_INT.relative_alt", msg.relative_alt * 1e-3, False))
         elif mtype == "GPS_RAW_INT":
-            if msg.fix_type >= 3 and (msg.lat != 0 or msg.lon != 0):
-                out.append(Position(t, mtype, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, True))
+            fix = site_sample(msg, t)
+            if fix is not None:
+                out.append(fix)
         elif mtype == "VFR_HUD":
             # Relative on most ArduPilot versions (AMSL on some): compared with its offset removed.
             out.append(RefAltitude(t, "VFR_HUD.alt", msg.alt, False))
         elif mtype == "ALTITUDE":
             out.append(RefAltitude(t, "ALTITUDE.altitude_amsl", msg.altitude_amsl, True))
         elif mtype == "SYSTEM_TIME":
-            if msg.time_unix_usec > 0:
-                self.unix_time_s = msg.time_unix_usec * 1e-6
+            clock = site_sample(msg, t)
+            if clock is not None:
+                self.unix_time_s = clock.unix_time_s
+                out.append(clock)
         elif mtype == "HEARTBEAT":
             armed = bool(msg.base_mode & _ARMED)
             if armed != self._armed:

@@ -1,4 +1,5 @@
-"""Run whole arrays through the same Estimator code path as live use (mag and baro optional)."""
+"""Run whole arrays through the sample pipeline the live service and the replay use (mag and baro
+optional): the streams in timestamp order, the solution after every IMU sample."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import numpy as np
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, quat_to_euler_array
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.pipeline.path import SamplePipeline
 
 _IMU, _MAG, _BARO = 2, 0, 1  # at equal timestamps mag and baro go first, so the IMU step sees them
 
@@ -51,6 +54,7 @@ def run_batch(
     ``on_sample(i, output)`` is called after IMU sample i (a live view hooks in here).
     """
     est = estimator if estimator is not None else Estimator(params)
+    pipe = SamplePipeline(est)  # no calibration, taps, site learning or output clock: every sample
     imu_t = np.asarray(imu_t_s, dtype=float)
     n = imu_t.size
     times = [imu_t]
@@ -95,7 +99,7 @@ def run_batch(
         kind = all_k[j]
         i = int(all_i[j])
         if kind == _IMU:
-            accepted[i] = est.push_imu(imu_tl[i], gyro[i], accel[i])
+            accepted[i] = pipe.push_imu(ImuSample(imu_tl[i], tuple(gyro[i]), tuple(accel[i])))
             out = est.output(with_aid_status=False)
             quat[i] = out.quaternion_wxyz
             alt[i] = out.altitude_amsl_m
@@ -110,9 +114,9 @@ def run_batch(
             if on_sample is not None:
                 on_sample(i, out)
         elif kind == _MAG:
-            est.push_mag(mag_t[i], mag_list[i])
+            pipe.push_mag(MagSample(mag_t[i], tuple(mag_list[i])))
         else:
-            est.push_baro(baro_t[i], pressure[i])
+            pipe.push_baro(BaroSample(baro_t[i], pressure[i]))
     return BatchResult(
         t_s=imu_t,
         quat_wxyz=quat,
