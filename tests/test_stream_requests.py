@@ -256,6 +256,7 @@ def test_refused_everywhere_says_what_to_set_on_px4(
     assert "WARNING" in line and "short of what the estimator needs" in line, line
     assert "refused: DENIED" in line and "RAW_IMU 0/100 Hz" in line and "SCALED_PRESSURE 0/25 Hz" in line
     assert "mavlink stream -d /dev/ttySx -s RAW_IMU -r 100" in line, line
+    assert 'ingest.imu_message = "HIGHRES_IMU"' in line  # PX4's own IMU message
     assert "SRn_RAW_SENS" not in line  # a PX4 HEARTBEAT: no ArduPilot advice
     assert "docs/autopilot.md" in line
 
@@ -351,3 +352,52 @@ def test_requester_waits_for_an_autopilot_heartbeat() -> None:
 def test_stream_config_bounds(key: str) -> None:
     with pytest.raises(ConfigError, match=key.partition("=")[0]):
         load_config(None, [key])
+
+
+def test_streams_that_stop_after_an_ok_verdict_are_asked_for_again(caplog: pytest.LogCaptureFixture) -> None:
+    """A router or GCS resetting the rates later (MAVProxy's periodic REQUEST_DATA_STREAM): asked again."""
+    cfg = StreamsConfig(imu_hz=100, baro_hz=20, gps_hz=0, attitude_hz=0, check_after_s=2)
+    r = StreamRequester(cfg, IngestConfig(), started_s=0.0)
+    ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def msg(m: Any) -> Any:
+        m.pack(ap)
+        return m
+
+    hb = msg(ap.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0))
+    imu = msg(ap.raw_imu_encode(0, 0, 0, -1000, 0, 0, 0, 230, 52, -530, 0, 2500))
+    baro = msg(ap.scaled_pressure_encode(0, 1013.0, 0.0, 2500))
+    sent: list[tuple[float, Any]] = []
+    t, imu_on = 0.0, True
+    caplog.set_level("INFO", logger="mav_ahrs.streams")
+
+    def tick() -> None:
+        nonlocal t
+        t = round(t + 0.1, 3)
+        if t % 1.0 < 0.05:
+            r.observe(hb, t)
+        for _ in range(10 if imu_on else 0):
+            r.observe(imu, t)
+        for _ in range(2):  # 20 Hz
+            r.observe(baro, t)
+        for m in r.poll(t):
+            sent.append((t, m))
+            if m.get_type() == "COMMAND_LONG":  # the autopilot accepts at once
+                ack = ap.command_ack_encode(m.command, mavlink2.MAV_RESULT_ACCEPTED, 0, 0, 1, 200)
+                r.observe(msg(ack), t)
+
+    while r.state != "watching" and t < 20:
+        tick()
+    assert r.result is not None and r.result.startswith("autopilot streams ok"), r.result
+    assert r.rates_hz["RAW_IMU"] == pytest.approx(100, rel=0.1)
+    first_round = len(sent)
+    assert first_round == 3  # RAW_IMU (with the mag), SCALED_PRESSURE, SYSTEM_TIME
+    imu_on = False
+    stopped = t
+    while r.rounds < 2 and t < stopped + 60:
+        tick()
+    assert r.rounds == 2, "asked for again once the IMU stopped"
+    assert 30.0 - 5 <= t - stopped <= 30.0 + 2 * cfg.check_after_s + 1  # not before REASK_MIN_S of the round
+    assert "autopilot streams dropped after they were set (RAW_IMU 0/100 Hz)" in caplog.text
+    tick()
+    assert len(sent) > first_round and sent[-1][1].param1 == mavlink2.MAVLINK_MSG_ID_RAW_IMU

@@ -39,6 +39,8 @@ REBOOT_DEBOUNCE_S = 10.0
 """A reboot seen in the data (IMU time going back, SYSTEM_TIME's boot time changing) within this long of
 the last request round is the reboot that round answers, not another one."""
 NO_AUTOPILOT_AFTER_S = 10.0
+REASK_MIN_S = 30.0
+"""Streams that stop after an ok verdict are asked for again, at most this often."""
 """With no autopilot HEARTBEAT after this long, say so once (a wrong port or protocol is the usual cause)."""
 SYSTEM_TIME_HZ = 1.0
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -93,7 +95,9 @@ class StreamRequester:
     """``observe(msg, now)`` for every message of the source; ``poll(now, reboots)`` returns what to send.
 
     States: ``waiting`` (no autopilot heard yet), ``asking`` (SET_MESSAGE_INTERVAL, one at a time),
-    ``checking`` (counting the rates), ``done`` (the verdict is logged; ``result`` holds it). A reboot
+    ``checking`` (counting the rates), then the verdict is logged (``result`` holds it) and the state is
+    ``watching`` (all delivered: the rates keep being counted, and asked for again if they stop) or
+    ``done`` (short: the line said what to set on the autopilot). A reboot
     (``reboots`` changes, or a HEARTBEAT after REBOOT_SILENCE_S of silence) or a new source starts over.
     """
 
@@ -193,6 +197,8 @@ class StreamRequester:
             return self._ask(now)
         if self.state == "checking":
             self._check(now)
+        elif self.state == "watching":
+            self._watch(now)
         return []
 
     def _ask(self, now: float) -> list[Any]:
@@ -262,24 +268,51 @@ class StreamRequester:
         self._check_counts = None
         return out
 
-    def _check(self, now: float) -> None:
+    def _window(self, now: float) -> dict[str, float] | None:
+        """The rates over the current window of ``check_after_s``, once it is complete (then a new one
+        starts); None before."""
         assert self._check_from is not None
         if now < self._check_from:
-            return
+            return None
         if self._check_counts is None:
             self._check_from = now
             self._check_counts = {w.name: self.counts.get(w.name, 0) for w in self.wanted}
-            return
+            return None
         elapsed = now - self._check_from
         if elapsed < self.cfg.check_after_s:
-            return
+            return None
         base = self._check_counts
-        self.rates_hz = {
+        self._check_from, self._check_counts = now, {w.name: self.counts.get(w.name, 0) for w in self.wanted}
+        return {
             w.name: (self.counts.get(w.name, 0) - base[w.name]) / elapsed for w in self.wanted if w.judged
         }
-        self.state = "done"
+
+    def _check(self, now: float) -> None:
+        rates = self._window(now)
+        if rates is None:
+            return
+        self.rates_hz = rates
         self.result, short = self._verdict()
         (log.warning if short else log.info)("%s", self.result)
+        self.state = "done" if short else "watching"
+
+    def _watch(self, now: float) -> None:
+        """Streams once delivered that stop (a router or ground station resetting the rates, a quick
+        reboot unseen): asked for again, at most every REASK_MIN_S."""
+        rates = self._window(now)
+        if rates is None:
+            return
+        short = [w for w in self.wanted if w.required and rates[w.name] < RATE_OK_FRACTION * w.hz]
+        if not short or now - self._round_at < REASK_MIN_S:
+            return
+        self.rates_hz = rates
+        log.warning(
+            "autopilot streams dropped after they were set (%s): asking again; something on the link "
+            "resets them (MAVProxy without --streamrate=-1, a ground station's stream requests); "
+            "docs/autopilot.md",
+            ", ".join(f"{w.name} {rates[w.name]:.0f}/{w.hz:g} Hz" for w in short),
+        )
+        self._restart(now)
 
     # ------------------------------------------------------------------ the verdict
     def _verdict(self) -> tuple[str, bool]:
@@ -322,9 +355,12 @@ class StreamRequester:
             f"SRn_RAW_SENS={min(round(hz), 50)} for {'+'.join(names)} "
             "(n = that port; SR0 = USB), and let no ground station or router lower the rates"
         )
-        px4 = "on PX4 (MAV_n_CONFIG on that port) add to etc/extras.txt on the SD card: " + "; ".join(
+        px4 = "on PX4 (MAV_n_CONFIG on that port) add to /fs/microsd/etc/extras.txt: " + "; ".join(
             f"mavlink stream -d /dev/ttySx -s {w.name} -r {w.hz:g}" for w in missing
         )
+        if any(w.name.startswith(("RAW_IMU", "SCALED_IMU")) for w in missing):
+            px4 += ' (PX4\'s usual IMU message is HIGHRES_IMU: ingest.imu_message = "HIGHRES_IMU")'
+
         if self.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
             return ardupilot
         if self.autopilot == MAV_AUTOPILOT_PX4:
