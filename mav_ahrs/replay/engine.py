@@ -39,18 +39,18 @@ from typing import Any
 import numpy as np
 
 from mav_ahrs.calibration.apply import Corrector
-from mav_ahrs.calibration.status import corrected_imu, corrected_mag, corrects_imu
 from mav_ahrs.calibration.store import CalibrationError, load_calibration
 from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format
-from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
-from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
+from mav_ahrs.io.logs.records import Event, Item, ReadStats, RefAltitude, RefAttitude
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position
+from mav_ahrs.pipeline import OutputHandler, SampleClock, SamplePipeline, SiteHooks, Taps
 from mav_ahrs.replay import background
 from mav_ahrs.replay.timing import StreamTiming
-from mav_ahrs.survey import plausible_position
+from mav_ahrs.survey import RELEARN_KM, Site, SiteLearner, plausible_position
 
 MIN_IMU_RATE_HZ = 20.0
 SURVEY_MAX_BYTES = 64 << 20
@@ -340,24 +340,22 @@ MAX_RECORDED_ROWS = 500_000
 
 
 class _Recorder:
+    """The kept solution, clocked by the pipeline's sample-time clock (the live service's schedule)."""
+
     def __init__(self, rate_hz: float, max_rows: int | None = None) -> None:
-        self.interval = 1.0 / rate_hz if rate_hz > 0 else 0.0
-        self.next_due: float | None = None
+        interval = 1.0 / rate_hz if rate_hz > 0 else 0.0
+        self.clock: SampleClock[str] = SampleClock({"record": interval}, ("record",))
         self.rows = array("d")  # _WIDTH doubles per recorded output: 200 bytes, no per-row objects
         self.max_rows = MAX_RECORDED_ROWS if max_rows is None else max_rows
         self.decimations = 0
 
-    def due(self, t: float) -> bool:
-        if self.interval == 0.0:
-            return True
-        # The live service's schedule: sample-clocked, phase kept, a microsecond of slack for the
-        # float rounding of due times against integer-microsecond stamps, restarted after a gap.
-        nd = self.next_due
-        if nd is None or t >= nd - 1e-6 or t < nd - 10.0 * self.interval:
-            base = nd if nd is not None and -1e-6 <= t - nd < self.interval else t
-            self.next_due = base + self.interval
-            return True
-        return False
+    @property
+    def interval(self) -> float:
+        return self.clock.intervals["record"] or 0.0
+
+    def on_output(self, out: EstimatorOutput, due: list[Any]) -> None:
+        del due  # the recording is the clock's only output
+        self.record(out)
 
     def record(self, out: EstimatorOutput) -> None:
         st = out.aid_status
@@ -392,9 +390,10 @@ class _Recorder:
         del self.rows[keep * _WIDTH :]
         self.decimations += 1
         if self.interval > 0.0:
-            self.interval *= 2.0
-        else:
-            self.interval = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+            self.clock.intervals["record"] = self.interval * 2.0
+        else:  # every sample until now: from here on, clocked at the kept rows' median interval
+            self.clock.intervals["record"] = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+            self.clock.restart("record")
 
     def solution(self) -> Solution:
         if not self.rows:
@@ -563,6 +562,209 @@ def _cpu_s() -> float:
     return time.process_time() + child.ru_utime + child.ru_stime
 
 
+@dataclass
+class _Setup:
+    """What the survey decided: streams, the estimator's params, where the site and date come from."""
+
+    imu: str | None
+    mag: str | None
+    baro: str | None
+    params: EstimatorParams
+    site_note: str
+    date_note: str
+    unix_s: float | None  # the recording's UNIX time (for the date of a learned site), if known
+    truth: list[Series]
+    verdict: Verdict
+    median_imu_dt_s: float
+
+
+def _setup(
+    path: Path, fmt: str, opts: ReplayOptions, sv: Survey, tlog_unix: float | None
+) -> _Setup:
+    """Streams, site and date from the survey. A site comes from the configuration (``--set``) or a
+    SITL truth file; otherwise it is learned from the fixes as they come, by the live service's rule
+    (mav_ahrs.pipeline), so that a log replays as it was flown."""
+    user_params, _, user_keys = _configs(opts.overrides)
+    truth_file = truth_path_for(path) if opts.truth and fmt == "tlog" else None
+    truth_series: list[Series] = []
+    site_note = "unknown (no GNSS fix in the log): no earth rate, normal gravity at 45 deg, magnetic heading"
+    site: tuple[float, float, float] | None = None
+    if truth_file is not None and sv.position is None:
+        att, alt, site = load_truth(truth_file)
+        truth_series = [att, alt]
+        site_note = f"{site[0]:.5f}, {site[1]:.5f}, {site[2]:.0f} m from the truth file {truth_file.name}"
+    elif truth_file is not None:
+        att, alt, _ = load_truth(truth_file)
+        truth_series = [att, alt]
+    unix = sv.unix_time_s if sv.unix_time_s is not None else tlog_unix
+    year = _decimal_year(unix) if unix is not None else None
+    date_note = "unknown: the magnetic model's default date" if year is None else f"{year:.2f}"
+    if year is not None:
+        date_note += " (GNSS time)" if sv.unix_time_s is not None else " (ground-station clock of the tlog)"
+    base: dict[str, Any] = {}
+    if site is not None:
+        base.update(latitude_deg=site[0], longitude_deg=site[1], altitude_m=site[2])
+    if year is not None:
+        base["decimal_year"] = year
+    base = {k: v for k, v in base.items() if f"estimator.{k}" not in user_keys}
+    params = dataclasses.replace(user_params, **base)
+    if any(k in user_keys for k in ("estimator.latitude_deg", "estimator.longitude_deg")):
+        site_note = "from --set"
+    imu_label = _pick(opts.imu, sv.imu_times, "IMU")
+    # Sparse verdict from the survey.
+    t_imu = np.asarray(sv.imu_times.get(imu_label, []) if imu_label else [], dtype=float)
+    dt_imu = np.diff(t_imu)
+    dt_imu = dt_imu[dt_imu > 0]
+    med_imu = float(np.median(dt_imu)) if dt_imu.size else math.inf
+    return _Setup(
+        imu=imu_label,
+        mag=_pick(opts.mag, sv.mag_sources, "magnetometer"),
+        baro=_pick(opts.baro, sv.baro_sources, "barometer"),
+        params=params,
+        site_note=site_note,
+        date_note=date_note,
+        unix_s=unix if year is not None else None,
+        truth=truth_series,
+        verdict=_verdict(imu_label, int(t_imu.size), med_imu, params, opts.min_imu_rate_hz),
+        median_imu_dt_s=med_imu,
+    )
+
+
+def _open(
+    path: Path, fmt: str, on_message: Callable[[int, Any], None] | None,
+    ingest_cfg: IngestConfig | None, replay_source: Any,
+) -> tuple[Any, Iterator[Item], list[Item], Survey]:  # fmt: skip
+    """The source, its item stream, the items the survey kept (to replay first) and the survey."""
+    # One pass: the survey's items are kept and the replay goes on from the same stream. Only a
+    # per-message hook (re-broadcast, tlog copy), called as messages are decoded, needs the survey
+    # to read the start of the log on its own first, so that it sees the messages in step with us.
+    kept: list[Item] = []
+    source = replay_source if replay_source is not None else open_source(path, fmt, ingest_cfg)
+    if on_message is not None and fmt == "tlog":
+        first = open_source(path, fmt, ingest_cfg)
+        sv = survey(iter(first), lambda: first.bytes_consumed)
+        source.messages = on_message
+        stream = iter(source)
+    else:
+        stream = iter(source)
+        sv = survey(stream, lambda: source.bytes_consumed, keep=kept)
+    return source, stream, kept, sv
+
+
+class _Pass:
+    """The replay pass: every item of the chosen streams through the sample pipeline (when the
+    estimator runs), the stream timing, references and events kept as they come."""
+
+    def __init__(
+        self, setup: _Setup, opts: ReplayOptions, cal: Corrector,
+        on_output: Callable[[EstimatorOutput], None] | None,
+    ) -> None:  # fmt: skip
+        params = setup.params
+        self.setup = setup
+        self.notes: list[str] = []
+        self.site_note = setup.site_note
+        self.sites_learned = 0
+        self.rec = _Recorder(opts.rate_hz)
+        self.refs = _SeriesBuilder()
+        self.events: list[Event] = []
+        # Bounded: per-stream interval tables and per-second bins, never every stamp.
+        self.imu_t = StreamTiming(params.imu_max_dt_s)
+        self.mag_t = StreamTiming(1.0)
+        self.baro_t = StreamTiming(params.baro_timeout_s)
+        self.t_first_imu: float | None = None
+        self.t_last_imu = 0.0
+        self.held_n = {"mag": 0, "baro": 0}  # unchanged values emitted as genuine readings (io.held)
+        self.sensor_rates: dict[str, float] = {}
+        self.est: Estimator | None = None
+        self.pipe: SamplePipeline | None = None
+        self.peers: Any = None
+        if not setup.verdict.ok:
+            return
+        if opts.compare:
+            from mav_ahrs.replay.compare import Peers
+
+            self.peers = Peers(opts.compare, setup.median_imu_dt_s, opts.rate_hz)
+        self.est = Estimator(params)
+        self.pipe = SamplePipeline(
+            self.est, cal,
+            taps=self._peer_taps(),
+            clock=self.rec.clock,
+            on_output=self._recorded if on_output is None else self._recorded_and(on_output),
+            site=SiteLearner(params),
+            site_hooks=SiteHooks(learned=self._site_learned, refused=self._site_refused),
+            wall_clock=lambda: setup.unix_s,
+        )  # fmt: skip
+
+    def _peer_taps(self) -> Taps:
+        peers = self.peers
+        if peers is None:
+            return Taps()
+        return Taps(imu_corrected=peers.imu, mag_corrected=lambda t_s, field: peers.mag(field))
+
+    def _recorded(self, out: EstimatorOutput, due: list[Any]) -> None:
+        self.rec.on_output(out, due)
+
+    def _recorded_and(self, hook: Callable[[EstimatorOutput], None]) -> OutputHandler:
+        def both(out: EstimatorOutput, due: list[Any]) -> None:
+            self.rec.on_output(out, due)
+            hook(out)
+
+        return both
+
+    def _site_learned(self, site: Site, fix: Position) -> None:
+        self.sites_learned += 1
+        if self.sites_learned > 1:  # a fix past RELEARN_KM from the site in use
+            moved = f"the fix moved more than {RELEARN_KM:g} km"
+            self.notes.append(f"site re-learned at {fix.t_s:.1f} s: {moved}")
+        self.site_note = (
+            f"{site.latitude_deg:.5f}, {site.longitude_deg:.5f}, {site.altitude_m:.0f} m from the 3-D fix "
+            f"({fix.source}) learned at {fix.t_s:.1f} s, as the live service learns it (before it, heading "
+            "magnetic and no earth rate)"
+        )
+
+    def _site_refused(self, site: Site, exc: ValueError) -> None:
+        del site
+        self.notes.append(f"a fix was not usable as the site: {exc}")
+
+    def item(self, item: Item) -> None:
+        """One item of the log, in its order."""
+        s = self.setup
+        pipe = self.pipe
+        if isinstance(item, ImuSample):
+            if item.source != s.imu:
+                return
+            self.imu_t.add(item.t_s)
+            if self.t_first_imu is None:
+                self.t_first_imu = self.mag_t.t0_s = self.baro_t.t0_s = self.imu_t.t0_s = item.t_s
+            self.t_last_imu = item.t_s
+            if pipe is not None:
+                pipe.push_imu(item)
+        elif isinstance(item, MagSample):
+            if item.source != s.mag:
+                return
+            self.mag_t.add(item.t_s)
+            self.held_n["mag"] += item.held
+            if item.rate_hz:
+                self.sensor_rates["mag"] = item.rate_hz
+            if pipe is not None:
+                pipe.push_mag(item)
+        elif isinstance(item, BaroSample):
+            if item.source != s.baro:
+                return
+            self.baro_t.add(item.t_s)
+            self.held_n["baro"] += item.held
+            if item.rate_hz:
+                self.sensor_rates["baro"] = item.rate_hz
+            if pipe is not None:
+                pipe.push_baro(item)
+        elif isinstance(item, RefAttitude | RefAltitude):
+            self.refs.add(item)
+        elif isinstance(item, Event):
+            self.events.append(item)
+        elif pipe is not None:
+            pipe.push(item)  # GNSS, position fixes and UNIX time
+
+
 def _replay(
     path: Path,
     fmt: str,
@@ -574,7 +776,6 @@ def _replay(
     tlog_unix: float | None,
     replay_source: Any,
 ) -> ReplayResult:
-    user_params, _, user_keys = _configs(opts.overrides)
     notes: list[str] = []
     cal = Corrector()
     if opts.calibration is not None:
@@ -583,165 +784,31 @@ def _replay(
         except CalibrationError as exc:
             raise ValueError(str(exc)) from exc
         notes.append(f"calibration {opts.calibration} applied to the samples (as the live service does)")
-    cal_imu, cal_mag = corrects_imu(cal), cal.mag is not None
-    # One pass: the survey's items are kept and the replay goes on from the same stream. Only a
-    # per-message hook (re-broadcast, tlog copy), called as messages are decoded, needs the survey
-    # to read the start of the log on its own first, so that it sees the messages in step with us.
-    kept: list[Item] = []
-    if replay_source is None:
-        replay_source = open_source(path, fmt, ingest_cfg)
-    source = replay_source
-    if on_message is not None and fmt == "tlog":
-        first = open_source(path, fmt, ingest_cfg)
-        sv = survey(iter(first), lambda: first.bytes_consumed)
-        source.messages = on_message
-        stream = iter(source)
-    else:
-        stream = iter(source)
-        sv = survey(stream, lambda: source.bytes_consumed, keep=kept)
-
-    imu_label = _pick(opts.imu, sv.imu_times, "IMU")
-    mag_label = _pick(opts.mag, sv.mag_sources, "magnetometer")
-    baro_label = _pick(opts.baro, sv.baro_sources, "barometer")
-
-    # Site and date.
-    truth_file = truth_path_for(path) if opts.truth and fmt == "tlog" else None
-    truth_series: list[Series] = []
-    site_note = "unknown (no GNSS fix in the log): no earth rate, normal gravity at 45 deg, magnetic heading"
-    site: tuple[float, float, float] | None = None
-    if sv.position is not None:
-        p = sv.position
-        site = (p.lat_deg, p.lon_deg, p.alt_m)
-        site_note = f"{p.lat_deg:.5f}, {p.lon_deg:.5f}, {p.alt_m:.0f} m from the first 3-D fix ({p.source})"
-    if truth_file is not None:
-        att, alt, tsite = load_truth(truth_file)
-        truth_series = [att, alt]
-        if site is None:
-            site = tsite
-            site_note = (
-                f"{tsite[0]:.5f}, {tsite[1]:.5f}, {tsite[2]:.0f} m from the truth file {truth_file.name}"
-            )
-    unix = sv.unix_time_s if sv.unix_time_s is not None else tlog_unix
-    year = _decimal_year(unix) if unix is not None else None
-    date_note = "unknown: the magnetic model's default date" if year is None else f"{year:.2f}"
-    if year is not None:
-        date_note += " (GNSS time)" if sv.unix_time_s is not None else " (ground-station clock of the tlog)"
-
-    base: dict[str, Any] = {}
-    if site is not None:
-        base.update(latitude_deg=site[0], longitude_deg=site[1], altitude_m=site[2])
-    if year is not None:
-        base["decimal_year"] = year
-    base = {k: v for k, v in base.items() if f"estimator.{k}" not in user_keys}
-    params = dataclasses.replace(user_params, **base)
-    learn_site = not params.site_known  # a fix after the survey: learned when it comes
-    if site is not None and any(
-        k in user_keys for k in ("estimator.latitude_deg", "estimator.longitude_deg")
-    ):
-        site_note = "from --set"
-
-    # Sparse verdict from the survey.
-    t_imu = np.asarray(sv.imu_times.get(imu_label, []) if imu_label else [], dtype=float)
-    dt_imu = np.diff(t_imu)
-    dt_imu = dt_imu[dt_imu > 0]
-    med_imu = float(np.median(dt_imu)) if dt_imu.size else math.inf
-    verdict = _verdict(imu_label, int(t_imu.size), med_imu, params, opts.min_imu_rate_hz)
-
-    # Replay pass.
-    est = Estimator(params) if verdict.ok else None
-    peers = None
-    if opts.compare and verdict.ok:
-        from mav_ahrs.replay.compare import Peers
-
-        peers = Peers(opts.compare, med_imu, opts.rate_hz)
-    rec = _Recorder(opts.rate_hz)
-    refs = _SeriesBuilder()
-    events: list[Event] = []
-    # Bounded: per-stream interval tables and per-second bins, never every stamp.
-    imu_t = StreamTiming(params.imu_max_dt_s)
-    mag_t = StreamTiming(1.0)
-    baro_t = StreamTiming(params.baro_timeout_s)
-    t_first_imu: float | None = None
-    t_last_imu = 0.0
+    source, stream, kept, sv = _open(path, fmt, on_message, ingest_cfg, replay_source)
+    setup = _setup(path, fmt, opts, sv, tlog_unix)
+    run = _Pass(setup, opts, cal, on_output)
     total = max(path.stat().st_size, 1)
-    held_n = {"mag": 0, "baro": 0}  # unchanged values emitted as genuine readings (mav_ahrs.io.held)
-    sensor_rates: dict[str, float] = {}
     n = 0
     for item in itertools.chain(kept, stream):
         n += 1
         if tap is not None:
             tap(item)
-        if isinstance(item, ImuSample):
-            if item.source != imu_label:
-                continue
-            imu_t.add(item.t_s)
-            if t_first_imu is None:
-                t_first_imu = mag_t.t0_s = baro_t.t0_s = imu_t.t0_s = item.t_s
-            t_last_imu = item.t_s
-            gyro, accel = corrected_imu(cal, item) if cal_imu else (item.gyro_rad_s, item.accel_m_s2)
-            if peers is not None:
-                peers.imu(item.t_s, gyro, accel)
-            if est is not None and est.push_imu(item.t_s, gyro, accel, item.temperature_c):
-                if rec.due(item.t_s):
-                    out = est.output()
-                    rec.record(out)
-                    if on_output is not None:
-                        on_output(out)
-        elif isinstance(item, MagSample):
-            if item.source != mag_label:
-                continue
-            mag_t.add(item.t_s)
-            held_n["mag"] += item.held
-            if item.rate_hz:
-                sensor_rates["mag"] = item.rate_hz
-            mag_field = corrected_mag(cal, item) if cal_mag else item.field_gauss
-            if peers is not None:
-                peers.mag(mag_field)
-            if est is not None:
-                est.push_mag(item.t_s, mag_field)
-        elif isinstance(item, BaroSample):
-            if item.source != baro_label:
-                continue
-            baro_t.add(item.t_s)
-            held_n["baro"] += item.held
-            if item.rate_hz:
-                sensor_rates["baro"] = item.rate_hz
-            if est is not None:
-                est.push_baro(item.t_s, item.pressure_pa, item.temperature_c)
-        elif isinstance(item, GnssSample):
-            if est is not None:
-                est.push_gnss(item.t_s, item.fix)
-        elif isinstance(item, RefAttitude | RefAltitude):
-            refs.add(item)
-        elif isinstance(item, Event):
-            events.append(item)
-        elif (
-            isinstance(item, Position)
-            and learn_site
-            and item.fix_3d
-            and est is not None
-            and plausible_position(item.lat_deg, item.lon_deg)
-        ):
-            learn_site = False
-            try:
-                when = params.decimal_year if year is None else year
-                est.set_site(item.lat_deg, item.lon_deg, item.alt_m, when)
-            except ValueError as exc:
-                notes.append(f"a late fix was not usable as the site: {exc}")
-                continue
-            site_note = (
-                f"{item.lat_deg:.5f}, {item.lon_deg:.5f}, {item.alt_m:.0f} m from the first 3-D fix "
-                f"({item.source}), learned at {item.t_s:.1f} s (after the first minute: before it, heading "
-                "magnetic and no earth rate)"
-            )
+        run.item(item)
         if opts.progress is not None and n % 20000 == 0:
             opts.progress(source.bytes_consumed / total)
     if opts.progress is not None:
         opts.progress(1.0)
-    if est is not None:
-        params = est.params  # with a site learned on the way
+    return _result(path, fmt, opts, source, setup, run, notes + run.notes)
 
-    references = refs.series() + truth_series
+
+def _result(
+    path: Path, fmt: str, opts: ReplayOptions, source: Any, setup: _Setup, run: _Pass, notes: list[str]
+) -> ReplayResult:
+    """The replay's result, with the verdict over the whole log and the notes on what it saw."""
+    est = run.est
+    params = est.params if est is not None else setup.params  # with a site learned on the way
+    references = run.refs.series() + setup.truth
+    imu_t, mag_t, baro_t = run.imu_t, run.mag_t, run.baro_t
     for timing in (imu_t, mag_t, baro_t):
         timing.finish()
     if not (imu_t.count or mag_t.count or baro_t.count or references):
@@ -751,19 +818,45 @@ def _replay(
             f"{st.bytes_total} bytes garbage, no sensor samples and no references"
         )
     # The verdict again over the whole log (the survey saw only its start).
+    verdict = setup.verdict
     full = _verdict(
-        imu_label, imu_t.count, imu_t.percentile_dt_s(50.0) if imu_t.intervals else math.inf, params,
+        setup.imu, imu_t.count, imu_t.percentile_dt_s(50.0) if imu_t.intervals else math.inf, params,
         opts.min_imu_rate_hz,
     )  # fmt: skip
     if verdict.ok and not full.ok:
         notes.append(f"over the whole log: {full.reason}")
     elif not verdict.ok:
         verdict = full if not full.ok else verdict
-    rates = [
-        StreamRates.of("imu", imu_label or "-", imu_t),
-        StreamRates.of("mag", mag_label or "-", mag_t),
-        StreamRates.of("baro", baro_label or "-", baro_t),
-    ]
+    labels = {"imu": setup.imu or "-", "mag": setup.mag or "-", "baro": setup.baro or "-"}
+    notes += _log_notes(fmt, opts, source, params, labels["baro"], run)
+    return ReplayResult(
+        path=path,
+        format=fmt,
+        stats=source.stats,
+        reader_counters=source.counters(),
+        estimator_counters=dict(est.counters) if est is not None else {},
+        params=params,
+        site=run.site_note,
+        date=setup.date_note,
+        verdict=verdict,
+        rates=[StreamRates.of(k, labels[k], t) for k, t in zip(labels, (imu_t, mag_t, baro_t), strict=True)],
+        solution=run.rec.solution(),
+        references=references,
+        events=run.events,
+        t0_s=run.t_first_imu if run.t_first_imu is not None else 0.0,
+        t_end_s=run.t_last_imu,
+        timing={"imu": imu_t, "mag": mag_t, "baro": baro_t},
+        notes=notes,
+        streams=labels,
+        sensor_rates=run.sensor_rates,
+        peers=run.peers.series(_declination_rad(params)) if run.peers is not None else {},
+    )
+
+
+def _log_notes(
+    fmt: str, opts: ReplayOptions, source: Any, params: EstimatorParams, baro_label: str, run: _Pass
+) -> list[str]:
+    notes = []
     if fmt == "bin" and getattr(source, "params", {}).get("BARO_PRIMARY") and opts.baro is None:
         notes.append(
             f"BARO_PRIMARY={source.params['BARO_PRIMARY']:g}: the autopilot's primary baro is another "
@@ -784,40 +877,18 @@ def _replay(
         )
     if getattr(source, "units_checked", None):
         notes.append("units: " + ", ".join(f"{k} {v}" for k, v in source.units_checked.items()))
-    for key, rate in sensor_rates.items():
+    for key, rate in run.sensor_rates.items():
         notes.append(
-            f"{key}: the sensor updates at {rate:.1f} Hz (from value changes); {held_n[key]} unchanged "
+            f"{key}: the sensor updates at {rate:.1f} Hz (from value changes); {run.held_n[key]} unchanged "
             "values kept as genuine readings, repeats within an update dropped"
         )
-    t0 = t_first_imu if t_first_imu is not None else 0.0
-    t_end = t_last_imu
+    rec = run.rec
     if rec.decimations:
         notes.append(
             f"long log: the kept solution was thinned {rec.decimations}x to bound memory; "
             f"it is sampled every {rec.interval:.3f} s"
         )
-    return ReplayResult(
-        path=path,
-        format=fmt,
-        stats=source.stats,
-        reader_counters=source.counters(),
-        estimator_counters=dict(est.counters) if est is not None else {},
-        params=params,
-        site=site_note,
-        date=date_note,
-        verdict=verdict,
-        rates=rates,
-        solution=rec.solution(),
-        references=references,
-        events=events,
-        t0_s=t0,
-        t_end_s=t_end,
-        timing={"imu": imu_t, "mag": mag_t, "baro": baro_t},
-        notes=notes,
-        streams={"imu": imu_label or "-", "mag": mag_label or "-", "baro": baro_label or "-"},
-        sensor_rates=sensor_rates,
-        peers=peers.series(_declination_rad(params)) if peers is not None else {},
-    )
+    return notes
 
 
 def _declination_rad(params: EstimatorParams) -> float:
