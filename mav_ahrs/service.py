@@ -277,6 +277,9 @@ class Service:
             for text in cfg.outputs:
                 self._outputs.append(await stack.enter_async_context(open_link(text, 64)))
             if cfg.mqtt.url is not None:
+                from mav_ahrs.extras import require
+
+                require("aiomqtt", "mqtt", "--mqtt (mqtt.url)")
                 from mav_ahrs.io.mqtt import MqttPublisher
 
                 m = cfg.mqtt

@@ -243,6 +243,10 @@ class StreamLink(Link):
             log.warning("link %s: closed; reconnecting", self.name)
 
     async def __aenter__(self) -> StreamLink:
+        if self.spec.kind == "serial":  # a missing extra is one start-up line, not a dead input
+            from mav_ahrs.extras import require
+
+            require("serial_asyncio_fast", "serial", f"serial input {self.spec}")
         self._task = asyncio.create_task(self._pump(), name=f"link {self.name}")
         # Wait briefly for the first connection so early sends are not lost; carry on regardless.
         with contextlib.suppress(TimeoutError):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import stat
 import sys
@@ -121,13 +122,28 @@ def _not_a_log_file(path: str) -> str | None:
     return f"{path}: is {kind}, not a log file; record the stream to a file first (e.g. a .tlog)"
 
 
+EXIT_ERROR = 1  # a log could not be replayed (missing, unreadable, a missing extra): its one line on stderr
+EXIT_USAGE = 2  # a bad option, or a path that is not a log file
+EXIT_NO_SOLUTION = 3  # every log was read, but at least one gave NO SOLUTION (reason on stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Exit status: 0 every log replayed with a solution, EXIT_ERROR if any log failed, else
+    EXIT_NO_SOLUTION if any gave none, EXIT_USAGE for a bad option or a path that is not a file."""
     args = build_parser().parse_args(argv)
     for log in args.logs:
         why = _not_a_log_file(str(log))
         if why is not None:
             print(f"mav-ahrs replay: {why}", file=sys.stderr)
             return 2
+    if not args.no_plots and not args.realtime:  # before minutes of replay, not after them
+        from mav_ahrs.extras import MissingExtra, require
+
+        try:
+            require("matplotlib", "plot", "plotting the replay", "or replay with --no-plots")
+        except MissingExtra as exc:
+            print(f"mav-ahrs replay: {exc}", file=sys.stderr)
+            return EXIT_ERROR
     if args.fast:  # before any Estimator exists; local --jobs workers inherit it
         os.environ["MAV_AHRS_KERNELS"] = "numba"
     from mav_ahrs.replay.compare import parse_compare
@@ -162,12 +178,17 @@ def main(argv: list[str] | None = None) -> int:
             paths, args.out, settings, jobs=args.jobs, dask=args.dask,
             on_done=None if args.quiet else _fleet_progress,
         )  # fmt: skip
-    failed = 0
+    failed = no_solution = 0
     for r in rows:
         if r.status == "error":
             failed += 1
             print(f"mav-ahrs replay: {r.log}: {r.error}", file=sys.stderr)
-        elif not args.quiet:
+            continue
+        if r.status == "no solution":
+            no_solution += 1
+            rate = f", IMU at {r.imu_rate_hz:.1f} Hz" if math.isfinite(r.imu_rate_hz) else ""
+            print(f"mav-ahrs replay: {r.log}: NO SOLUTION ({r.verdict}{rate})", file=sys.stderr)
+        if not args.quiet:
             print(f"== {r.log}")
             print("\n".join(r.console))
             print()
@@ -180,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         from mav_ahrs.replay.fleet import out_dirs
 
         print(f"report: {Path(out_dirs(paths, args.out)[0] or '.') / 'report.html'}")
-    return 1 if failed == len(rows) else 0
+    return EXIT_ERROR if failed else EXIT_NO_SOLUTION if no_solution else 0
 
 
 if __name__ == "__main__":

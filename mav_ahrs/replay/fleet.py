@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mav_ahrs.config import StartupError
 from mav_ahrs.replay.engine import ReplayOptions, replay_log
 from mav_ahrs.replay.metrics import Row, find_row, format_table, summary_rows
 
@@ -115,6 +116,8 @@ def replay_to_dir(
             write_all(
                 result, rows, Path(out_dir), settings.recording_interval_s, settings.window_s, settings.plots
             )
+    except StartupError as exc:  # a missing extra: its one line says what to install
+        return LogSummary(log=str(path), status="error", error=str(exc))
     except Exception as exc:  # one bad log gets a row with its error, never sinks the batch
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""

@@ -176,7 +176,9 @@ def write_faults(result: ReplayResult, out_dir: Path) -> Path | None:
 
 # ---------------------------------------------------------------------------- plots
 def _plt() -> Any:
-    import matplotlib
+    from mav_ahrs.extras import require
+
+    matplotlib = require("matplotlib", "plot", "plotting the replay", "or replay with --no-plots")
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

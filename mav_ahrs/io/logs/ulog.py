@@ -105,7 +105,9 @@ class UlogReader:
         self.dropouts_ms = 0
 
     def __iter__(self) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        from pyulog import ULog  # type: ignore[import-untyped, unused-ignore]
+        from mav_ahrs.extras import require
+
+        ULog = require("pyulog", "replay", f"reading the PX4 log {self.path.name}").ULog  # noqa: N806
 
         self.stats = ReadStats(bytes_total=self.path.stat().st_size)
         with open(self.path, "rb") as fh:
