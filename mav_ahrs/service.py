@@ -30,9 +30,6 @@ from mav_ahrs.calibration.status import (
     NOT_CONFIGURED,
     CalibrationStatus,
     calibration_status,
-    corrected_imu,
-    corrected_mag,
-    corrects_imu,
 )
 from mav_ahrs.calibration.store import (
     CalibrationError,
@@ -44,19 +41,20 @@ from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.wmm import geomagnetic_field
-from mav_ahrs.io.ingest import Ingest
+from mav_ahrs.io.ingest import Ingest, site_sample
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
-from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample, Sample
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position, Sample
 from mav_ahrs.io.stream_requests import StreamRequester, reboot_count
 from mav_ahrs.io.transports import Link, open_link
 from mav_ahrs.magcal import COUNTERS as MAGCAL_COUNTERS
 from mav_ahrs.magcal import MagCalLink
 from mav_ahrs.modes import Mode, ModeChange, ModeManager, parse_key_hex
+from mav_ahrs.pipeline import SampleClock, SamplePipeline, SiteHooks, Taps
 from mav_ahrs.recorder import TlogRecorder
 from mav_ahrs.selftest import SEVERITY as SELFTEST_SEVERITY
 from mav_ahrs.selftest import ItemResult, SelfTest
-from mav_ahrs.survey import SiteLearner
+from mav_ahrs.survey import Site, SiteLearner
 
 log = logging.getLogger("mav_ahrs.service")
 
@@ -184,9 +182,9 @@ class Service:
                 if cfg.calibration_required:
                     raise
                 log.error("calibration refused, running uncalibrated: %s", e)
-        self.corrector = Corrector() if self.calibration is None else Corrector.from_record(self.calibration)
+        corrector = Corrector() if self.calibration is None else Corrector.from_record(self.calibration)
         self.pending_calibration: CalibrationRecord | None = None  # CAL_* writes, in effect at power-on
-        self.estimator = Estimator(cfg.estimator)
+        self.pipeline = self._sample_pipeline(cfg, corrector)  # its output clock: below, with the intervals
         self.ingest = Ingest(cfg.ingest)
         self.stats = ServiceStats()
         self.streams = StreamRequester(cfg.streams, cfg.ingest, time.monotonic())  # asks the autopilot
@@ -223,7 +221,7 @@ class Service:
             MSG_ESTIMATOR_STATUS: 1.0 / cfg.rates.health_hz,
         }
         self._defaults = dict(self.intervals_s)
-        self._next_due_s: dict[int, float] = {}
+        self._clock = self.pipeline.clock = SampleClock(self.intervals_s, SAMPLE_CLOCKED)
         self._last_flags = HealthFlags.NONE
         self._last_seq: dict[tuple[int, int], int] = {}
         self._started_wall = time.monotonic()
@@ -249,7 +247,6 @@ class Service:
         # recording waits for the mode decision.
         self._announce_calibration()
         self.selftest = SelfTest(cfg.selftest, self.bit.limits)
-        self.site = SiteLearner(cfg.estimator)
         self.recorder: TlogRecorder | None = None
         self._record_failure_reported = False
         if cfg.record_tlog is not None:
@@ -427,10 +424,12 @@ class Service:
         if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             self._on_param(msg, link)
             return
-        if mtype in SURVEY_MESSAGES:
-            self._survey(msg, src)
         for sample in self.ingest.feed(msg, now, signed):
-            self.push_sample(sample)
+            self.pipeline.push(sample)
+        if mtype in SURVEY_MESSAGES and src == self._system_id:  # the site: only our own system's GPS
+            site = site_sample(msg, _msg_time_s(msg))
+            if site is not None:
+                self.pipeline.push(site)
         self._follow_source()
 
     def _count_source_seq(self, msg: Any) -> None:
@@ -470,38 +469,61 @@ class Service:
             self._lockout_event("factory_arm_unsigned", {"src": src})
             self._text(4, "AHRS: unsigned armed heartbeat: writes held")
 
+    def _sample_pipeline(self, cfg: ServiceConfig, corrector: Corrector) -> SamplePipeline:
+        """The one sample path (mav_ahrs/pipeline): the taps below, the calibration, the estimator, the
+        site from the autopilot's GPS (the receiver's clock for its date if the autopilot sends none)."""
+        return SamplePipeline(
+            Estimator(cfg.estimator),
+            corrector,
+            taps=Taps(
+                imu=self._tap_imu, mag=self._tap_mag, baro=self._tap_baro, imu_accepted=self._imu_accepted
+            ),
+            on_output=self._outputs_due,
+            site=SiteLearner(cfg.estimator),
+            site_hooks=SiteHooks(learned=self._site_learned, refused=self._site_refused),
+            wall_clock=time.time,
+        )
+
+    @property
+    def estimator(self) -> Estimator:
+        return self.pipeline.estimator
+
+    @property
+    def corrector(self) -> Corrector:
+        """The calibration correction in use (replaced when a compass calibration is accepted)."""
+        return self.pipeline.corrector
+
+    @corrector.setter
+    def corrector(self, value: Corrector) -> None:
+        self.pipeline.corrector = value
+
     def push_sample(self, sample: Sample) -> None:
-        """One SI sample: the built-in test's input checks, then the estimator."""
-        if isinstance(sample, MagSample):
-            self.magcal.raw_sample(sample)  # the compass calibration fits raw, uncorrected readings
-        # The BIT and the self-test judge the raw sample (saturation is a property of the sensor's
-        # output); the estimator gets it calibrated. ``sample`` itself stays raw.
-        cal = self.corrector
-        if isinstance(sample, ImuSample):
-            self._last_imu_wall = time.monotonic()
-            self.bit.imu(sample)
-            if self.selftest.collecting:
-                self.selftest.imu(sample)
-            gyro, accel = sample.gyro_rad_s, sample.accel_m_s2
-            if corrects_imu(cal):
-                gyro, accel = corrected_imu(cal, sample)
-            if self.estimator.push_imu(sample.t_s, gyro, accel, sample.temperature_c):
-                if self.modes.mode is Mode.POWER_ON and self.estimator.aligned:
-                    self._mode_changed(self.modes.power_on_complete(self.vehicle_armed))
-                self._after_imu(sample.t_s)
-        elif isinstance(sample, MagSample):
-            self.bit.mag(sample)
-            if self.selftest.collecting:
-                self.selftest.mag(sample)
-            field = sample.field_gauss if cal.mag is None else corrected_mag(cal, sample)
-            self.estimator.push_mag(sample.t_s, field)
-        elif isinstance(sample, BaroSample):
-            self.bit.baro(sample)
-            if self.selftest.collecting:
-                self.selftest.baro(sample)
-            self.estimator.push_baro(sample.t_s, sample.pressure_pa, sample.temperature_c)
-        elif isinstance(sample, GnssSample):
-            self.estimator.push_gnss(sample.t_s, sample.fix)
+        """One SI sample through the pipeline: the taps below, the calibration, the estimator."""
+        self.pipeline.push(sample)
+
+    # The BIT and the self-test judge the raw sample (saturation is a property of the sensor's
+    # output); the estimator gets it calibrated.
+    def _tap_imu(self, sample: ImuSample) -> None:
+        self._last_imu_wall = time.monotonic()
+        self.bit.imu(sample)
+        if self.selftest.collecting:
+            self.selftest.imu(sample)
+
+    def _tap_mag(self, sample: MagSample) -> None:
+        self.magcal.raw_sample(sample)  # the compass calibration fits raw, uncorrected readings
+        self.bit.mag(sample)
+        if self.selftest.collecting:
+            self.selftest.mag(sample)
+
+    def _tap_baro(self, sample: BaroSample) -> None:
+        self.bit.baro(sample)
+        if self.selftest.collecting:
+            self.selftest.baro(sample)
+
+    def _imu_accepted(self, sample: ImuSample) -> None:
+        del sample
+        if self.modes.mode is Mode.POWER_ON and self.estimator.aligned:
+            self._mode_changed(self.modes.power_on_complete(self.vehicle_armed))
 
     # ------------------------------------------------------------------ outputs
     @property
@@ -510,22 +532,8 @@ class Service:
             self._encoder = OutputEncoder(self._system_id, self.cfg.component_id)
         return self._encoder
 
-    def _after_imu(self, t_s: float) -> None:
-        due = []
-        for msg_id in SAMPLE_CLOCKED:
-            interval = self.intervals_s.get(msg_id)
-            if interval is None:
-                continue
-            next_due = self._next_due_s.get(msg_id)
-            # A microsecond of slack: due times accumulate float rounding against integer-us stamps.
-            if next_due is None or t_s >= next_due - 1e-6 or t_s < next_due - 10.0 * interval:
-                due.append(msg_id)
-                # Keep the phase; restart it after a gap or a reboot.
-                base = next_due if next_due is not None and -1e-6 <= t_s - next_due < interval else t_s
-                self._next_due_s[msg_id] = base + interval
-        if not due:
-            return
-        out = self.estimator.output()
+    def _outputs_due(self, out: EstimatorOutput, due: list[Any]) -> None:
+        """The sample-clocked outputs the pipeline's clock made due at this IMU sample."""
         for msg_id in due:
             self._emit(msg_id, out)
         if self.on_output is not None:
@@ -869,25 +877,8 @@ class Service:
             self._queue_text(sev, "AHRS: selftest pass")
         log.info("self-test %s: %s", self.selftest.state, {r.name: r.reason for r in results})
 
-    def _survey(self, msg: Any, src: int) -> None:
-        """Survey parameters from the autopilot's GPS (mav_ahrs/survey.py): only its own system's."""
-        learner = self.site
-        if not learner.enabled or src != self._system_id:
-            return
-        mtype = msg.get_type()
-        if mtype == "SYSTEM_TIME":
-            learner.system_time(int(msg.time_unix_usec))
-            return
-        if mtype == "GPS_RAW_INT" and msg.fix_type < 3:
-            return
-        site = learner.position(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, mtype, time.time())
-        if site is None:
-            return
-        try:
-            self.estimator.set_site(site.latitude_deg, site.longitude_deg, site.altitude_m, site.decimal_year)
-        except ValueError as e:
-            log.warning("site from %s not used: %s", mtype, e)
-            return
+    def _site_learned(self, site: Site, fix: Position) -> None:
+        """The pipeline took a site from the autopilot's GPS (mav_ahrs/survey.py): counted, logged, texted."""
         self.stats.counters["site_learned"] += 1
         p = self.estimator.params
         decl = p.declination_deg
@@ -896,7 +887,7 @@ class Service:
             decl = fm.declination_deg
         log.info(
             "site from %s: lat %.5f lon %.5f alt %.0f m, %.3f: declination %+.2f deg",
-            mtype,
+            fix.source,
             site.latitude_deg,
             site.longitude_deg,
             site.altitude_m,
@@ -906,6 +897,9 @@ class Service:
         self._queue_text(
             6, f"AHRS: site from GPS {site.latitude_deg:.2f} {site.longitude_deg:.2f} decl {decl:+.1f}"
         )
+
+    def _site_refused(self, site: Site, e: ValueError) -> None:
+        log.warning("site from %s not used: %s", site.source, e)
 
     def _recording_for_mode(self) -> None:
         """Factory mode starts the recording (with what power-on held); any other mode refuses or ends it."""
@@ -1044,7 +1038,7 @@ class Service:
             self.intervals_s[msg_id] = min(max(interval_us * 1e-6, floor), 3600.0)
         else:
             return int(mavlink2.MAV_RESULT_DENIED)
-        self._next_due_s.pop(msg_id, None)
+        self._clock.restart(msg_id)
         log.info("message %d interval -> %s s", msg_id, self.intervals_s[msg_id])
         return int(mavlink2.MAV_RESULT_ACCEPTED)
 
@@ -1280,6 +1274,15 @@ OUTPUT_COMMANDS = frozenset((mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV
 
 def _is_v2(msg: Any) -> bool:
     return bool(msg.get_msgbuf()[:1] == bytes((mavlink2.PROTOCOL_MARKER_V2,)))
+
+
+def _msg_time_s(msg: Any) -> float:
+    """A message's own time stamp in seconds (for the record only; NaN if it has none)."""
+    boot_ms = getattr(msg, "time_boot_ms", None)
+    if boot_ms is not None:
+        return float(boot_ms) * 1e-3
+    usec = getattr(msg, "time_usec", None)
+    return float(usec) * 1e-6 if usec is not None else math.nan
 
 
 def _param_name(raw: Any) -> str:

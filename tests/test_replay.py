@@ -312,8 +312,35 @@ def test_realtime_rebroadcast_on_loopback_udp() -> None:
     assert types.get("ATTITUDE_QUATERNION", 0) > 100 and types.get("HEARTBEAT", 0) >= 1
 
 
-@pytest.mark.parametrize("calibrated", [False, True], ids=["raw", "calibrated"])
-def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, calibrated: bool) -> None:
+def _with_fixes(tlog: Path, out: Path, fixes: list[tuple[float, float, float, float]]) -> None:
+    """``tlog`` with the autopilot's GLOBAL_POSITION_INT added: (from t s, lat deg, lon deg, alt m), one
+    a second from each start time until the next one's."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    sent = -math.inf
+    with open(out, "wb") as fh:
+        for wall_us, msg in TlogReader(tlog):
+            fh.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
+            t = msg.time_usec * 1e-6 if msg.get_type() == "RAW_IMU" else -math.inf
+            now = [f for f in fixes if t >= f[0]]
+            if now and t - sent >= 1.0:
+                sent = t
+                _, lat, lon, alt = now[-1]
+                fix = mavlink2.MAVLink_global_position_int_message(
+                    int(t * 1e3), int(lat * 1e7), int(lon * 1e7), int(alt * 1e3), 0, 0, 0, 0, 0
+                )
+                fh.write((wall_us + 1).to_bytes(8, "big") + fix.pack(mav))
+
+
+CANBERRA = (-35.3632, 149.1652, 584.0)
+SYDNEY = (-33.8688, 151.2093, 50.0)  # ~250 km away: past the re-learning distance
+
+
+@pytest.mark.parametrize(
+    "case", ["raw", "calibrated", "late_fix", "fix_moves"], ids=["raw", "calibrated", "late_fix", "fix_moves"]
+)
+def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, case: str) -> None:
     import dataclasses
 
     from mav_ahrs.calibration.mag import MagCalibration
@@ -322,6 +349,7 @@ def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, cal
     from mav_ahrs.core.estimator import EstimatorOutput
     from mav_ahrs.io.logs.tlog import survey_tlog
     from mav_ahrs.service import Service
+    from mav_ahrs.survey import decimal_year
 
     # GIVEN the stream an autopilot sends (SITL, with jitter, drops and duplicates), recorded as a tlog
     tlog = tmp_path / "hover.tlog"
@@ -332,27 +360,44 @@ def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, cal
     )  # fmt: skip
     # (and, in one case, a calibration file: gyro rest bias and a hard/soft-iron model)
     cal_file = None
-    if calibrated:
+    if case == "calibrated":
         cal_file = tmp_path / "cal.json"
         soft = np.array([[1.02, 0.01, 0.0], [0.01, 0.98, 0.0], [0.0, 0.0, 1.0]])
         mag = MagCalibration(offset_gauss=np.array([0.05, -0.02, 0.01]), matrix=soft)
         save_calibration(
             cal_file, CalibrationRecord("imu0", "2026-12-13", mag=mag, gyro_bias_rad_s=(0.001, -0.002, 0.0))
         )
-    # WHEN the replay runs it, recording at the service's attitude rate
+    # (in two, the autopilot's position: its first fix 12 s in, after alignment; or a first fix at 8 s
+    # and, from 18 s on, one more than 50 km away: the site is learned again)
+    fixes = {"late_fix": [(12.0, *CANBERRA)], "fix_moves": [(8.0, *CANBERRA), (18.0, *SYDNEY)]}.get(case)
+    if fixes is not None:
+        _with_fixes(tlog, tmp_path / "gps.tlog", fixes)
+        tlog = tmp_path / "gps.tlog"
+    # WHEN the replay runs it, recording at the service's attitude rate (the site, if any, from the
+    # fixes as they come: the truth file's is not used)
     replay_out: list[EstimatorOutput] = []
-    opts = ReplayOptions(rate_hz=50.0, calibration=None if cal_file is None else str(cal_file))
+    opts = ReplayOptions(
+        rate_hz=50.0, calibration=None if cal_file is None else str(cal_file), truth=fixes is None
+    )
     r = replay_log(tlog, opts, on_output=replay_out.append)
     assert r.params is not None and len(replay_out) > 1000
-    assert calibrated == any("calibration" in n for n in r.notes)
+    assert (case == "calibrated") == any("calibration" in n for n in r.notes)
     # AND the live service is fed the same bytes, with the same estimator and ingest configuration
+    # (with fixes: no site configured, and the receiver's clock the tlog's, for the date of the site)
     ingest = survey_tlog(tlog).ingest_config()
+    params = r.params
+    wall_s = next(iter(TlogReader(tlog)))[0] * 1e-6
+    if fixes is not None:
+        params = dataclasses.replace(
+            params, latitude_deg=None, longitude_deg=None, altitude_m=None, decimal_year=decimal_year(wall_s)
+        )
     cfg = dataclasses.replace(
-        load_config(None, []), estimator=r.params, ingest=ingest,
+        load_config(None, []), estimator=params, ingest=ingest,
         calibration_file=None if cal_file is None else str(cal_file),
     )  # fmt: skip
     live: list[EstimatorOutput] = []
     svc = Service(cfg, on_output=live.append)
+    svc.pipeline.wall_clock = lambda: wall_s
     for _, msg in TlogReader(tlog):
         svc.feed_bytes(bytes(msg.get_msgbuf()))
     # THEN every replayed output equals the live output at the same sample, bit for bit
@@ -363,6 +408,20 @@ def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, cal
         assert (o.quaternion_wxyz, o.altitude_amsl_m, o.sigma_roll_rad, o.flags) == (
             s.quaternion_wxyz, s.altitude_amsl_m, s.sigma_roll_rad, s.flags,
         )  # fmt: skip
+    if fixes is None:
+        return
+    # AND both learned the same site, by the same rule, when the fix came (and again past 50 km)
+    site = fixes[-1][1:]
+    for p in (r.params, svc.estimator.params):
+        assert p.latitude_deg == pytest.approx(site[0], abs=1e-6)
+        assert p.longitude_deg == pytest.approx(site[1], abs=1e-6)
+    assert svc.stats.counters["site_learned"] == len(fixes)
+    assert f"learned at {fixes[-1][0]:.0f}" in r.site
+    assert any("re-learned" in n for n in r.notes) == (len(fixes) > 1)
+    unknown = [bool(o.flags & HealthFlags.SITE_UNKNOWN) for o in replay_out]
+    t = np.array([o.time_s for o in replay_out])
+    assert all(unknown[i] for i in np.flatnonzero(t < fixes[0][0] - 0.1))
+    assert not any(unknown[i] for i in np.flatnonzero(t > fixes[0][0] + 0.1))
 
 
 @needs_real

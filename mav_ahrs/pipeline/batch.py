@@ -37,6 +37,26 @@ class BatchResult:
     counters: dict[str, int]
 
 
+def _time_order(
+    imu_t: FloatArray, mag_t: FloatArray | None, baro_t: FloatArray | None
+) -> tuple[list[int], list[int]]:
+    """(kind, index) of every sample in timestamp order; at equal times mag and baro first."""
+    times = [imu_t]
+    kinds = [np.full(imu_t.size, _IMU)]
+    index = [np.arange(imu_t.size)]
+    for t, kind in ((mag_t, _MAG), (baro_t, _BARO)):
+        if t is not None:
+            times.append(t)
+            kinds.append(np.full(t.size, kind))
+            index.append(np.arange(t.size))
+    all_t = np.concatenate(times)
+    all_k = np.concatenate(kinds)
+    all_i = np.concatenate(index)
+    # NaN timestamps sort last; the estimator rejects them.
+    order = np.lexsort((all_k, np.nan_to_num(all_t, nan=np.inf)))
+    return all_k[order].tolist(), all_i[order].tolist()
+
+
 def run_batch(
     params: EstimatorParams | None,
     imu_t_s: FloatArray,
@@ -57,79 +77,74 @@ def run_batch(
     pipe = SamplePipeline(est)  # no calibration, taps, site learning or output clock: every sample
     imu_t = np.asarray(imu_t_s, dtype=float)
     n = imu_t.size
-    times = [imu_t]
-    kinds = [np.full(n, _IMU)]
-    index = [np.arange(n)]
-    if mag_t_s is not None and mag is not None:
-        mt = np.asarray(mag_t_s, dtype=float)
-        times.append(mt)
-        kinds.append(np.full(mt.size, _MAG))
-        index.append(np.arange(mt.size))
-    if baro_t_s is not None and pressure_pa is not None:
-        bt = np.asarray(baro_t_s, dtype=float)
-        times.append(bt)
-        kinds.append(np.full(bt.size, _BARO))
-        index.append(np.arange(bt.size))
-    all_t = np.concatenate(times)
-    all_k = np.concatenate(kinds)
-    all_i = np.concatenate(index)
-    # NaN timestamps sort last; the estimator rejects them.
-    order = np.lexsort((all_k, np.nan_to_num(all_t, nan=np.inf)))
-
+    mag_t = np.asarray(mag_t_s, dtype=float) if mag_t_s is not None and mag is not None else None
+    baro_t = np.asarray(baro_t_s, dtype=float) if baro_t_s is not None and pressure_pa is not None else None
+    kinds, indices = _time_order(imu_t, mag_t, baro_t)
     gyro = np.asarray(gyro_rad_s, dtype=float).tolist()
     accel = np.asarray(accel_m_s2, dtype=float).tolist()
-    mag_list = np.asarray(mag, dtype=float).tolist() if mag is not None else []
-    pressure = np.asarray(pressure_pa, dtype=float).tolist() if pressure_pa is not None else []
-    mag_t = times[1].tolist() if mag is not None and mag_t_s is not None else []
-    baro_t = np.asarray(baro_t_s, dtype=float).tolist() if baro_t_s is not None else []
+    mag_list = np.asarray(mag, dtype=float).tolist() if mag_t is not None else []
+    pressure = np.asarray(pressure_pa, dtype=float).tolist() if baro_t is not None else []
+    mag_tl = mag_t.tolist() if mag_t is not None else []
+    baro_tl = baro_t.tolist() if baro_t is not None else []
     imu_tl = imu_t.tolist()
-
-    quat = np.zeros((n, 4))
-    alt = np.zeros(n)
-    alt_rel = np.zeros(n)
-    climb = np.zeros(n)
-    sig = np.zeros((n, 3))
-    sig_alt = np.zeros(n)
-    bg = np.zeros((n, 3))
-    ba = np.zeros((n, 3))
-    bm = np.zeros((n, 3))
-    flags = np.zeros(n, dtype=np.int64)
-    accepted = np.zeros(n, dtype=bool)
-    for j in order.tolist():
-        kind = all_k[j]
-        i = int(all_i[j])
+    rows = _Rows(n)
+    for kind, i in zip(kinds, indices, strict=True):
         if kind == _IMU:
-            accepted[i] = pipe.push_imu(ImuSample(imu_tl[i], tuple(gyro[i]), tuple(accel[i])))
+            accepted = pipe.push_imu(ImuSample(imu_tl[i], tuple(gyro[i]), tuple(accel[i])))
             out = est.output(with_aid_status=False)
-            quat[i] = out.quaternion_wxyz
-            alt[i] = out.altitude_amsl_m
-            alt_rel[i] = out.altitude_relative_m
-            climb[i] = out.climb_rate_m_s
-            sig[i] = (out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad)
-            sig_alt[i] = out.sigma_altitude_m
-            bg[i] = out.gyro_bias_rad_s
-            ba[i] = out.accel_bias_m_s2
-            bm[i] = out.mag_bias_gauss
-            flags[i] = int(out.flags)
+            rows.put(i, out, accepted)
             if on_sample is not None:
                 on_sample(i, out)
         elif kind == _MAG:
-            pipe.push_mag(MagSample(mag_t[i], tuple(mag_list[i])))
+            pipe.push_mag(MagSample(mag_tl[i], tuple(mag_list[i])))
         else:
-            pipe.push_baro(BaroSample(baro_t[i], pressure[i]))
-    return BatchResult(
-        t_s=imu_t,
-        quat_wxyz=quat,
-        euler_rad=quat_to_euler_array(quat),
-        altitude_amsl_m=alt,
-        altitude_relative_m=alt_rel,
-        climb_rate_m_s=climb,
-        sigma_rpy_rad=sig,
-        sigma_altitude_m=sig_alt,
-        gyro_bias_rad_s=bg,
-        accel_bias_m_s2=ba,
-        mag_bias_gauss=bm,
-        flags=flags,
-        accepted=accepted,
-        counters=est.counters,
-    )
+            pipe.push_baro(BaroSample(baro_tl[i], pressure[i]))
+    return rows.result(imu_t, est.counters)
+
+
+class _Rows:
+    """The per-IMU-sample solution arrays."""
+
+    def __init__(self, n: int) -> None:
+        self.quat = np.zeros((n, 4))
+        self.alt = np.zeros(n)
+        self.alt_rel = np.zeros(n)
+        self.climb = np.zeros(n)
+        self.sig = np.zeros((n, 3))
+        self.sig_alt = np.zeros(n)
+        self.bg = np.zeros((n, 3))
+        self.ba = np.zeros((n, 3))
+        self.bm = np.zeros((n, 3))
+        self.flags = np.zeros(n, dtype=np.int64)
+        self.accepted = np.zeros(n, dtype=bool)
+
+    def put(self, i: int, out: EstimatorOutput, accepted: bool) -> None:
+        self.accepted[i] = accepted
+        self.quat[i] = out.quaternion_wxyz
+        self.alt[i] = out.altitude_amsl_m
+        self.alt_rel[i] = out.altitude_relative_m
+        self.climb[i] = out.climb_rate_m_s
+        self.sig[i] = (out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad)
+        self.sig_alt[i] = out.sigma_altitude_m
+        self.bg[i] = out.gyro_bias_rad_s
+        self.ba[i] = out.accel_bias_m_s2
+        self.bm[i] = out.mag_bias_gauss
+        self.flags[i] = int(out.flags)
+
+    def result(self, imu_t: FloatArray, counters: dict[str, int]) -> BatchResult:
+        return BatchResult(
+            t_s=imu_t,
+            quat_wxyz=self.quat,
+            euler_rad=quat_to_euler_array(self.quat),
+            altitude_amsl_m=self.alt,
+            altitude_relative_m=self.alt_rel,
+            climb_rate_m_s=self.climb,
+            sigma_rpy_rad=self.sig,
+            sigma_altitude_m=self.sig_alt,
+            gyro_bias_rad_s=self.bg,
+            accel_bias_m_s2=self.ba,
+            mag_bias_gauss=self.bm,
+            flags=self.flags,
+            accepted=self.accepted,
+            counters=counters,
+        )
