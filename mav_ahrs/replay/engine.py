@@ -4,12 +4,13 @@ One streaming pass over the file (for a .tlog, after a look at its first seconds
 messages carry the sensors):
 
 1. **Survey** (the start of the stream: a minute of IMU data, or 64 MB): which instances carry the
-   sensors, the site (first 3-D GNSS fix; else a SITL truth file's first row; else unknown), the date
-   for the magnetic model, and the IMU rate. Its items are kept, so nothing is decoded twice. A fix
-   that comes later is learned when it comes, with ``Estimator.set_site``, as the live service does.
-2. **Replay**: every sample in time order into :class:`~mav_ahrs.Estimator` (for a .tlog through
-   :class:`~mav_ahrs.io.ingest.Ingest`, the same sequence as ``Service._on_message``), the solution
-   recorded at ``rate_hz`` of sample time, the references kept as they come.
+   sensors, the date for the magnetic model, and the IMU rate. Its items are kept, so nothing is
+   decoded twice.
+2. **Replay**: every sample in time order through the sample pipeline the live service runs
+   (:mod:`mav_ahrs.pipeline`: calibration, estimator, the site learned from the fixes as they come,
+   the sample-time clock of the recording; for a .tlog through :class:`~mav_ahrs.io.ingest.Ingest`,
+   as the service feeds it), the references kept as they come. A SITL truth file's first row is the
+   site from the start when the log has no fix.
 
 With two cores the decoding runs in a child process (:mod:`mav_ahrs.replay.background`) while this
 one fuses.
