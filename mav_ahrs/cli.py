@@ -45,7 +45,11 @@ def main(argv: list[str] | None = None) -> int:
         help="override any config key, e.g. rates.attitude_hz=25 (repeatable)",
     )
     run.add_argument(
-        "--input", help="autopilot link: udpin:0.0.0.0:14551, udpout:H:P, tcp:H:P, /dev/ttyACM0,921600"
+        "--input",
+        "--master",  # MAVProxy's name for it
+        dest="input",
+        help="autopilot link (alias --master): udpin:0.0.0.0:14551 (the default), udpout:H:P, tcp:H:P, "
+        "tcpin:H:P, /dev/ttyACM0,921600",
     )
     run.add_argument(
         "--out", action="append", help="ground-station endpoint, e.g. udpout:127.0.0.1:14550 (repeatable)"

@@ -29,12 +29,13 @@ from urllib.parse import urlsplit
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.ingest import IngestConfig
 
-ConnectionKind = Literal["udpin", "udpout", "tcp", "serial"]
+ConnectionKind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
 _NETWORK_KINDS: dict[str, ConnectionKind] = {
     "udpin": "udpin",
     "udp": "udpin",
     "udpout": "udpout",
     "tcp": "tcp",
+    "tcpin": "tcpin",
 }
 _WINDOWS_PORT = re.compile(r"COM\d+([,:]|$)", re.IGNORECASE)
 DEFAULT_SERIAL_BAUD = 115200  # as pymavlink's mavutil
@@ -74,13 +75,14 @@ class ConnectionSpec:
 
 
 _CONNECTION_HELP = (
-    "expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device "
+    "expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial device "
     "such as /dev/ttyACM0,921600 or /dev/ttyAMA0:921600"
 )
 
 
 def parse_connection(s: str) -> ConnectionSpec:
-    """Parse ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` (``udp:`` = ``udpin:``),
+    """Parse ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` (a client), ``tcpin:HOST:PORT``
+    (a server: the autopilot or a router connects to us) (``udp:`` = ``udpin:``),
     or a serial device ``DEVICE[,BAUD]`` / ``DEVICE[:BAUD]`` (``/dev/...`` or ``COMn``).
 
     ``HOST`` may be a bracketed IPv6 address. Raises ValueError with a readable message.
@@ -244,6 +246,32 @@ def check_bounds(prefix: str, obj: object) -> None:
                 raise ValueError(f"{f.name}: {v!r} is outside {_range_text(lo, hi, lo_open)} {what}")
 
 
+# ---------------------------------------------------------------------------- state paths
+def state_dir() -> str:
+    """Where the service keeps its state (fault log, pending params, signing state) by default, never
+    the working directory: ``$STATE_DIRECTORY`` (systemd's ``StateDirectory=``), else
+    ``$XDG_STATE_HOME/mav-ahrs``, else ``/var/lib/mav-ahrs`` for root (a system service, a container),
+    else ``~/.local/state/mav-ahrs``. Created when the first file is written."""
+    env = os.environ
+    systemd = env.get("STATE_DIRECTORY", "").split(":")[0]
+    if systemd:
+        return systemd
+    xdg = env.get("XDG_STATE_HOME", "")
+    if xdg:
+        return os.path.join(xdg, "mav-ahrs")
+    if hasattr(os, "geteuid") and os.geteuid() == 0:
+        return "/var/lib/mav-ahrs"
+    return os.path.join(os.path.expanduser("~"), ".local", "state", "mav-ahrs")
+
+
+def default_faults_db() -> str:
+    return os.path.join(state_dir(), "faults.sqlite")
+
+
+def default_params_file() -> str:
+    return os.path.join(state_dir(), "params.json")
+
+
 def _readable_file(name: str, path: str, what: str) -> None:
     """ValueError ``"name: path: <why>; expected <what>"`` unless ``path`` is a readable regular file."""
     try:
@@ -315,8 +343,9 @@ class MqttConfig:
 class FaultsConfig:
     """Built-in test fault log (SQLite, WAL). ``db`` None: no fault log (the checks still run)."""
 
-    db: str | None = "mav-ahrs-faults.sqlite"
-    """Path of the fault-log database (relative: to the working directory)."""
+    db: str | None = field(default_factory=default_faults_db)
+    """Path of the fault-log database (default: faults.sqlite in :func:`state_dir`; relative: to the
+    working directory; "none": no fault log)."""
     max_rows: int = 100_000
     """Rotation: the oldest events beyond this many rows are deleted."""
     flush_hz: float = 5.0
@@ -392,7 +421,8 @@ class ServiceConfig:
     """Everything ``mav-ahrs run`` needs."""
 
     input: str = "udpin:0.0.0.0:14551"
-    """Autopilot link: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyACM0,921600."""
+    """Autopilot link (``mav-ahrs run --input``, alias ``--master``): udpin:HOST:PORT, udpout:HOST:PORT,
+    tcp:HOST:PORT (client), tcpin:HOST:PORT (server), /dev/ttyACM0,921600."""
     outputs: tuple[str, ...] = ("udpout:127.0.0.1:14550",)
     """Ground-station endpoints for our messages."""
     output_to_input: bool = False
@@ -411,8 +441,9 @@ class ServiceConfig:
     factory_key_file: str | None = None
     """File holding the factory signing key (64 hex digits; surrounding whitespace ignored). It should
     be mode 0600: a group- or world-readable file loads with a warning."""
-    params_file: str | None = "mav-ahrs-params.json"
-    """Pending parameter set written in factory mode, applied at the next power-on (None: no file)."""
+    params_file: str | None = field(default_factory=default_params_file)
+    """Pending parameter set written in factory mode, applied at the next power-on (default: params.json
+    in :func:`state_dir`, with the signing state beside it; None: no file)."""
     calibration_file: str | None = None
     """Calibration store (docs/calibration.md), loaded and checked at power-on (None: run uncalibrated)."""
     calibration_required: bool = False
@@ -750,6 +781,8 @@ def _toml_lines(obj: Any, skip: tuple[str, ...] = ()) -> list[str]:
         v = getattr(obj, f.name)
         if v is None:
             default = f.default if f.default is not MISSING else None
+            if f.default_factory is not MISSING:
+                default = f.default_factory()
             # Unset and unset by default: a comment keeps the key visible; otherwise say so.
             lines.append(f"# {f.name} = (unset)" if default is None else f'{f.name} = "none"')
         else:

@@ -70,6 +70,7 @@ class FaultLog:
             uri = f"file:{self.path.resolve()}?mode=ro"
             self._db = sqlite3.connect(uri, uri=True, check_same_thread=False)
         else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # the default state directory, at first use
             self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=5.0)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")

@@ -3,7 +3,7 @@
 Examples::
 
     python -m sitl --list
-    python -m sitl --scenario maneuver --udp 127.0.0.1:14550 --speed 1
+    python -m sitl --scenario maneuver --udp 127.0.0.1:14551 --speed 1
     python -m sitl --scenario fixedwing --seed 3 --tlog out/fw.tlog --truth out/fw_truth.csv --speed 0
 """
 
@@ -19,6 +19,10 @@ from .mavlink_out import DEFAULT_MESSAGES, MESSAGE_CHOICES, Impairments, Packet,
 from .runner import TlogWriter, UdpSender, deliver, parse_hostport, write_truth_csv
 from .scenario import load_scenario, scenario_names
 from .simulation import simulate
+
+DEFAULT_UDP_PORT = 14551
+"""Where ``mav-ahrs run`` listens by default (its ``input``), so that the two work with no options;
+ground stations listen on 14550."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,7 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="barometer rate Hz, 10-50 (default: scenario's, else 25)",
     )
     p.add_argument(
-        "--udp", metavar="HOST:PORT", help="send MAVLink over UDP (default 127.0.0.1:14550 if no --tlog)"
+        "--udp",
+        metavar="HOST:PORT",
+        help="send MAVLink over UDP (default 127.0.0.1:14551, where mav-ahrs run listens, if no --tlog)",
     )
     p.add_argument("--tlog", type=Path, help="write a .tlog (8-byte BE usec timestamp + packet per record)")
     p.add_argument("--truth", type=Path, help="truth CSV path (default: beside --tlog as NAME.truth.csv)")
@@ -104,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError) as e:
         parser.error(str(e))
     if udp is None and a.tlog is None:
-        udp = ("127.0.0.1", 14550)
+        udp = ("127.0.0.1", DEFAULT_UDP_PORT)
     truth_path = a.truth
     if truth_path is None and a.tlog is not None:
         truth_path = a.tlog.with_name(a.tlog.stem + ".truth.csv")

@@ -34,6 +34,17 @@ MOSQUITTO = "/usr/sbin/mosquitto"
 
 
 # --------------------------------------------------------------------------------------------------
+# State: every test gets its own default state directory (fault log, params, signing state), inherited
+# by the services it starts, so that no test sees another's files (the defaults used to be the cwd).
+
+
+@pytest.fixture(autouse=True)
+def _own_state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xdg-state"))
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+
+
+# --------------------------------------------------------------------------------------------------
 # Ports
 
 

@@ -148,6 +148,7 @@ def atomic_write_bytes(
     fsync of the directory. ``on_chunk(bytes_written)`` is called after each chunk (a test hook)."""
     target = Path(path)
     directory = target.parent if str(target.parent) else Path(".")
+    directory.mkdir(parents=True, exist_ok=True)  # a default state directory that does not exist yet
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{target.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:

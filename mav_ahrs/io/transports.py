@@ -1,4 +1,5 @@
-"""MAVLink byte transports: UDP in/out, TCP client, serial. Async context managers + async iterators.
+"""MAVLink byte transports: UDP in/out, TCP client and server, serial. Async context managers, async
+iterators.
 
 Every link keeps a *bounded* receive buffer: when the consumer falls behind, the oldest chunk is
 shed and counted (``counters["rx_dropped"]``), so memory never grows. ``send`` never blocks: a full
@@ -277,8 +278,79 @@ class StreamLink(Link):
         self.counters["tx_bytes"] += len(data)
 
 
+class TcpServerLink(Link):
+    """``tcpin:HOST:PORT``: listens; the autopilot (or a router, a SITL) connects to us. One peer at a
+    time, as on a serial cable: a new connection replaces the old one (whose half-received frame must not
+    be spliced into the new byte stream, so it is closed). Sends go to the connected peer."""
+
+    def __init__(self, spec: ConnectionSpec, max_pending: int) -> None:
+        super().__init__(spec, max_pending)
+        self._server: asyncio.base_events.Server | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._reader_task: asyncio.Task[None] | None = None
+        self.counters["connects"] = 0
+
+    async def __aenter__(self) -> TcpServerLink:
+        assert self.spec.host is not None and self.spec.port is not None
+        try:
+            self._server = await asyncio.start_server(self._accept, self.spec.host, self.spec.port)
+        except OSError as exc:
+            raise StartupError(_endpoint_error(self.spec, exc)) from exc
+        log.info("link up %s (waiting for a connection)", self.name)
+        return self
+
+    @property
+    def local_port(self) -> int:
+        assert self._server is not None
+        return int(self._server.sockets[0].getsockname()[1])
+
+    async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        peer = writer.get_extra_info("peername")
+        old = self._writer
+        if old is not None:
+            log.warning("link %s: %s connected, replacing the previous peer", self.name, peer)
+            old.close()
+        else:
+            log.info("link %s: %s connected", self.name, peer)
+        self._writer = writer
+        self.counters["connects"] += 1
+        try:
+            while data := await reader.read(65536):
+                if self._writer is not writer:
+                    break  # replaced meanwhile
+                self._inbox.put(data)
+        except OSError as exc:
+            log.warning("link %s: read from %s failed (%s)", self.name, peer, exc)
+        finally:
+            if self._writer is writer:
+                self._writer = None
+                log.warning("link %s: %s disconnected; waiting for a connection", self.name, peer)
+            with contextlib.suppress(Exception):
+                writer.close()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await super().__aexit__(*exc)
+        if self._writer is not None:
+            self._writer.close()
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), 1.0)
+
+    def send(self, data: bytes) -> None:
+        w = self._writer
+        if w is None or w.is_closing() or w.transport.get_write_buffer_size() > 1 << 20:
+            self.counters["tx_errors"] += 1  # nobody connected, or a stalled peer: shed, never grow
+            return
+        w.write(data)
+        self.counters["tx_chunks"] += 1
+        self.counters["tx_bytes"] += len(data)
+
+
 def open_link(text_or_spec: str | ConnectionSpec, max_pending: int = 4096) -> Link:
     spec = parse_connection(text_or_spec) if isinstance(text_or_spec, str) else text_or_spec
     if spec.kind in ("udpin", "udpout"):
         return UdpLink(spec, max_pending)
+    if spec.kind == "tcpin":
+        return TcpServerLink(spec, max_pending)
     return StreamLink(spec, max_pending)
