@@ -617,6 +617,13 @@ def _setup(
     dt_imu = np.diff(t_imu)
     dt_imu = dt_imu[dt_imu > 0]
     med_imu = float(np.median(dt_imu)) if dt_imu.size else math.inf
+    verdict = _verdict(imu_label, int(t_imu.size), med_imu, params, opts.min_imu_rate_hz)
+    p = sv.position
+    if not verdict.ok and p is not None and not params.site_known:  # no estimator: the site as reported
+        params = dataclasses.replace(
+            params, latitude_deg=p.lat_deg, longitude_deg=p.lon_deg, altitude_m=p.alt_m
+        )
+        site_note = f"{p.lat_deg:.5f}, {p.lon_deg:.5f}, {p.alt_m:.0f} m from the first 3-D fix ({p.source})"
     return _Setup(
         imu=imu_label,
         mag=_pick(opts.mag, sv.mag_sources, "magnetometer"),
@@ -626,7 +633,7 @@ def _setup(
         date_note=date_note,
         unix_s=unix if year is not None else None,
         truth=truth_series,
-        verdict=_verdict(imu_label, int(t_imu.size), med_imu, params, opts.min_imu_rate_hz),
+        verdict=verdict,
         median_imu_dt_s=med_imu,
     )
 
