@@ -19,6 +19,7 @@ REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="shared real logs not present")
 QUIET = ("--set", "faults.db=none", "--set", "params_file=none", "--set", "selftest.enabled=false")
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ (INFO|WARNING) mav_ahrs\.")
+PROGRESS_LINE = re.compile(r"^\S+: (reading \(|\s*\d+% replayed)")  # replay on a pipe (docs/replay.md)
 
 
 def _hidden(tmp_path: Path, *modules: str) -> dict[str, str]:
@@ -52,7 +53,7 @@ def _last_line(proc: subprocess.CompletedProcess[str], status: int, prefix: str)
     assert proc.returncode == status, (proc.returncode, proc.stderr[-2000:])
     assert "Traceback" not in proc.stderr, proc.stderr
     assert lines and lines[-1].startswith(prefix), proc.stderr
-    assert all(LOG_LINE.match(ln) for ln in lines[:-1]), proc.stderr
+    assert all(LOG_LINE.match(ln) or PROGRESS_LINE.match(ln) for ln in lines[:-1]), proc.stderr
     return lines[-1]
 
 

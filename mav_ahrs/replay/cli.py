@@ -8,7 +8,9 @@ import os
 import stat
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TextIO
 
 from mav_ahrs.replay.fleet import LogSummary, Settings, format_fleet, replay_to_dir, run_fleet, write_fleet
 
@@ -77,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _progress(name: str) -> object:
+def _progress(name: str, plots: bool) -> Callable[[float], None]:
+    """The bar on a terminal, then a line while the report (and plots) are written."""
     last = [0.0]
 
     def show(frac: float) -> None:
@@ -92,6 +95,32 @@ def _progress(name: str) -> object:
             file=sys.stderr,
             flush=True,
         )
+        if frac >= 1.0:
+            print(f"writing the report{' and plots' if plots else ''}", file=sys.stderr, flush=True)
+
+    return show
+
+
+PIPE_STEP = 0.1  # a progress line per 10 % of the log...
+PIPE_EVERY_S = 10.0  # ...or per 10 s, whichever comes first
+
+
+def pipe_progress(
+    name: str, plots: bool, out: TextIO | None = None, clock: Callable[[], float] = time.monotonic
+) -> Callable[[float], None]:
+    """Progress for a pipe or a file (no bar): one plain line per 10 % or per 10 s, and one when the
+    report (and plots) are being written, so a long replay is never silent."""
+    start = clock()
+    last = {"step": 0, "t": start}
+
+    def show(frac: float) -> None:
+        now = clock()
+        step = int(frac / PIPE_STEP + 1e-9)
+        if frac < 1.0 and step <= last["step"] and now - last["t"] < PIPE_EVERY_S:
+            return
+        last["step"], last["t"] = max(step, int(last["step"])), now
+        tail = f"; writing the report{' and plots' if plots else ''}" if frac >= 1.0 else ""
+        print(f"{name}: {frac:4.0%} replayed, {now - start:.0f} s{tail}", file=out or sys.stderr, flush=True)
 
     return show
 
@@ -99,6 +128,13 @@ def _progress(name: str) -> object:
 def _fleet_progress(done: int, total: int, row: LogSummary) -> None:
     status = row.error if row.status == "error" else row.status
     print(f"[{done}/{total}] {Path(row.log).name}: {status}", file=sys.stderr, flush=True)
+
+
+def _size_mb(path: str) -> str:
+    try:
+        return f"{os.path.getsize(path) / 1e6:.1f} MB"
+    except OSError:
+        return "size unknown"
 
 
 def _not_a_log_file(path: str) -> str | None:
@@ -169,10 +205,15 @@ def main(argv: list[str] | None = None) -> int:
     paths = [str(p) for p in args.logs]
     single = len(paths) == 1 and args.dask is None
     if single:
-        show = _progress(Path(paths[0]).name) if not args.quiet and sys.stderr.isatty() else None
+        name = Path(paths[0]).name
+        show: Callable[[float], None] | None = None
+        if not args.quiet:
+            tty = sys.stderr.isatty()
+            show = _progress(name, not args.no_plots) if tty else pipe_progress(name, not args.no_plots)
+            print(f"{name}: reading ({_size_mb(paths[0])})", file=sys.stderr, flush=True)
         from mav_ahrs.replay.fleet import out_dirs
 
-        rows = [replay_to_dir(paths[0], out_dirs(paths, args.out)[0], settings, show)]  # type: ignore[arg-type]
+        rows = [replay_to_dir(paths[0], out_dirs(paths, args.out)[0], settings, show)]
     else:
         rows = run_fleet(
             paths, args.out, settings, jobs=args.jobs, dask=args.dask,

@@ -115,6 +115,16 @@ def summary_dict(result: ReplayResult, rows: list[Row]) -> dict[str, Any]:
     }
 
 
+def _bad_by_message(counts: Any, top: int = 5) -> list[str]:
+    """The bad records by the message they claim to be, most first (one line; none if there are none)."""
+    if not counts:
+        return []
+    ranked = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+    shown = ", ".join(f"{name} {n}" for name, n in ranked[:top])
+    more = f", {len(ranked) - top} more" if len(ranked) > top else ""
+    return [f"bad by msg {shown}{more}"]
+
+
 def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) -> list[str]:
     """The plain-words header: what was read, what was used, and the sparse-input verdict."""
     st = result.stats
@@ -124,6 +134,7 @@ def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) 
         f"{st.skipped} skipped {dict(st.bad) or ''}".rstrip()
         + (f", {st.bytes_skipped} garbage bytes" if st.bytes_skipped else "")
         + (f", truncated tail {st.truncated_tail_bytes} bytes" if st.truncated_tail_bytes else ""),
+        *_bad_by_message(st.bad_by_message),
         f"span       {result.t0_s:.1f} .. {result.t_end_s:.1f} s autopilot time "
         f"({result.t_end_s - result.t0_s:.1f} s)",
         f"site       {result.site}",

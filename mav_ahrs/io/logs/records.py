@@ -69,6 +69,9 @@ class ReadStats:
     records: int = 0
     by_type: Counter[str] = field(default_factory=Counter)
     bad: Counter[str] = field(default_factory=Counter)
+    bad_by_message: Counter[str] = field(default_factory=Counter)
+    """Bad records of a known frame by the message they claim to be ("DISTANCE_SENSOR (132)"): one known
+    definition mismatch usually accounts for most of them."""
     bytes_total: int = 0
     bytes_read: int = 0
     bytes_skipped: int = 0  # garbage between records, resynchronised over
@@ -83,6 +86,7 @@ class ReadStats:
             "records": self.records,
             "skipped": self.skipped,
             "bad": dict(self.bad),
+            "bad_by_message": dict(self.bad_by_message),
             "bytes_total": self.bytes_total,
             "bytes_skipped": self.bytes_skipped,
             "truncated_tail_bytes": self.truncated_tail_bytes,

@@ -54,6 +54,19 @@ def _packet_length(buf: bytearray, start: int) -> int | None:
     return 10 + plen + 2 + (13 if buf[start + 2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
 
 
+def _message_id(buf: bytearray, start: int) -> int:
+    """The message id in the header of the packet at ``start`` (MAVLink 1: byte 5; 2: bytes 7..9 LE)."""
+    if buf[start] == _V1:
+        return int(buf[start + 5])
+    return int.from_bytes(buf[start + 7 : start + 10], "little")
+
+
+def message_label(msg_id: int) -> str:
+    """``"DISTANCE_SENSOR (132)"``, or ``"id 60000"`` for an id our dialect does not know."""
+    known = mavlink2.mavlink_map.get(msg_id)
+    return f"{known.msgname} ({msg_id})" if known is not None else f"id {msg_id}"
+
+
 class TlogReader:
     """Iterate ``(wall_us, message)`` over a .tlog; ``stats`` fills as it goes. Re-iterable."""
 
@@ -109,6 +122,7 @@ class TlogReader:
                 if self._next_is_record(buf, pos + 8 + n, eof):
                     st.records += 1
                     st.bad["crc" if "CRC" in exc.message else "bad_message"] += 1
+                    st.bad_by_message[message_label(_message_id(buf, pos + 8))] += 1
                     pos += 8 + n
                     last_ts = ts
                 else:
@@ -121,6 +135,7 @@ class TlogReader:
             mtype = msg.get_type()
             if mtype.startswith("UNKNOWN_"):
                 st.bad["unknown_message"] += 1
+                st.bad_by_message[message_label(_message_id(buf, pos - n))] += 1
                 continue
             st.by_type[mtype] += 1
             yield ts, msg

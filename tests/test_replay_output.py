@@ -1,0 +1,106 @@
+"""Replay output for a user (issue #12): progress on a pipe, and the bad records by message."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import struct
+import subprocess
+from pathlib import Path
+
+import pytest
+from conftest import MAV_AHRS
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from mav_ahrs.io.logs.tlog import TlogReader
+from mav_ahrs.replay.cli import pipe_progress
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="shared real logs not present")
+
+
+def test_pipe_progress_one_line_per_tenth_or_ten_seconds() -> None:
+    now = [0.0]
+    out = io.StringIO()
+    show = pipe_progress("x.bin", plots=True, out=out, clock=lambda: now[0])
+    for t, frac in ((0.1, 0.01), (0.2, 0.05), (0.3, 0.12), (0.4, 0.15), (0.5, 0.19), (0.6, 0.31)):
+        now[0] = t
+        show(frac)
+    assert out.getvalue().splitlines() == ["x.bin:  12% replayed, 0 s", "x.bin:  31% replayed, 1 s"]
+    # A slow stretch inside one tenth: a line every 10 s all the same.
+    for t in (5.0, 10.7, 15.0, 21.0):  # the last line was at 0.6 s
+        now[0] = t
+        show(0.35)
+    assert out.getvalue().splitlines()[2:] == ["x.bin:  35% replayed, 11 s", "x.bin:  35% replayed, 21 s"]
+    now[0] = 30.0
+    show(1.0)
+    assert out.getvalue().splitlines()[-1] == "x.bin: 100% replayed, 30 s; writing the report and plots"
+
+
+@needs_real
+def test_replay_on_a_pipe_prints_progress_as_it_goes(tmp_path: Path) -> None:
+    log = REAL / "pixhawk_copter33_log171.bin"
+    proc = subprocess.run(
+        [MAV_AHRS, "replay", str(log), "--out", str(tmp_path), "--no-plots"],
+        capture_output=True, text=True, timeout=600,  # stderr is a pipe, not a terminal
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0] == f"{log.name}: reading (3.0 MB)", lines
+    percents = [int(m.group(1)) for ln in lines if (m := re.search(r": +(\d+)% replayed", ln))]
+    assert len(percents) >= 3 and percents == sorted(percents) and percents[-1] == 100, lines
+    assert lines[-1].endswith("; writing the report"), lines  # --no-plots: no "and plots"
+    assert "\r" not in proc.stderr  # no terminal bar on a pipe
+    assert "report:" in proc.stdout
+
+
+def _tlog_with_bad_records(path: Path) -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    records, t = [], 1_700_000_000_000_000
+
+    def add(packet: bytes) -> None:
+        nonlocal t
+        t += 10_000
+        records.append(struct.pack(">Q", t) + packet)
+
+    add(bytes(mav.heartbeat_encode(2, 3, 0, 0, 3).pack(mav)))
+    for i in range(3):  # a definition mismatch: the CRC of every DISTANCE_SENSOR fails
+        packet = bytearray(mav.distance_sensor_encode(i, 10, 400, 100, 0, 0, 25, 0).pack(mav))
+        packet[-1] ^= 0xFF
+        add(bytes(packet))
+    payload = b"\x01\x02\x03"  # a message id no dialect knows
+    add(bytes((0xFD, len(payload), 0, 0, 0, 1, 1)) + (60000).to_bytes(3, "little") + payload + b"\0\0")
+    add(bytes(mav.heartbeat_encode(2, 3, 0, 0, 3).pack(mav)))
+    path.write_bytes(b"".join(records))
+
+
+def test_bad_records_are_counted_by_message(tmp_path: Path) -> None:
+    path = tmp_path / "bad.tlog"
+    _tlog_with_bad_records(path)
+    reader = TlogReader(path)
+    assert [m.get_type() for _, m in reader] == ["HEARTBEAT", "HEARTBEAT"]
+    assert reader.stats.bad == {"crc": 3, "unknown_message": 1}
+    assert reader.stats.bad_by_message == {"DISTANCE_SENSOR (132)": 3, "id 60000": 1}
+
+
+@needs_real
+def test_replay_report_names_the_bad_records(tmp_path: Path) -> None:
+    log = REAL / "ardusub_bluerov2_small.tlog"  # 4 CRC failures, one each of 4 camera messages
+    proc = subprocess.run(
+        [MAV_AHRS, "replay", str(log), "--out", str(tmp_path), "--no-plots"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("bad by msg")), "")
+    assert line == (
+        "bad by msg CAMERA_CAPTURE_STATUS (262) 1, CAMERA_INFORMATION (259) 1, CAMERA_SETTINGS (260) 1, "
+        "VIDEO_STREAM_INFORMATION (269) 1"
+    ), proc.stdout[:2000]
+    (summary,) = tmp_path.rglob("summary.json")
+    read = json.loads(summary.read_text())["read"]
+    assert read["bad_by_message"] == {
+        "CAMERA_CAPTURE_STATUS (262)": 1,
+        "CAMERA_INFORMATION (259)": 1,
+        "CAMERA_SETTINGS (260)": 1,
+        "VIDEO_STREAM_INFORMATION (269)": 1,
+    }
