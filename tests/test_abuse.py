@@ -26,7 +26,15 @@ class Rig:
     def __init__(self, svc: ServiceProcess, gcs: Gcs, port_in: int, ap: Autopilot | None) -> None:
         self.svc, self.gcs, self.port_in, self.ap = svc, gcs, port_in, ap
 
-    def wait(self, what: str, until: Callable[[Any], bool], timeout_s: float = 30.0) -> Any:
+    def wait(
+        self, what: str, until: Callable[[Any], bool], timeout_s: float = 30.0, since: float | None = None
+    ) -> Any:
+        """The first message for which ``until`` holds: one already received at or after ``since`` (a
+        ``time.monotonic()``), else the next to arrive within ``timeout_s``."""
+        if since is not None:
+            for m, t in zip(self.gcs.received, self.gcs.arrival, strict=True):
+                if t >= since and until(m):
+                    return m
         found: list[Any] = []
 
         def hit(m: Any) -> bool:
@@ -119,6 +127,7 @@ def test_hijack_half_a_second_ahead_is_refused_and_reported(rig: Callable[..., R
     # ... and another on the autopilot's system id but component 2, 1 s ahead
     other = Autopilot(r.port_in, component=2, clock_offset_s=1.0, roll_deg=-30.0, heartbeat=False, seed=8)
     other.boot = r.ap.boot
+    t_attack = time.monotonic()
     attacker.start()
     other.start()
     try:
@@ -126,9 +135,14 @@ def test_hijack_half_a_second_ahead_is_refused_and_reported(rig: Callable[..., R
     finally:
         attacker.stop()
         other.stop()
-    # THEN the solution stays on the real (level) autopilot, and the service says so
+    # THEN the solution stays on the real (level) autopilot, and the service says so (the STATUSTEXT
+    # usually came while the rolls were collected: look there first, then wait for it)
     assert rolls and max(abs(x) for x in rolls) < 5.0, max(rolls, key=abs)
-    r.wait("a STATUSTEXT about a second clock", lambda m: m.get_type() == "STATUSTEXT" and "clock" in m.text)
+    r.wait(
+        "a STATUSTEXT about a second clock",
+        lambda m: m.get_type() == "STATUSTEXT" and "clock" in m.text,
+        since=t_attack,
+    )
     c = r.counters()["ingest"]
     assert c["imu_two_clocks"] >= 1 and c["imu_time_jump"] > 100
     assert c["wrong_component"] > 100
