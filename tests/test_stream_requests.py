@@ -10,15 +10,19 @@ when it will not send them.
 from __future__ import annotations
 
 import math
+import os
 import re
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import HOST, ServiceProcess, free_udp_port
+from conftest import HOST, ServiceProcess, free_udp_port, stop_process
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.config import ConfigError, StreamsConfig, load_config
@@ -401,3 +405,49 @@ def test_streams_that_stop_after_an_ok_verdict_are_asked_for_again(caplog: pytes
     assert "autopilot streams dropped after they were set (RAW_IMU 0/100 Hz)" in caplog.text
     tick()
     assert len(sent) > first_round and sent[-1][1].param1 == mavlink2.MAVLINK_MSG_ID_RAW_IMU
+
+
+MAVPROXY = os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
+
+
+@pytest.mark.skipif(not os.access(MAVPROXY, os.X_OK), reason="MAVProxy not installed (scripts/setup)")
+def test_stream_requests_through_mavproxy_as_the_router(
+    start_service: Callable[..., ServiceProcess], autopilot: Any, tmp_path: Path
+) -> None:
+    """The wiring of docs/autopilot.md: autopilot -> MAVProxy (master 1) -> the service's input; the
+    service's requests go back through MAVProxy to the autopilot, and its ACKs forward to us."""
+    p_ap, p_svc_in, p_svc_out, p_gcs = (free_udp_port() for _ in range(4))
+    svc = start_service(
+        "--input", f"udpin:{HOST}:{p_svc_in}",
+        "--out", f"udpout:{HOST}:{p_svc_out}",
+        "--set", "streams.imu_hz=100",
+        "--set", "streams.check_after_s=2",
+        "--set", "faults.db=none",
+        "--set", "params_file=none",
+    )  # fmt: skip
+    svc.wait_up()
+    with open(tmp_path / "mavproxy.log", "wb") as mp_log:
+        mavproxy = subprocess.Popen(
+            [
+                MAVPROXY,
+                f"--master=udpin:{HOST}:{p_ap}",
+                f"--master=udpin:{HOST}:{p_svc_out}",
+                f"--out=udpout:{HOST}:{p_svc_in}",
+                f"--out=udpout:{HOST}:{p_gcs}",
+                "--streamrate=-1",  # MAVProxy must not reset the rates we ask for
+                "--non-interactive",
+                "--no-state",
+                "--default-modules=link",
+            ],
+            stdout=mp_log, stderr=subprocess.STDOUT, cwd=tmp_path,
+        )  # fmt: skip
+    try:
+        ap = autopilot(p_ap, "accept", data_streams=False)
+        line = _wait_for(svc, r"autopilot streams", timeout_s=60.0)[0]
+        ours = [m for m in ap.of("COMMAND_LONG") if m.get_srcComponent() == 200]
+        assert {int(m.param1) for m in ours} >= {ID["RAW_IMU"], ID["SCALED_PRESSURE"]}, ours
+        assert not [m for m in ap.of("REQUEST_DATA_STREAM") if m.get_srcComponent() != 200]  # --streamrate=-1
+        assert "autopilot streams ok (SET_MESSAGE_INTERVAL accepted 5/5)" in line, line
+        assert mavproxy.poll() is None, (tmp_path / "mavproxy.log").read_text()[-3000:]
+    finally:
+        stop_process(mavproxy)
