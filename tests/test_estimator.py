@@ -278,3 +278,20 @@ def test_aid_status_snapshot_copies_every_field() -> None:
     assert dataclasses.asdict(snap) == values and snap is not status
     status.fused_count += 1
     assert snap.fused_count == 4
+
+
+def test_output_sigmas_are_those_of_the_covariance_after_every_fusion_of_the_step() -> None:
+    # GIVEN an aligned estimator fed a still IMU and a compass on every filter step
+    est = Estimator(EstimatorParams())
+    for i in range(800):
+        t = i * 0.005
+        est.push_imu(t, (0.0, 0.0, 0.0), (0.3, -0.2, -9.80665))
+        if i % 4 == 0:
+            est.push_mag(t, (0.2, 0.0, 0.45))
+        # THEN after each step the reported sigmas follow the P the step ended with (the mag fusion's
+        # tilt check used to cache the sigmas of P before the heading update until the next step)
+        if est.aligned and i % 4 == 0:
+            out = est.output()
+            fresh = est._attitude_sigmas()
+            assert (out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad) == fresh, (t, fresh)
+    assert est.counters["filter_steps"] > 10

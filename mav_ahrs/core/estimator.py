@@ -668,7 +668,9 @@ class Estimator:
             status.active = p.enable_mag_aid
             corrected_m = _sub(m, x.mag_bias_gauss)
             _, pitch, _ = quat_to_euler(x.quat_wxyz)
-            sig_roll, sig_pitch, _ = self._sigmas()
+            # P as fused so far in this step, not cached: the cache is keyed on the step, and the
+            # fusions below change P again (a cached value would be the output's stale sigma).
+            sig_roll, sig_pitch, _ = self._attitude_sigmas()
             tilt_trusted = max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad
             reason = (
                 s.mag.precheck(x.quat_wxyz, corrected_m, pitch, t_mag, tilt_trusted)
