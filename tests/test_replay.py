@@ -204,7 +204,7 @@ def test_corrupt_tlog_is_counted_not_fatal(tmp_path: Path) -> None:
 
 @needs_real
 def test_report_renders(tmp_path: Path) -> None:
-    from mav_ahrs.replay.report import PLOTS, write_all
+    from mav_ahrs.replay.report import COMPARE_PLOT, PLOTS, write_all
 
     r = replayed("ardusub_bluerov2_small.BIN")
     rows = summary_rows(r, INTERVAL_S)
@@ -215,6 +215,9 @@ def test_report_renders(tmp_path: Path) -> None:
         assert png.stat().st_size > 15_000, name  # a real picture, not an empty canvas
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f'src="{name}"' in page
+    # AND no comparison plot without --compare (tests/test_compare.py has it with peers)
+    assert COMPARE_PLOT not in files and not (tmp_path / COMPARE_PLOT).exists()
+    assert COMPARE_PLOT not in page
     assert "XKQ[0]" in page and "<table>" in page
     est = (tmp_path / "estimate.csv").read_text().splitlines()
     assert est[0].startswith("t_s,qw,qx,qy,qz,roll_deg") and len(est) > 500

@@ -22,7 +22,8 @@ ESTIMATE_COLUMNS = (
     "gyro_bias_y_deg_s", "gyro_bias_z_deg_s", "flags", "flag_names", "test_ratio_gravity",
     "test_ratio_mag_heading", "test_ratio_baro_height",
 )  # fmt: skip
-PLOTS = ("attitude.png", "errors.png", "test_ratios.png", "flags.png", "inputs.png", "compare.png")
+PLOTS = ("attitude.png", "errors.png", "test_ratios.png", "flags.png", "inputs.png")  # always written
+COMPARE_PLOT = "compare.png"  # only with --compare (peers to compare)
 
 
 def _compare(result: ReplayResult) -> list[Any]:
@@ -414,9 +415,9 @@ def _compare_plot(plt: Any, result: ReplayResult, sol: Any, out_dir: Path, color
     axes[0].set_title(f"each estimator minus {ref.name if ref is not None else 'reference'} (every sample)")
     axes[-1].set_xlabel("s from the first IMU sample")
     fig.tight_layout()
-    fig.savefig(out_dir / "compare.png", dpi=90)
+    fig.savefig(out_dir / COMPARE_PLOT, dpi=90)
     plt.close(fig)
-    return "compare.png"
+    return COMPARE_PLOT
 
 
 def _aligned_only(sol: Any) -> Any:
