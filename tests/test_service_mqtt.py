@@ -44,7 +44,7 @@ DURATION_S = 90.0  # longer than the test: the feeder is stopped at the end
 PREFIX = "ahrs"
 OUTAGE_S = 4.0
 ATTITUDE_KEYS = {"t_s", "q", "roll_deg", "pitch_deg", "yaw_deg", "sigma_deg", "valid", "heading_valid"}
-AID_SOURCES = {"gravity", "mag_heading", "baro_height", "horizontal_constraint"}
+AID_SOURCES = {"gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss"}  # docs/mqtt.md
 
 
 class GcsThread:
