@@ -106,7 +106,9 @@ def test_sys_status_reports_the_ahrs_bit_and_sensor_health_from_the_flags() -> N
     msg = parse(enc.sys_status(ALIGNED, 120, 5, 3))
     assert msg.onboard_control_sensors_present & AHRS and msg.onboard_control_sensors_enabled & AHRS
     assert msg.onboard_control_sensors_present == 0x20000F
-    assert msg.onboard_control_sensors_health == 0x20000F  # aligned, valid, all sensors fine
+    assert msg.onboard_control_sensors_health & 0x20000F == 0x20000F  # aligned, valid, all sensors fine
+    # What we do not have has no error either ("0: error, 1: healthy"): no false fence breach.
+    assert msg.onboard_control_sensors_health == 0xFFFFFFFF
     assert (msg.load, msg.drop_rate_comm, msg.errors_comm) == (120, 5, 3)
     assert (msg.voltage_battery, msg.current_battery, msg.battery_remaining) == (0xFFFF, -1, -1)
     # WHEN aligning or when the attitude is no longer valid: the AHRS is unhealthy
@@ -130,7 +132,7 @@ def test_sys_status_reports_the_ahrs_bit_and_sensor_health_from_the_flags() -> N
 def test_health_bits_clear_exactly_the_affected_sensor(flag: HealthFlags, unhealthy: int) -> None:
     present, enabled, health = health_bits(F.ATTITUDE_VALID | flag)
     assert present == enabled == 0x20000F
-    assert health == 0x20000F & ~unhealthy
+    assert health == 0xFFFFFFFF & ~unhealthy
 
 
 def test_system_status_boot_active_critical() -> None:

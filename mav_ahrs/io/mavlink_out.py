@@ -51,6 +51,7 @@ SENSOR_3D_MAG = 0x04
 SENSOR_ABSOLUTE_PRESSURE = 0x08
 SENSOR_AHRS = 0x200000
 SENSORS_OURS = SENSOR_3D_GYRO | SENSOR_3D_ACCEL | SENSOR_3D_MAG | SENSOR_ABSOLUTE_PRESSURE | SENSOR_AHRS
+SENSORS_ALL = 0xFFFFFFFF  # every MAV_SYS_STATUS_SENSOR bit (the enum defines all 32)
 
 ESTIMATOR_ATTITUDE = 1
 ESTIMATOR_VELOCITY_VERT = 4
@@ -134,9 +135,12 @@ def health_bits(flags: HealthFlags) -> tuple[int, int, int]:
 
     All our inputs and the AHRS are present and enabled; a missing sensor shows as unhealthy.
     Gyro and accel are unhealthy while clipping, the mag while disturbed or absent, the baro while
-    absent, the AHRS unless roll and pitch are valid.
+    absent, the AHRS unless roll and pitch are valid. The health bit of a sensor we do not have is set:
+    the field says "0: error, 1: healthy", and what is not there has no error (a ground station that
+    reads one bit without its present bit, as MAVProxy's fence module does with GEOFENCE, would
+    otherwise announce a fence breach).
     """
-    health = SENSORS_OURS
+    health = SENSORS_ALL
     if flags & HealthFlags.IMU_CLIPPING:
         health &= ~(SENSOR_3D_GYRO | SENSOR_3D_ACCEL)
     if flags & (HealthFlags.MAG_DISTURBED | HealthFlags.NO_MAG):
