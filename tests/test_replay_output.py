@@ -104,3 +104,27 @@ def test_replay_report_names_the_bad_records(tmp_path: Path) -> None:
         "CAMERA_SETTINGS (260)": 1,
         "VIDEO_STREAM_INFORMATION (269)": 1,
     }
+
+
+def test_phases_keep_a_repeated_label_apart() -> None:
+    """Armed in STABILIZE, disarmed, armed in STABILIZE again: two phases, not one hiding the other."""
+    from types import SimpleNamespace
+
+    from mav_ahrs.io.logs.records import Event
+    from mav_ahrs.replay.metrics import phases
+
+    events = [
+        Event(10.0, "mode", "STABILIZE"),
+        Event(12.0, "armed"),
+        Event(95.0, "disarmed"),
+        Event(100.0, "armed"),
+        Event(104.0, "mode", "STABILIZE"),  # the same label again: merged into the span before
+    ]
+    result = SimpleNamespace(t0_s=0.0, t_end_s=140.0, events=events)
+    assert phases(result) == [  # type: ignore[arg-type]
+        ("before disarmed STABILIZE", 0.0, 10.0),
+        ("disarmed STABILIZE #1", 10.0, 12.0),
+        ("armed STABILIZE #1", 12.0, 95.0),
+        ("disarmed STABILIZE #2", 95.0, 100.0),
+        ("armed STABILIZE #2", 100.0, 140.0),
+    ]

@@ -128,7 +128,8 @@ def altitude_offset(t: FloatArray, err: FloatArray) -> float:
 
 
 def phases(result: ReplayResult) -> list[tuple[str, float, float]]:
-    """(label, start, end) from the log's arming and mode events, merged where the label repeats."""
+    """(label, start, end) from the log's arming and mode events: consecutive spans with one label merged,
+    a label that comes back later numbered (``#1``, ``#2``)."""
     t0, t1 = result.t0_s, result.t_end_s
     if not result.events or t1 <= t0:
         return []
@@ -162,6 +163,22 @@ def phases(result: ReplayResult) -> list[tuple[str, float, float]]:
             out[-1] = (label, out[-1][1], te)
         else:
             out.append((label, ts, te))
+    return _numbered(out)
+
+
+def _numbered(spans: list[tuple[str, float, float]]) -> list[tuple[str, float, float]]:
+    """A label that comes back later ("armed STABILIZE", a crash, "armed STABILIZE" again) is numbered,
+    "armed STABILIZE #1", "#2": the tables key rows by phase, and a repeat must not hide the first."""
+    seen: dict[str, int] = {}
+    for label, _, _ in spans:
+        seen[label] = seen.get(label, 0) + 1
+    k: dict[str, int] = {}
+    out = []
+    for label, a, b in spans:
+        if seen[label] > 1:
+            k[label] = k.get(label, 0) + 1
+            label = f"{label} #{k[label]}"
+        out.append((label, a, b))
     return out
 
 
