@@ -128,3 +128,33 @@ def test_phases_keep_a_repeated_label_apart() -> None:
         ("disarmed STABILIZE #2", 95.0, 100.0),
         ("armed STABILIZE #2", 100.0, 140.0),
     ]
+
+
+def test_heading_is_plotted_unwrapped() -> None:
+    import numpy as np
+
+    from mav_ahrs.replay.report import unwrapped_deg
+
+    y = unwrapped_deg(np.array([350.0, 355.0, np.nan, 2.0, 8.0]))
+    assert np.allclose(y[[0, 1, 3, 4]], [350.0, 355.0, 362.0, 368.0]) and np.isnan(y[2])
+    # A reference starting near ours (-10 deg) is put on the same turn.
+    assert np.allclose(unwrapped_deg(np.array([350.0, 2.0]), near=-10.0), [-10.0, 2.0])
+    # Or, sample by sample, on the turn of our unwrapped heading at its time.
+    from mav_ahrs.replay.report import on_turn_of
+
+    ours_t, ours = np.array([0.0, 10.0]), np.array([-370.0, -350.0])
+    assert np.allclose(on_turn_of(np.array([352.0, 5.0, 170.0]), np.array([0.0, 5.0, 10.0]), ours_t, ours),
+                       [-368.0, -355.0, -190.0])  # fmt: skip
+
+
+@needs_real
+def test_no_solution_report_has_no_empty_plots(tmp_path: Path) -> None:
+    log = REAL / "apm_copter_2013-10-13_18-50-10.tlog"  # 1.9 Hz RAW_IMU: NO SOLUTION
+    proc = subprocess.run(
+        [MAV_AHRS, "replay", str(log), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 3, proc.stderr
+    (out,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    assert sorted(p.name for p in out.glob("*.png")) == ["attitude.png", "inputs.png"]
+    page = (out / "report.html").read_text()
+    assert 'src="attitude.png"' in page and 'src="inputs.png"' in page and "errors.png" not in page

@@ -22,7 +22,8 @@ ESTIMATE_COLUMNS = (
     "gyro_bias_y_deg_s", "gyro_bias_z_deg_s", "flags", "flag_names", "test_ratio_gravity",
     "test_ratio_mag_heading", "test_ratio_baro_height",
 )  # fmt: skip
-PLOTS = ("attitude.png", "errors.png", "test_ratios.png", "flags.png", "inputs.png")  # always written
+PLOTS = ("attitude.png", "errors.png", "test_ratios.png", "flags.png", "inputs.png")  # with a solution
+NO_SOLUTION_PLOTS = ("attitude.png", "inputs.png")  # without one: the references and the input rates only
 COMPARE_PLOT = "compare.png"  # only with --compare (peers to compare)
 
 
@@ -198,6 +199,27 @@ def _plt() -> Any:
     return plt
 
 
+def unwrapped_deg(y: Any, near: float | None = None) -> Any:
+    """Heading in degrees without the 0/360 jumps (finite samples unwrapped, NaN kept), shifted by a
+    whole number of turns so that its first value is within 180 deg of ``near`` (ours, for a reference)."""
+    y = np.asarray(y, dtype=float).copy()
+    ok = np.isfinite(y)
+    if not ok.any():
+        return y
+    y[ok] = np.degrees(np.unwrap(np.radians(y[ok])))
+    if near is not None and math.isfinite(near):
+        y[ok] -= 360.0 * np.round((y[ok][0] - near) / 360.0)
+    return y
+
+
+def on_turn_of(y: Any, t: Any, ours_t: Any, ours_deg: Any) -> Any:
+    """A reference heading (deg) put, sample by sample, on the turn of our unwrapped heading at that
+    time: where the two agree the curves overlay, and a disagreement shows as itself, never as 360."""
+    y = np.asarray(y, dtype=float)
+    ours_at = np.interp(t, ours_t, ours_deg)
+    return y + 360.0 * np.round((ours_at - y) / 360.0)
+
+
 def write_plots(
     result: ReplayResult, out_dir: Path, recording_interval_s: float, window_s: tuple[float, float] | None
 ) -> list[str]:
@@ -231,27 +253,25 @@ def write_plots(
 
     # 1. roll, pitch, heading, altitude: ours with 2-sigma, and each reference.
     fig, axes = plt.subplots(4, 1, figsize=(12, 11), sharex=True)
-    labels = ("roll [deg]", "pitch [deg]", "heading [deg]", "altitude [m]")
+    labels = ("roll [deg]", "pitch [deg]", "heading [deg, unwrapped]", "altitude [m]")
+    ours_heading = unwrapped_deg(np.degrees(sol.euler_rad[:, 2])) if ts.size else None
     for k, ax in enumerate(axes):
         shade(ax)
         if k < 3:
             for s in att_refs:
                 y = np.degrees(s.values[:, k])
-                if k == 2:
-                    y = y % 360.0
+                if k == 2:  # on the turn of ours (unwrapped): no 0/360 jumps
+                    if ours_heading is not None:
+                        y = on_turn_of(y, s.t_s - t0, ts, ours_heading)
+                    else:
+                        y = unwrapped_deg(y)
                 ax.plot(s.t_s - t0, y, ".", ms=1.5, color=ref_color[s.name], label=s.name)
             if ts.size:
-                y = np.degrees(sol.euler_rad[:, k])
+                y = np.degrees(sol.euler_rad[:, k]) if k < 2 else ours_heading
                 sig = 2.0 * np.degrees(sol.sigma_rpy_rad[:, k])
                 sig = np.where(sig > 90, np.nan, sig)
-                if k == 2:
-                    y = y % 360.0
-                    jump = np.abs(np.diff(y, prepend=y[:1])) > 180
-                    y = np.where(jump, np.nan, y)
                 ax.plot(ts, y, color="tab:blue", lw=0.8, label="mav-ahrs")
                 ax.fill_between(ts, y - sig, y + sig, color="tab:blue", alpha=0.2, lw=0, label="mav-ahrs 2σ")
-            if k == 2:
-                ax.set_ylim(0, 360)
         else:
             if ts.size:
                 ours = sol.altitude_relative_m
@@ -273,6 +293,9 @@ def write_plots(
     fig.savefig(out_dir / "attitude.png", dpi=90)
     plt.close(fig)
     written.append("attitude.png")
+    if not ts.size:  # no solution: errors, test ratios and flags would be empty canvases
+        written.append(_inputs_plot(plt, result, out_dir, t0))
+        return written
 
     # 2. error over time against each reference.
     fig, axes = plt.subplots(4, 1, figsize=(12, 10), sharex=True)
@@ -356,8 +379,14 @@ def write_plots(
     fig.savefig(out_dir / "flags.png", dpi=90)
     plt.close(fig)
     written.append("flags.png")
+    written.append(_inputs_plot(plt, result, out_dir, t0))
+    if result.peers:
+        written.append(_compare_plot(plt, result, sol, out_dir, colors))
+    return written
 
-    # 5. input rates (1-s bins) and gaps: the longest interval in each second.
+
+def _inputs_plot(plt: Any, result: ReplayResult, out_dir: Path, t0: float) -> str:
+    """5. input rates (1-s bins) and gaps: the longest interval in each second."""
     fig, axes = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
     for name, color in (("imu", "tab:blue"), ("mag", "tab:green"), ("baro", "tab:red")):
         timing = result.timing.get(name)
@@ -383,10 +412,7 @@ def write_plots(
     fig.tight_layout()
     fig.savefig(out_dir / "inputs.png", dpi=90)
     plt.close(fig)
-    written.append("inputs.png")
-    if result.peers:
-        written.append(_compare_plot(plt, result, sol, out_dir, colors))
-    return written
+    return "inputs.png"
 
 
 def _compare_plot(plt: Any, result: ReplayResult, sol: Any, out_dir: Path, colors: list[str]) -> str:
