@@ -158,3 +158,32 @@ def test_no_solution_report_has_no_empty_plots(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.glob("*.png")) == ["attitude.png", "inputs.png"]
     page = (out / "report.html").read_text()
     assert 'src="attitude.png"' in page and 'src="inputs.png"' in page and "errors.png" not in page
+
+
+@needs_real
+def test_estimate_csv_has_the_plots_time_axis_and_the_references(tmp_path: Path) -> None:
+    import csv
+
+    import numpy as np
+
+    log = REAL / "ardusub_bluerov2_small.BIN"
+    proc = subprocess.run(
+        [MAV_AHRS, "replay", str(log), "--out", str(tmp_path), "--no-plots", "--quiet"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    (path,) = tmp_path.rglob("estimate.csv")
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    header = list(rows[0])
+    assert header[:2] == ["t_s", "qw"] and "t_rel_s" in header  # the old columns first, as before
+    for col in ("XKQ_0_roll_deg", "ATT_pitch_deg", "AHR2_yaw_deg", "BARO_0_Alt_alt_m"):
+        assert col in header, header
+    t = np.array([float(r["t_s"]) for r in rows])
+    t_rel = np.array([float(r["t_rel_s"]) for r in rows])
+    offset = t - t_rel
+    assert np.ptp(offset) < 2e-6 and t_rel.min() >= -1e-6  # one origin: the first IMU sample
+    valid = [r for r in rows if "ATTITUDE_VALID" in r["flag_names"] and r["ATT_roll_deg"]]
+    assert len(valid) > 100
+    diff = np.array([float(r["roll_deg"]) - float(r["ATT_roll_deg"]) for r in valid])
+    assert np.median(np.abs(diff)) < 3.0  # the reference column is the autopilot's roll at that row

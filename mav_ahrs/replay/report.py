@@ -7,6 +7,7 @@ import csv
 import html
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -40,12 +41,41 @@ def flag_names(value: int) -> str:
     return "|".join(f.name for f in _FLAG_ORDER if value & f.value and f.name)
 
 
+REF_HOLD_S = 0.5
+"""A reference column holds the reference's latest sample at or before the row's time, this long at most."""
+
+
+def reference_columns(result: ReplayResult) -> tuple[list[str], Any]:
+    """The columns after ESTIMATE_COLUMNS: ``t_rel_s`` (seconds from the first IMU sample: the plots'
+    time axis) and each reference at our rows' times (its latest sample, held for REF_HOLD_S):
+    ``<name>_roll_deg/_pitch_deg/_yaw_deg`` or ``<name>_alt_m`` (the reference's own altitude), so a
+    plotting tool overlays them with no resampling of its own."""
+    t = result.solution.t_s
+    names, cols = ["t_rel_s"], [t - result.t0_s]
+    for ref in result.references:
+        if not ref.t_s.size:
+            continue
+        stem = re.sub(r"[^0-9A-Za-z]+", "_", ref.name).strip("_")
+        i = np.searchsorted(ref.t_s, t, side="right") - 1
+        idx = np.clip(i, 0, ref.t_s.size - 1)
+        ok = (i >= 0) & (t - ref.t_s[idx] <= REF_HOLD_S)
+        if ref.kind == "attitude":
+            for k, q in enumerate(("roll", "pitch", "yaw")):
+                names.append(f"{stem}_{q}_deg")
+                cols.append(np.where(ok, np.degrees(ref.values[idx, k]), np.nan))
+        else:
+            names.append(f"{stem}_alt_m")
+            cols.append(np.where(ok, ref.values[idx], np.nan))
+    return names, np.column_stack(cols) if t.size else np.zeros((0, len(names)))
+
+
 def write_estimate_csv(result: ReplayResult, path: Path) -> int:
     sol = result.solution
     deg = np.degrees
+    extra_names, extra = reference_columns(result)
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(ESTIMATE_COLUMNS)
+        w.writerow((*ESTIMATE_COLUMNS, *extra_names))
         names: dict[int, str] = {}
         for i in range(sol.t_s.size):
             f = int(sol.flags[i])
@@ -59,7 +89,8 @@ def write_estimate_csv(result: ReplayResult, path: Path) -> int:
                  f"{sol.altitude_amsl_m[i]:.3f}", f"{sol.altitude_relative_m[i]:.3f}",
                  f"{sol.climb_rate_m_s[i]:.3f}", *(f"{v:.4f}" for v in s), f"{sol.sigma_altitude_m[i]:.3f}",
                  *(f"{v:.5f}" for v in b), f, names[f],
-                 *("" if math.isnan(v) else f"{v:.4f}" for v in sol.test_ratio[i])]
+                 *("" if math.isnan(v) else f"{v:.4f}" for v in sol.test_ratio[i]),
+                 f"{extra[i, 0]:.6f}", *("" if math.isnan(v) else f"{v:.4f}" for v in extra[i, 1:])]
             )  # fmt: skip
     try:  # Parquet as well when pyarrow is installed (optional)
         import pyarrow as pa  # type: ignore[import-not-found, unused-ignore]
