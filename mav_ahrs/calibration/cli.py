@@ -1,4 +1,4 @@
-"""``mav-ahrs calibrate mag|accel|thermal|gyro|show``: fit from a SITL scenario or a .tlog, print the
+"""``mav-ahrs calibrate mag|accel|thermal|gyro|show``: fit from a SITL scenario or a log, print the
 report and pass/fail, and write the calibration store.
 
 Exit status: 0 the fit passed (and was written), 1 it failed (nothing written unless ``--force``),
@@ -21,6 +21,7 @@ from mav_ahrs.calibration.accel import STANDARD_GRAVITY, find_static_windows, fi
 from mav_ahrs.calibration.mag import fit_mag
 from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord, load_calibration, save_calibration
 from mav_ahrs.calibration.thermal import fit_thermal_bias, gyro_bias_at_rest
+from mav_ahrs.config import StartupError
 
 FloatArray = NDArray[np.float64]
 
@@ -62,23 +63,51 @@ def load_sitl(name: str, seed: int, duration_s: float | None = None) -> SensorDa
     )
 
 
-def load_tlog(path: str | Path, imu_message: str = "RAW_IMU") -> SensorData:
-    """IMU and mag samples of a .tlog through the service's own ingest (units, dedup of stale mag)."""
-    from mav_ahrs.io.ingest import IngestConfig
-    from mav_ahrs.io.logs.tlog import TlogSource
-    from mav_ahrs.io.samples import ImuSample, MagSample
+def load_log(
+    path: str | Path, imu_message: str = "RAW_IMU", imu: str | None = None, mag: str | None = None
+) -> SensorData:
+    """IMU and mag samples of any log replay reads (.tlog, DataFlash .bin, PX4 .ulg, told apart by
+    content), through replay's own readers: the same units, the same stream labels, held compass
+    values left out. ``imu`` / ``mag``: the stream by label (``IMU[1]``, ``MAG[0]``, ``RAW_IMU[0]``);
+    by default instance 0, else the stream with the most samples."""
+    from collections import defaultdict
 
-    imu: list[tuple[float, float, float, float, float, float, float, float]] = []
-    mag: list[tuple[float, float, float, float]] = []
-    for item in TlogSource(path, IngestConfig(imu_message=imu_message)):
+    from mav_ahrs.io.ingest import IngestConfig
+    from mav_ahrs.io.logs import detect_format
+    from mav_ahrs.io.samples import ImuSample, MagSample
+    from mav_ahrs.replay.engine import open_source
+
+    fmt = detect_format(path)
+    imus: dict[str, list[tuple[float, ...]]] = defaultdict(list)
+    mags: dict[str, list[tuple[float, ...]]] = defaultdict(list)
+    for item in open_source(Path(path), fmt, IngestConfig(imu_message=imu_message)):
         if isinstance(item, ImuSample):
             temp = math.nan if item.temperature_c is None else item.temperature_c
-            imu.append((item.t_s, *item.gyro_rad_s, *item.accel_m_s2, temp))
-        elif isinstance(item, MagSample):
-            mag.append((item.t_s, *item.field_gauss))
-    a = np.array(imu, dtype=float).reshape(-1, 8)
-    m = np.array(mag, dtype=float).reshape(-1, 4)
-    return SensorData(str(path), a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], m[:, 0], m[:, 1:4])
+            imus[item.source].append((item.t_s, *item.gyro_rad_s, *item.accel_m_s2, temp))
+        elif isinstance(item, MagSample) and not item.held:
+            mags[item.source].append((item.t_s, *item.field_gauss))
+    imu_label, mag_label = _pick(imus, imu, "IMU"), _pick(mags, mag, "magnetometer")
+    a = np.array(imus.get(imu_label or "", []), dtype=float).reshape(-1, 8)
+    m = np.array(mags.get(mag_label or "", []), dtype=float).reshape(-1, 4)
+    label = f"{path} ({fmt}: {imu_label or 'no IMU'} {len(a)} samples, {mag_label or 'no mag'} {len(m)})"
+    return SensorData(label, a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], m[:, 0], m[:, 1:4])
+
+
+load_tlog = load_log  # the old name: it read .tlog only
+
+
+def _pick(streams: dict[str, list[tuple[float, ...]]], label: str | None, what: str) -> str | None:
+    """The stream to calibrate: ``label`` (ValueError naming those the log has if it lacks it), else
+    instance 0, else the one with the most samples; None if the log has none."""
+    if label is not None:
+        if label not in streams:
+            have = ", ".join(sorted(streams)) or "none"
+            raise ValueError(f"no {what} stream {label!r} in the log (it has: {have})")
+        return label
+    if not streams:
+        return None
+    zeros = [k for k in streams if k.endswith("[0]")]
+    return max(zeros or streams, key=lambda k: len(streams[k]))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -92,11 +121,15 @@ def _parser() -> argparse.ArgumentParser:
     ):
         s = sub.add_parser(name, help=hlp)
         src = s.add_mutually_exclusive_group(required=True)
-        src.add_argument("--from", dest="source", metavar="LOG_OR_SITL", help="a .tlog, or sitl:SCENARIO")
+        src.add_argument(
+            "--from", dest="source", metavar="LOG_OR_SITL", help="a .tlog, .bin or .ulg log, or sitl:SCENARIO"
+        )
         src.add_argument("--sitl", metavar="SCENARIO", help="a SITL scenario (name or .toml)")
         s.add_argument("--seed", type=int, default=1, help="SITL seed (default 1)")
         s.add_argument("--duration", type=float, help="SITL duration, s (default: the scenario's)")
         s.add_argument("--imu-message", default="RAW_IMU", help="tlog IMU message (RAW_IMU, SCALED_IMU, ...)")
+        s.add_argument("--imu", help="IMU stream by label, e.g. IMU[1] (default: instance 0), as replay's")
+        s.add_argument("--mag", help="magnetometer stream by label, e.g. MAG[1] (default: instance 0)")
         s.add_argument("--out", required=True, help="calibration file (created, or its section replaced)")
         s.add_argument("--sensor-id", default="imu0", help="sensor identity stored and checked")
         s.add_argument("--date", help="calibration date, ISO 8601 (default: today, UTC)")
@@ -155,7 +188,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.sitl or (args.source and args.source.startswith("sitl:")):
             data = load_sitl(args.sitl or args.source[5:], args.seed, args.duration)
         else:
-            data = load_tlog(args.source, args.imu_message)
+            data = load_log(args.source, args.imu_message, args.imu, args.mag)
+    except StartupError as exc:  # a missing extra (pyulog for .ulg): its one line
+        print(f"mav-ahrs calibrate: {exc}", file=sys.stderr)
+        return 1
     except (OSError, KeyError, ValueError) as exc:
         print(f"cannot read {args.sitl or args.source}: {exc}", file=sys.stderr)
         return 2

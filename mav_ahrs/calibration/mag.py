@@ -147,6 +147,11 @@ class MagFitReport:
         return "\n".join(lines)
 
 
+def _sectors_needed(acc: MagAcceptance) -> int:
+    """Sectors to hit for min_coverage, as an integer (the same number the reason prints)."""
+    return math.ceil(acc.min_coverage * N_SECTORS - 1e-9)
+
+
 def sphere_sectors(directions: FloatArray) -> NDArray[np.int64]:
     """Equal-area sector index (0 .. 29) of each direction (N, 3): 5 bands of equal z height x 6."""
     d = np.asarray(directions, dtype=float)
@@ -264,10 +269,9 @@ def fit_mag(
     if fit is None:
         reasons.append("the samples do not define an ellipsoid (rotate through all orientations)")
         cov, hit = coverage(u - u.mean(axis=0), acc.min_samples_per_sector) if n else (0.0, 0)
-        reasons.append(
-            f"poor coverage: {hit}/{N_SECTORS} sectors of the sphere (need "
-            f"{math.ceil(acc.min_coverage * N_SECTORS)})"
-        )
+        need = _sectors_needed(acc)
+        if hit < need:  # a reason only when it is one ("24/30 sectors (need 24)" is not)
+            reasons.append(f"poor coverage: {hit}/{N_SECTORS} sectors of the sphere (need {need})")
         return MagFitReport(None, n, B, math.nan, math.nan, cov, hit, False, tuple(reasons))
     h, Q = fit
     S = _sym_sqrt(Q)
@@ -293,9 +297,9 @@ def fit_mag(
         reasons.append(
             f"scale factors {ev.min():.3f}..{ev.max():.3f} outside [{acc.min_scale:.3f}, {acc.max_scale:.3f}]"
         )
-    if cov < acc.min_coverage:
+    if hit < _sectors_needed(acc):
         reasons.append(
-            f"poor coverage: {hit}/{N_SECTORS} sectors of the sphere (need "
-            f"{math.ceil(acc.min_coverage * N_SECTORS)}); rotate through all orientations"
+            f"poor coverage: {hit}/{N_SECTORS} sectors of the sphere (need {_sectors_needed(acc)}); "
+            "rotate through all orientations"
         )
     return MagFitReport(cal, n, B, fitness, float(np.max(np.abs(r))), cov, hit, not reasons, tuple(reasons))
