@@ -170,6 +170,7 @@ BOUNDS: dict[str, tuple[float, float, bool, str]] = {
     "rates.attitude_hz": (0.0, 1000.0, True, "Hz"),
     "rates.altitude_hz": (0.0, 1000.0, True, "Hz"),
     "rates.health_hz": (0.0, 100.0, True, "Hz"),
+    "rates.ahrs2_hz": (0.0, 1000.0, False, "Hz (0: not sent)"),
     "rates.heartbeat_hz": (0.1, 10.0, False, "Hz (MAVLink: 1 Hz; a GCS drops a link after ~5 s)"),
     "faults.flush_hz": (0.0, 100.0, True, "Hz"),
     "faults.max_rows": (1, 100_000_000, False, "rows"),
@@ -296,6 +297,11 @@ class RatesConfig:
     """SYS_STATUS and ESTIMATOR_STATUS (and the MQTT health topic)."""
     heartbeat_hz: float = 1.0
     """HEARTBEAT."""
+    ahrs2_hz: float = 0.0
+    """AHRS2, ArduPilot's message for a second estimator, which MAVProxy (``graph AHRS2.roll``) and
+    Mission Planner show beside the autopilot's ATTITUDE with no set-up; 0: not sent. Off by default:
+    an ArduPilot autopilot sends its own AHRS2 on the same system, and a ground station that does not
+    tell the components apart would mix the two."""
 
     def __post_init__(self) -> None:
         check_bounds("rates", self)

@@ -61,10 +61,11 @@ log = logging.getLogger("mav_ahrs.service")
 MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
 MSG_ALTITUDE = mavlink2.MAVLINK_MSG_ID_ALTITUDE
+MSG_AHRS2 = mavlink2.MAVLINK_MSG_ID_AHRS2
 MSG_SYS_STATUS = mavlink2.MAVLINK_MSG_ID_SYS_STATUS
 MSG_ESTIMATOR_STATUS = mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
-SAMPLE_CLOCKED = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_ALTITUDE)
+SAMPLE_CLOCKED = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_ALTITUDE, MSG_AHRS2)
 WALL_CLOCKED = (MSG_SYS_STATUS, MSG_ESTIMATOR_STATUS)
 # Flag changes worth a STATUSTEXT (severity per MAV_SEVERITY).
 _NOTICES: tuple[tuple[HealthFlags, str, str, int], ...] = (
@@ -217,6 +218,7 @@ class Service:
             MSG_ATTITUDE_QUATERNION: 1.0 / cfg.rates.attitude_hz,
             MSG_ATTITUDE: 1.0 / cfg.rates.attitude_hz,
             MSG_ALTITUDE: 1.0 / cfg.rates.altitude_hz,
+            MSG_AHRS2: 1.0 / cfg.rates.ahrs2_hz if cfg.rates.ahrs2_hz > 0 else None,  # off by default
             MSG_SYS_STATUS: 1.0 / cfg.rates.health_hz,
             MSG_ESTIMATOR_STATUS: 1.0 / cfg.rates.health_hz,
         }
@@ -561,6 +563,9 @@ class Service:
                     from mav_ahrs.io.mqtt import altitude_payload
 
                     self._mqtt.publish_nowait("altitude", altitude_payload(out))
+            elif msg_id == MSG_AHRS2:
+                p = self.estimator.params
+                data, name = enc.ahrs2(out, p.latitude_deg, p.longitude_deg), "AHRS2"
             elif msg_id == MSG_SYS_STATUS:
                 data, name = (
                     enc.sys_status(

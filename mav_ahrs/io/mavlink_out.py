@@ -275,6 +275,26 @@ class OutputEncoder:
             ),
         )
 
+    def ahrs2(self, out: EstimatorOutput, lat_deg: float | None, lon_deg: float | None) -> bytes:
+        """AHRS2 (ardupilotmega): roll, pitch, yaw (rad), altitude AMSL (m), and as its position the
+        site (lat/lng degE7; 0 while unknown: we estimate no position). Refused while not finite."""
+        roll, pitch, yaw = out.euler_rad
+
+        def deg_e7(v: float | None) -> int:
+            return _clamp(round(v * 1e7), -(2**31), 2**31 - 1) if v is not None and math.isfinite(v) else 0
+
+        return self._guard(
+            "AHRS2",
+            lambda: self.mav.ahrs2_encode(
+                _f("roll", roll),
+                _f("pitch", pitch),
+                _f("yaw", yaw),
+                _f("altitude", out.altitude_amsl_m),
+                deg_e7(lat_deg),
+                deg_e7(lon_deg),
+            ),
+        )
+
     def altitude(self, out: EstimatorOutput, time_usec: int) -> bytes:
         def build() -> object:
             amsl = _f("altitude_amsl", out.altitude_amsl_m)
