@@ -125,7 +125,7 @@ def test_fleet_with_a_missing_file_exits_non_zero(tmp_path: Path) -> None:
     )
     assert proc.returncode == 1, proc.stderr
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("mav-ahrs replay: ")]
-    assert len(errors) == 1 and str(missing) in errors[0], proc.stderr
+    assert errors == [f"mav-ahrs replay: {missing}: No such file or directory"], proc.stderr
     assert "ardusub_bluerov2_small.BIN: ok" in proc.stderr  # the good log was still replayed
     assert (tmp_path / "o" / "fleet.csv").exists() or any((tmp_path / "o").glob("fleet*"))
     print(errors[0])
