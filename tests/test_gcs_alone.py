@@ -107,3 +107,39 @@ def test_ahrs2_is_off_by_default_and_a_gcs_can_turn_it_on(
     finally:
         ap.stop()
         gcs.close()
+
+
+@pytest.mark.skipif(not os.access(MAVPROXY, os.X_OK), reason="MAVProxy not installed (scripts/setup)")
+def test_mavproxy_alone_shows_our_attitude_with_the_documented_command(
+    start_service: Callable[..., ServiceProcess], tmp_path: Path
+) -> None:
+    """docs/autopilot.md: `mavproxy.py --master=udpin:...:14550 --target-system=1 --target-component=200`,
+    then `status ATTITUDE`, shows the service's attitude with nothing else on the link."""
+    svc, gcs, ap = _ahrs2_run(start_service)
+    gcs.close()  # MAVProxy takes the ground station's port
+    try:
+        with open(tmp_path / "mavproxy.log", "wb") as out:
+            mavproxy = subprocess.Popen(
+                [
+                    MAVPROXY, f"--master=udpin:{HOST}:{gcs.port}", "--no-state", "--default-modules=link",
+                    "--target-system=1", "--target-component=200",
+                ],
+                stdin=subprocess.PIPE, stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path,
+            )  # fmt: skip
+        assert mavproxy.stdin is not None
+        deadline = time.monotonic() + 30.0
+        log = tmp_path / "mavproxy.log"
+        while "Detected vehicle 1:200" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(2.0)
+        mavproxy.stdin.write(b"status ATTITUDE\n")
+        mavproxy.stdin.flush()
+        while "ATTITUDE {" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        mavproxy.stdin.write(b"exit\n")
+        mavproxy.stdin.close()
+        stop_process(mavproxy)
+    finally:
+        ap.stop()
+    text = log.read_text()
+    assert "ATTITUDE {time_boot_ms" in text and "roll :" in text, text[-2000:]
