@@ -137,11 +137,17 @@ def test_live_udp_loop_matches_offline_evaluation(service_and_gcs: tuple[Any, Gc
         ],
     )
     try:
-        # WHEN the service fuses it and a ground station listens
-        deadline = time.monotonic() + 40.0
+        # WHEN the service fuses it and a ground station listens, until the feeder has sent the whole
+        # flight (it simulates first: on a loaded machine that alone can take tens of seconds) and the
+        # service's last outputs are in (no new ATTITUDE_QUATERNION for a second)
+        deadline = time.monotonic() + 200.0
         while feeder.poll() is None and time.monotonic() < deadline:
             gcs.pump(0.5)
-        gcs.pump(1.0)
+        assert feeder.poll() == 0, "the feeder did not finish sending the flight"
+        n = -1
+        while n != len(gcs.of("ATTITUDE_QUATERNION")) and time.monotonic() < deadline:
+            n = len(gcs.of("ATTITUDE_QUATERNION"))
+            gcs.pump(1.0)
     finally:
         if feeder.poll() is None:
             feeder.kill()
