@@ -14,10 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from mav_ahrs.core.estimator import EstimatorOutput
+from mav_ahrs.core.aid_sources.gnss import GnssFix
+from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray
+from mav_ahrs.io.samples import GnssSample
 from mav_ahrs.pipeline.batch import BatchResult, run_batch
 
 # Targets from the foundation issue, for the default MEMS error levels.
@@ -35,7 +37,17 @@ TARGETS = {
 CALIBRATION_SCENARIOS = ("magcal", "sixpos")
 
 # What a user would configure differently for a scenario: `hardiron` flies an uncalibrated compass.
-SCENARIO_PARAMS: dict[str, dict[str, Any]] = {"hardiron": {"mag_bias_initial_sigma_gauss": 0.2}}
+# The airframe's rotor-drag coefficient, as a user configures it for a multirotor (the scenario's
+# drag_k_per_s; our SITL's drag is linear).
+_DRAG_035 = {"drag_linear_per_s": 0.35, "drag_quadratic_per_m": 0.0}
+_DRAG_030 = {"drag_linear_per_s": 0.30, "drag_quadratic_per_m": 0.0}
+SCENARIO_PARAMS: dict[str, dict[str, Any]] = {
+    "hardiron": {"mag_bias_initial_sigma_gauss": 0.2},
+    "copter_drag": _DRAG_035,
+    "copter_drag_nognss": _DRAG_035,
+    "compass_off": _DRAG_030,
+    "vibe_motor": _DRAG_030,
+}
 
 
 @dataclass(frozen=True)
@@ -83,9 +95,41 @@ def pure_sins_params(run: Any) -> EstimatorParams:
     )
 
 
+def gnss_samples(run: Any) -> list[GnssSample]:
+    """The run's GPS_RAW_INT fixes as the ingest makes them (no vertical velocity: GPS_RAW_INT has none)."""
+    g = run.gnss
+    if g is None:
+        return []
+    return [
+        GnssSample(
+            float(g.t_s[k]),
+            GnssFix(
+                fix_type=int(g.fix_type[k]),
+                latitude_deg=math.degrees(float(g.lat_rad[k])),
+                longitude_deg=math.degrees(float(g.lon_rad[k])),
+                altitude_m=float(g.alt_m[k]),
+                velocity_ned_m_s=(float(g.vel_ned_m_s[k, 0]), float(g.vel_ned_m_s[k, 1]), None),
+                satellites=int(g.satellites[k]),
+                horizontal_accuracy_m=float(g.h_acc_m[k]),
+                vertical_accuracy_m=float(g.v_acc_m[k]),
+                speed_accuracy_m_s=float(g.vel_acc_m_s[k]),
+            ),
+            "GPS_RAW_INT",
+        )
+        for k in range(len(g.t_s))
+    ]
+
+
 def run_scenario(
     run: Any, params: EstimatorParams, on_sample: Callable[[int, EstimatorOutput], None] | None = None
 ) -> BatchResult:
+    """The run's streams as the service gets them from the SITL feeder: IMU, mag, baro, GNSS where
+    the scenario has it, and the vehicle type and arming of its HEARTBEAT."""
+    from sitl.mavlink_out import heartbeat_type
+
+    est = Estimator(params)
+    est.set_vehicle_type(heartbeat_type(run))
+    stationary = [(a, b) for lab, a, b in run.windows if lab == "stationary" and a == 0.0]
     return run_batch(
         params,
         run.imu.t_s,
@@ -95,7 +139,10 @@ def run_scenario(
         run.mag.field_gauss,
         run.baro.t_s,
         run.baro.pressure_pa,
+        estimator=est,
         on_sample=on_sample,
+        gnss=gnss_samples(run),
+        armed_from_s=stationary[0][1] if stationary else None,
     )
 
 

@@ -70,6 +70,17 @@ class Packet:
     data: bytes
 
 
+
+def heartbeat_type(run: SimulationRun) -> int:
+    """MAV_TYPE for the run's HEARTBEAT. A multirotor is a QUADROTOR only when it flies by the
+    rotor-drag physics (thrust along body -Z): the older kinematic scenarios move a rigid body
+    along a path, which no rotor-drag model describes, so they announce a generic vehicle."""
+    if run.vehicle == "fixedwing":
+        return int(mavlink2.MAV_TYPE_FIXED_WING)
+    if run.vehicle == "multirotor" and "rotor_drag" in run.new_models:
+        return int(mavlink2.MAV_TYPE_QUADROTOR)
+    return int(mavlink2.MAV_TYPE_GENERIC)
+
 def parse_messages(spec: str | Sequence[str]) -> tuple[str, ...]:
     names = [s.strip().lower() for s in (spec.split(",") if isinstance(spec, str) else spec) if s.strip()]
     bad = [n for n in names if n not in MESSAGE_CHOICES]
@@ -166,9 +177,7 @@ def encode_run(
     b_temp = np.clip(np.round(baro.temperature_c * 100.0), -32768, 32767).astype(np.int64)
     b_temp[b_temp == 0] = 1
 
-    vtype = {"fixedwing": mavlink2.MAV_TYPE_FIXED_WING, "handheld": mavlink2.MAV_TYPE_GENERIC}.get(
-        run.vehicle, mavlink2.MAV_TYPE_QUADROTOR
-    )
+    vtype = heartbeat_type(run)
     # Opt-in streams (after the draws above, so older scenarios' jittered stamps are unchanged).
     gnss, glob, air = run.gnss, run.global_position, run.airspeed
     want = {name: name in messages for name in MESSAGE_CHOICES}

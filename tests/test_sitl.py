@@ -462,7 +462,9 @@ def test_mavlink_encoding_units_and_flags() -> None:
     }  # fmt: skip
     assert msgs[0].get_type() == "HEARTBEAT"
     hb = by["HEARTBEAT"][0]
-    assert hb.type == mavlink2.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    # A kinematic path (no rotor-drag physics) is not announced as a quadrotor: the estimator's
+    # drag aid would read its specific force as rotor drag.
+    assert hb.type == mavlink2.MAV_TYPE_GENERIC and hb.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
     raw = by["RAW_IMU"]
     assert raw[0].get_msgId() == mavlink2.MAVLINK_MSG_ID_RAW_IMU == 27
     zacc = np.array([r.zacc for r in raw])

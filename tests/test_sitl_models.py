@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 
 from sitl import rotation as rot
 from sitl import simulate
-from sitl.mavlink_out import DEFAULT_MESSAGES, default_messages, encode_bytes
+from sitl.mavlink_out import DEFAULT_MESSAGES, default_messages, encode_bytes, heartbeat_type
 from sitl.runner import TRUTH_COLUMNS, TRUTH_EXTRA_COLUMNS, write_truth_csv
 from sitl.scenario import ScenarioError, load_scenario
 
@@ -85,9 +85,12 @@ def test_old_scenarios_keep_their_streams() -> None:
         run = simulate(name, seed=1, duration_s=12.0, imu_rate_hz=50.0, mag_rate_hz=10.0, baro_rate_hz=10.0)
         assert run.new_models == () and default_messages(run) == DEFAULT_MESSAGES, name
         assert run.gnss is None and run.airspeed is None and run.power_t_s is None
-    # Pinned with the simulator as it was before the opt-in models (commit 31bb7f6): the maneuver tlog.
+    # Pinned with the simulator as it was before the opt-in models (commit 31bb7f6): the maneuver tlog,
+    # but for its HEARTBEAT's MAV_TYPE (GENERIC since the drag aid: a kinematic path is no quadrotor).
     run = simulate("maneuver", seed=1)
-    assert hashlib.sha256(encode_bytes(run)).hexdigest()[:16] == "71ed60db8f576d87"
+    assert hashlib.sha256(encode_bytes(run)).hexdigest()[:16] == "73f1a2add603d29f"
+    assert heartbeat_type(run) == 0
+    assert heartbeat_type(simulate("copter_drag", seed=1, duration_s=12.0)) == 2  # rotor-drag physics
 
 
 def test_180_s_scenario_generates_quickly() -> None:

@@ -20,7 +20,7 @@ import numpy as np
 from mav_ahrs.core import baro as baro_model
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core import kernels
-from mav_ahrs.core.aid_sources import baro_height, gnss, gravity, horizontal_constraint, mag_heading
+from mav_ahrs.core.aid_sources import baro_height, drag, gnss, gravity, horizontal_constraint, mag_heading
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
 from mav_ahrs.core.error_model import error_dynamics, process_noise_diagonal, transition_matrix
 from mav_ahrs.core.health import HealthFlags
@@ -88,7 +88,7 @@ class _F:
 
 
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
-AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss")
+AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss", "drag")
 RECENT_EVENT_S = 1.0
 DISRUPT_RANGE_FRACTION = 0.8  # an IMU sample this near full scale invalidates the attitude until re-aided
 GAP_RATE_MARGIN_RAD_S = 0.5  # over an IMU gap the vehicle may have turned this fast beyond its last rate
@@ -185,6 +185,9 @@ class EstimatorState:
     last_gnss_s: float | None = None
     gnss_position_reset: bool = False
     accel_ned_m_s2: Vec3 = (0.0, 0.0, 0.0)  # mean over the last filter interval, gravity removed
+    # Horizontal acceleration that the aided (post-update) velocity shows, low-passed (m/s^2).
+    motion_accel_m_s2: float = 0.0
+    last_aided_velocity: tuple[float, Vec3] | None = None
     last_mag_s: float | None = None
     last_mag_fused_input_s: float | None = None
     last_constraint_s: float = -math.inf
@@ -202,6 +205,7 @@ class EstimatorState:
     mag: mag_heading.MagHeadingControl | None = None
     baro: baro_height.BaroHeightControl | None = None
     gnss: gnss.GnssControl | None = None
+    drag: drag.DragControl | None = None
     status: dict[str, AidStatus] = field(default_factory=lambda: {n: AidStatus(n) for n in AID_NAMES})
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNTER_NAMES, 0))
     last_bad_input_s: float = -math.inf
@@ -220,6 +224,8 @@ class Estimator:
     def __init__(self, params: EstimatorParams | None = None) -> None:
         self.params = params if params is not None else EstimatorParams()
         self.coeffs = Coefficients.from_params(self.params)
+        self._vehicle_model_detected = "other"
+        self._armed: bool | None = None
         self._s = self._fresh_state()
         kernels.load()  # compile (or load the cached kernels) now, not at the first filter step
 
@@ -231,6 +237,9 @@ class Estimator:
         s.mag = mag_heading.MagHeadingControl(p)
         s.baro = baro_height.BaroHeightControl(p)
         s.gnss = gnss.GnssControl(p)
+        s.drag = drag.DragControl(p)
+        s.drag.detected = self._vehicle_model_detected
+        s.drag.armed = self._armed
         s.nominal.latitude_rad = self.coeffs.latitude_rad
         s.nominal.longitude_rad = math.radians(p.longitude_deg) if p.longitude_deg is not None else 0.0
         s.nominal.height_m = p.altitude_m if p.altitude_m is not None else 0.0
@@ -260,6 +269,23 @@ class Estimator:
     def set_state(self, state: EstimatorState) -> None:
         """Restore a state from :meth:`get_state`; the output continues exactly."""
         self._s = copy.deepcopy(state)
+
+    def set_vehicle_type(self, mav_type: int | None) -> None:
+        """The autopilot's HEARTBEAT MAV_TYPE: picks the vehicle-model aid when vehicle_model='auto'."""
+        self._vehicle_model_detected = drag.vehicle_model_from_mav_type(mav_type)
+        assert self._s.drag is not None
+        self._s.drag.detected = self._vehicle_model_detected
+
+    def set_armed(self, armed: bool) -> None:
+        """The autopilot's arming state: the drag aid needs thrust along body z."""
+        self._armed = armed
+        assert self._s.drag is not None
+        self._s.drag.armed = armed
+
+    @property
+    def vehicle_model(self) -> str:
+        assert self._s.drag is not None
+        return self._s.drag.vehicle_model
 
     def reset_mag_bias(self) -> None:
         """Forget the hard-iron estimate: the compass input has changed (a new calibration applied).
@@ -629,7 +655,8 @@ class Estimator:
         assert s.earth is not None
         s.accel_ned_m_s2 = (f_ned_mean[0], f_ned_mean[1], f_ned_mean[2] + s.earth.gravity_m_s2)
         mean_accel = (s.interval_accel_sum[0] / n, s.interval_accel_sum[1] / n, s.interval_accel_sum[2] / n)
-        s.mag.update_rotation_rate(s.interval_yaw_rate_sum / dt, dt)
+        yaw_rate = s.interval_yaw_rate_sum / dt
+        s.mag.update_rotation_rate(yaw_rate, dt)
         s.interval_s = 0.0
         s.interval_n = 0
         s.interval_accel_sum = (0.0, 0.0, 0.0)
@@ -643,6 +670,13 @@ class Estimator:
         if s.pending_gnss is not None:
             self._fuse_gnss(t)
         gnss_in_use = self.gnss_in_use()
+        assert s.drag is not None
+        drag_on = p.enable_drag_aid and not s.drag.precheck(gnss_in_use, x.velocity_ned_m_s)
+        velocity_aided = gnss_in_use or drag_on
+        if drag_on:
+            self._fuse_drag(t, mean_accel)
+        else:
+            s.status["drag"].active = False
 
         # Gravity / level.
         status = s.status["gravity"]
@@ -653,8 +687,14 @@ class Estimator:
             reject(status, reason)
         else:
             noise = correlated_noise_variance(p.gravity_noise_m_s2, p.gravity_error_correlation_s, dt)
+            gate_var = s.gravity.noise_var
+            if velocity_aided:
+                # What the aided velocity says the vehicle accelerates by is not gravity.
+                extra = (p.gravity_motion_inflation * s.motion_accel_m_s2) ** 2
+                noise += extra * (noise / gate_var)
+                gate_var += extra
             obs = gravity.observe(
-                x.quat_wxyz, x.accel_bias_m_s2, mean_accel, s.earth.gravity_m_s2, noise, s.gravity.noise_var
+                x.quat_wxyz, x.accel_bias_m_s2, mean_accel, s.earth.gravity_m_s2, noise, gate_var
             )
             self._gate_and_fuse(status, obs, s.gravity.gate, t, _MASK_NO_MAG_BIAS)
 
@@ -683,9 +723,13 @@ class Estimator:
                 noise = correlated_noise_variance(
                     p.mag_heading_noise_rad, p.mag_error_correlation_s, mag_interval
                 )
+                lag_s = s.mag.delay.lag_s
                 obs = mag_heading.observe(
-                    x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, noise, s.mag.noise_var
+                    x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, noise, s.mag.noise_var,
+                    yaw_rate_rad_s=yaw_rate, age_s=max(0.0, t - t_mag) + lag_s,
                 )
+                if gnss_in_use:  # else tilt errors in turns would pass for compass lag
+                    s.mag.learn_delay(t, float(obs.residual[0]), yaw_rate, lag_s)
                 # Unobservable hard iron stays a Schmidt "consider" state: no gain, but its
                 # correlation with heading is kept, so its uncertainty stays in the heading sigma.
                 mask = None if s.mag.bias_observable else _MASK_NO_MAG_BIAS
@@ -720,8 +764,41 @@ class Estimator:
             and t - s.last_constraint_s >= 1.0 / p.horizontal_constraint_rate_hz - 1e-6
         ):
             s.last_constraint_s = t
-            self._horizontal_constraint(t)
+            self._horizontal_constraint(t, drag_on)
+        self._track_motion(t, velocity_aided)
         self._check_covariance(t)
+
+    def _fuse_drag(self, t: float, mean_accel: Vec3) -> None:
+        s = self._s
+        x = s.nominal
+        assert s.drag is not None
+        status = s.status["drag"]
+        status.active = True
+        obs = drag.observe(
+            x.quat_wxyz,
+            x.velocity_ned_m_s,
+            x.accel_bias_m_s2,
+            mean_accel,
+            s.drag.linear_per_s,
+            s.drag.quadratic_per_m,
+            s.drag.noise_var,
+            s.drag.offset_m_s2,
+        )
+        s.drag.learn_offset(t, (float(obs.residual[0]), float(obs.residual[1])))
+        self._gate_and_fuse(status, obs, s.drag.gate, t, _MASK_NO_MAG_BIAS)
+
+    def _track_motion(self, t: float, velocity_aided: bool, tau_s: float = 1.0) -> None:
+        """Low-passed horizontal acceleration of the aided velocity (see gravity_motion_inflation)."""
+        s = self._s
+        v = s.nominal.velocity_ned_m_s
+        last = s.last_aided_velocity
+        s.last_aided_velocity = (t, v) if velocity_aided else None
+        if last is None or t <= last[0]:
+            s.motion_accel_m_s2 = 0.0
+            return
+        dt = t - last[0]
+        a = math.hypot(v[0] - last[1][0], v[1] - last[1][1]) / dt
+        s.motion_accel_m_s2 += min(1.0, dt / tau_s) * (a - s.motion_accel_m_s2)
 
     def _horizontal_offset(self, latitude_rad: float, longitude_rad: float) -> tuple[float, float]:
         """Nominal horizontal position north/east of a point, in metres (small-offset, local radii)."""
@@ -739,7 +816,7 @@ class Estimator:
         p = self.params
         x = s.nominal
         assert s.pending_gnss is not None and s.gnss is not None
-        _, fix = s.pending_gnss
+        t_fix, fix = s.pending_gnss
         s.pending_gnss = None
         status = s.status["gnss"]
         status.active = p.enable_gnss_aid
@@ -757,13 +834,16 @@ class Estimator:
                 cov[:, i] = 0.0
                 cov[i, i] = s.gnss.position_var(fix)
         north, east = self._horizontal_offset(lat, lon)
+        age_s = max(0.0, t - t_fix)  # the fix waited for this filter step
+        if self.gnss_in_use():
+            s.gnss.learn_delay(t, fix, x.velocity_ned_m_s, s.accel_ned_m_s2, age_s)
         obs = gnss.observe(
             fix,
             north,
             east,
             x.velocity_ned_m_s,
             s.accel_ned_m_s2,
-            s.gnss.delay_s,
+            s.gnss.delay_s + age_s,
             s.gnss.velocity_var(fix),
             s.gnss.position_var(fix),
             fuse_position=True,
@@ -776,7 +856,7 @@ class Estimator:
         self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_NO_MAG_BIAS))
         accept(status, t)
 
-    def _horizontal_constraint(self, t: float) -> None:
+    def _horizontal_constraint(self, t: float, drag_on: bool = False) -> None:
         """Bounds P; corrects only position and velocity."""
         s = self._s
         p = self.params
@@ -796,7 +876,8 @@ class Estimator:
             x.velocity_ned_m_s[1],
             offset_n,
             offset_e,
-            p.horizontal_velocity_sigma_m_s**2,
+            # With the drag aid the velocity is the air velocity, observed: only P is bounded.
+            (100.0 * p.horizontal_velocity_sigma_m_s) ** 2 if drag_on else p.horizontal_velocity_sigma_m_s**2,
             p.horizontal_position_sigma_m**2,
         )
         sm, _, ratio = gate(obs, s.filt.covariance, 1.0)

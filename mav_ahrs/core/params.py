@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 MagUnit = Literal["gauss", "milligauss", "tesla", "microtesla", "nanotesla"]
+VEHICLE_MODELS = ("auto", "multirotor", "fixed_wing", "other")
 MAG_UNIT_TO_GAUSS: dict[str, float] = {
     "gauss": 1.0,
     "milligauss": 1e-3,
@@ -109,6 +110,10 @@ class EstimatorParams:
     """1-sigma noise of the tilt-compensated magnetic heading (about 3 deg)."""
     mag_error_correlation_s: float = 4.0
     """Time over which magnetic-heading errors (residual soft iron, tilt coupling) stay correlated."""
+    mag_delay_s: float = 0.0
+    """Magnetometer latency behind the IMU stamp it arrives with, until the data have taught it
+    (mav_ahrs.core.latency, 0-0.3 s, learned while GNSS is in use). ArduPilot SITL's RAW_IMU
+    compass measures 0.1 s (heading against SIM_STATE in 10 deg/s turns: 1 deg at that rate)."""
     mag_gate_sigma: float = 3.0
     """Innovation gate for the magnetic heading, in sigmas."""
     mag_norm_tolerance: float = 0.1
@@ -159,9 +164,10 @@ class EstimatorParams:
     """1-sigma noise floor of GNSS horizontal velocity (the receiver's speed accuracy wins if larger)."""
     gnss_position_noise_m: float = 2.0
     """1-sigma noise floor of GNSS horizontal position (the receiver's hAcc wins if larger)."""
-    gnss_delay_s: float = 0.1
-    """Age of a GNSS solution at its stamp (receiver plus link latency). ArduPilot SITL measures
-    0.1 s against its own truth; EKF3's EK3_GPS_DELAY default for a real receiver is 0.22 s."""
+    gnss_delay_s: float = 0.2
+    """Age of a GNSS solution at its stamp (receiver plus link latency) until the data have taught
+    it (aid_sources.gnss.DelayEstimator, 0-0.6 s). ArduPilot SITL's GPS_RAW_INT measures 0.17-0.30 s
+    behind the IMU stamp against its truth; EKF3's EK3_GPS_DELAY default for a receiver is 0.22 s."""
     gnss_gate_sigma: float = 5.0
     """Innovation gate for GNSS, in sigmas."""
     gnss_min_satellites: int = 6
@@ -173,6 +179,21 @@ class EstimatorParams:
     gnss_timeout_s: float = 2.0
     """GNSS counts as in use while a fix was fused within this; past it the no-GNSS aids take over."""
 
+    # --- Vehicle model aids (aid_sources.drag) ----------------------------------------------
+    vehicle_model: str = "auto"
+    """'auto' (from the autopilot's HEARTBEAT MAV_TYPE), 'multirotor', 'fixed_wing' or 'other'."""
+    drag_linear_per_s: float = 0.25
+    """Rotor (momentum) drag: body-horizontal specific force per m/s of air speed along that axis."""
+    drag_quadratic_per_m: float = 0.035
+    """Quadratic (bluff-body) drag: specific force per (m/s)^2 along each body-horizontal axis."""
+    drag_noise_m_s2: float = 0.5
+    """1-sigma error of the drag model per filter step (turbulence, thrust changes, vibration)."""
+    drag_gate_sigma: float = 5.0
+    """Innovation gate for the drag aid, in sigmas."""
+    gravity_motion_inflation: float = 1.0
+    """Gravity-aid noise grows by this times the horizontal acceleration that the aided velocity
+    shows (GNSS or drag): an orbit's centripetal acceleration is not read as tilt."""
+
     # --- Aid switches (all off = the paper's "pure SINS" baseline) ---------------------------
     enable_gravity_aid: bool = True
     """Fuse the accelerometer's gravity vector (roll, pitch)."""
@@ -182,6 +203,8 @@ class EstimatorParams:
     """Fuse barometric height."""
     enable_horizontal_constraint: bool = True
     """Fuse the weak zero-velocity / position-hold pseudo-measurement (only while GNSS is not in use)."""
+    enable_drag_aid: bool = True
+    """Fuse the rotor-drag model (multirotors only, while GNSS is not in use)."""
     enable_gnss_aid: bool = True
     """Fuse GNSS velocity and position when the autopilot sends them. Off gives an estimator that is
     dissimilar to the autopilot's (no shared GNSS errors)."""
@@ -213,6 +236,10 @@ class EstimatorParams:
                 if not isinstance(value, bool):
                     raise ValueError(f"{f.name}: {value!r} is not true/false")
                 continue
+            if f.name == "vehicle_model":
+                if value not in VEHICLE_MODELS:
+                    raise ValueError(f"vehicle_model: {value!r} is not one of {list(VEHICLE_MODELS)}")
+                continue
             if f.name == "mag_unit":
                 if value not in MAG_UNIT_TO_GAUSS:
                     raise ValueError(f"mag_unit: {value!r} is not one of {sorted(MAG_UNIT_TO_GAUSS)}")
@@ -242,6 +269,8 @@ class EstimatorParams:
                 "alignment_gyro_std_max_rad_s",
                 "alignment_accel_std_max_m_s2",
                 "gravity_noise_m_s2",
+                "drag_noise_m_s2",
+                "drag_gate_sigma",
                 "gravity_norm_tolerance_m_s2",
                 "gravity_gate_sigma",
                 "gravity_recovery_s",
@@ -275,6 +304,11 @@ class EstimatorParams:
                 "heading_gyro_only_max_s",
             ],
         )
+        for name in ("drag_linear_per_s", "drag_quadratic_per_m", "gravity_motion_inflation"):
+            if not 0.0 <= getattr(self, name) <= 10.0:
+                raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")
+        if not 0.0 <= self.mag_delay_s <= 0.5:
+            raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
         if not 0.0 <= self.gnss_delay_s <= 1.0:
             raise ValueError(f"gnss_delay_s: {self.gnss_delay_s} is outside [0, 1]")
         if self.gnss_min_satellites < 0:

@@ -3,7 +3,7 @@ optional): the streams in timestamp order, the solution after every IMU sample."
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,10 +11,10 @@ import numpy as np
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, quat_to_euler_array
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
 from mav_ahrs.pipeline.path import SamplePipeline
 
-_IMU, _MAG, _BARO = 2, 0, 1  # at equal timestamps mag and baro go first, so the IMU step sees them
+_IMU, _MAG, _BARO, _GNSS = 2, 0, 1, 3  # at equal timestamps mag and baro go first, so the IMU step sees them
 
 
 @dataclass(frozen=True)
@@ -38,13 +38,13 @@ class BatchResult:
 
 
 def _time_order(
-    imu_t: FloatArray, mag_t: FloatArray | None, baro_t: FloatArray | None
+    imu_t: FloatArray, mag_t: FloatArray | None, baro_t: FloatArray | None, gnss_t: FloatArray | None = None
 ) -> tuple[list[int], list[int]]:
     """(kind, index) of every sample in timestamp order; at equal times mag and baro first."""
     times = [imu_t]
     kinds = [np.full(imu_t.size, _IMU)]
     index = [np.arange(imu_t.size)]
-    for t, kind in ((mag_t, _MAG), (baro_t, _BARO)):
+    for t, kind in ((mag_t, _MAG), (baro_t, _BARO), (gnss_t, _GNSS)):
         if t is not None:
             times.append(t)
             kinds.append(np.full(t.size, kind))
@@ -68,10 +68,14 @@ def run_batch(
     pressure_pa: FloatArray | None = None,
     estimator: Estimator | None = None,
     on_sample: Callable[[int, EstimatorOutput], None] | None = None,
+    gnss: Sequence[GnssSample] = (),
+    armed_from_s: float | None = None,
 ) -> BatchResult:
     """Feed the streams in timestamp order and record the solution after every IMU sample.
 
     ``on_sample(i, output)`` is called after IMU sample i (a live view hooks in here).
+    ``gnss``: fixes to merge in; ``armed_from_s``: the vehicle is disarmed before, armed after (as
+    its HEARTBEAT would say).
     """
     est = estimator if estimator is not None else Estimator(params)
     pipe = SamplePipeline(est)  # no calibration, taps, site learning or output clock: every sample
@@ -79,7 +83,12 @@ def run_batch(
     n = imu_t.size
     mag_t = np.asarray(mag_t_s, dtype=float) if mag_t_s is not None and mag is not None else None
     baro_t = np.asarray(baro_t_s, dtype=float) if baro_t_s is not None and pressure_pa is not None else None
-    kinds, indices = _time_order(imu_t, mag_t, baro_t)
+    gnss_t = np.array([g.t_s for g in gnss], dtype=float) if gnss else None
+    kinds, indices = _time_order(imu_t, mag_t, baro_t, gnss_t)
+    armed = None
+    if armed_from_s is not None:
+        armed = False
+        est.set_armed(False)
     gyro = np.asarray(gyro_rad_s, dtype=float).tolist()
     accel = np.asarray(accel_m_s2, dtype=float).tolist()
     mag_list = np.asarray(mag, dtype=float).tolist() if mag_t is not None else []
@@ -90,6 +99,9 @@ def run_batch(
     rows = _Rows(n)
     for kind, i in zip(kinds, indices, strict=True):
         if kind == _IMU:
+            if armed is False and armed_from_s is not None and imu_tl[i] >= armed_from_s:
+                armed = True
+                est.set_armed(True)
             accepted = pipe.push_imu(ImuSample(imu_tl[i], tuple(gyro[i]), tuple(accel[i])))
             out = est.output(with_aid_status=False)
             rows.put(i, out, accepted)
@@ -97,6 +109,8 @@ def run_batch(
                 on_sample(i, out)
         elif kind == _MAG:
             pipe.push_mag(MagSample(mag_tl[i], tuple(mag_list[i])))
+        elif kind == _GNSS:
+            pipe.push_gnss(gnss[i])
         else:
             pipe.push_baro(BaroSample(baro_tl[i], pressure[i]))
     return rows.result(imu_t, est.counters)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mav_ahrs.core.kalman import Observation
+from mav_ahrs.core.latency import LagEstimator
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Vec3
 from mav_ahrs.core.state import ERROR_STATE_SIZE, POS, VEL
@@ -85,7 +86,28 @@ class GnssControl:
         self.velocity_noise_m_s = params.gnss_velocity_noise_m_s
         self.position_noise_m = params.gnss_position_noise_m
         self.gate_sigma = params.gnss_gate_sigma
-        self.delay_s = params.gnss_delay_s
+        self.delay = LagEstimator(params.gnss_delay_s, max_s=0.6)
+
+    @property
+    def delay_s(self) -> float:
+        return self.delay.lag_s
+
+    def learn_delay(
+        self, t_s: float, fix: GnssFix, velocity_ned_m_s: Vec3, accel_ned_m_s2: Vec3, age_s: float
+    ) -> None:
+        """Scores the lags on the ground speed alone, which no heading error changes
+        (mav_ahrs.core.latency). ``age_s``: how long before the current state the fix was stamped."""
+        speed = math.hypot(fix.velocity_ned_m_s[0], fix.velocity_ned_m_s[1])
+        vn, ve, _ = velocity_ned_m_s
+        an, ae, _ = accel_ned_m_s2
+        if math.hypot(an, ae) < 0.2:  # the candidates hardly differ: keep what was learned
+            return
+
+        def residual_at(lag: float) -> float:
+            back = lag + age_s
+            return speed - math.hypot(vn - an * back, ve - ae * back)
+
+        self.delay.update(t_s, residual_at, self.velocity_var(fix))
 
     def precheck(self, fix: GnssFix) -> str:
         """Empty if usable, else why not."""

@@ -58,7 +58,12 @@ class GravityControl:
 
     def precheck(self, corrected_accel: Vec3, gravity_m_s2: float) -> str:
         """Empty string if usable, else the reason it is not."""
-        norm = float(np.sqrt(corrected_accel[0] ** 2 + corrected_accel[1] ** 2 + corrected_accel[2] ** 2))
-        if abs(norm - gravity_m_s2) > self.norm_tolerance:
+        if self.norm_excess(corrected_accel, gravity_m_s2) > self.norm_tolerance:
             return "accelerating"
         return ""
+
+    @staticmethod
+    def norm_excess(corrected_accel: Vec3, gravity_m_s2: float) -> float:
+        """| |f| - g |: a lower bound of the acceleration (or vibration) in the sample."""
+        norm = float(np.sqrt(corrected_accel[0] ** 2 + corrected_accel[1] ** 2 + corrected_accel[2] ** 2))
+        return abs(norm - gravity_m_s2)

@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from mav_ahrs.core.kalman import GateRecovery, Observation
+from mav_ahrs.core.latency import LagEstimator
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_rotate, quat_to_euler, wrap_pi
 from mav_ahrs.core.state import ATT, ERROR_STATE_SIZE, MAG_BIAS
@@ -54,14 +55,19 @@ def observe(
     declination_rad: float,
     noise_var: float,
     gate_noise_var: float | None = None,
+    yaw_rate_rad_s: float = 0.0,
+    age_s: float = 0.0,
 ) -> Observation:
+    """``age_s``: how long before the current state the field was sensed (the sample's wait for the
+    filter step plus the sensor's latency); the heading is compared with the yaw of that time,
+    taken back at ``yaw_rate_rad_s``."""
     roll, pitch, yaw = quat_to_euler(quat_wxyz)
     c_bh = level_matrix(roll, pitch)
     m = np.asarray(mag_meas_gauss) - np.asarray(mag_bias_gauss)
     m_h = c_bh @ m
     horizontal_sq = float(m_h[0] ** 2 + m_h[1] ** 2)
     heading = math.atan2(-m_h[1], m_h[0]) + declination_rad
-    residual = wrap_pi(heading - yaw)
+    residual = wrap_pi(heading - (yaw - yaw_rate_rad_s * age_s))
     h = np.zeros((1, ERROR_STATE_SIZE))
     tan_pitch = math.tan(pitch)
     h[0, ATT] = [tan_pitch * math.cos(yaw), tan_pitch * math.sin(yaw), 1.0]
@@ -91,6 +97,7 @@ class MagHeadingControl:
         self.norm_tolerance = params.mag_norm_tolerance
         self.inclination_tolerance_rad = math.radians(params.mag_inclination_tolerance_deg)
         self.learn_min_rate_rad_s = params.mag_bias_learn_min_rate_rad_s
+        self.delay = LagEstimator(params.mag_delay_s, max_s=0.3)
         self.reference_norm_gauss: float | None = None
         self.reference_inclination_rad: float | None = None
         self.rotation_rate_lp_rad_s = 0.0
@@ -151,6 +158,17 @@ class MagHeadingControl:
             self.reference_changes += 1
             return ""
         return reason
+
+    def learn_delay(self, t_s: float, residual_rad: float, yaw_rate_rad_s: float, used_lag_s: float) -> None:
+        """Scores the compass lags (mav_ahrs.core.latency) while turning: the heading residual grows
+        by the yaw rate per second of lag."""
+        if abs(yaw_rate_rad_s) < 0.05:
+            return
+
+        def residual_at(lag: float) -> float:
+            return residual_rad + yaw_rate_rad_s * (lag - used_lag_s)
+
+        self.delay.update(t_s, residual_at, self.noise_var)
 
     def confirm(self) -> None:
         """A sample was fused against the reference: it now stands on data, not on the prior alone."""

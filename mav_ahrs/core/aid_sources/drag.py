@@ -1,0 +1,119 @@
+"""Rotor-drag aid (multirotor, no GNSS): the horizontal specific force tells the air velocity.
+
+A multirotor's thrust is along body z, so the accelerometer's body x and y read only the drag of
+the air flowing through the rotors: f_b,xy = -(k1 + k2 |v_b|) v_b (per axis, v_b = C^T v the air
+velocity in the body frame). PX4 EKF2 fuses the same relation (its momentum-drag and ballistic
+coefficients). Fused, it makes the velocity observable, and through the velocity dynamics
+(-[f^n x] phi) the tilt: a sustained orbit or a long acceleration no longer has to be read as a
+tilted gravity vector.
+
+Without GNSS there is no ground reference, so the horizontal velocity state is then read as the
+air-relative velocity: a steady wind adds no acceleration, and gusts are process noise.
+
+Default coefficients: k1 = 0.25 1/s and k2 = 0.035 1/m, a least-squares fit to ArduPilot's SITL
+quad (body x and y alike, residual 0.015 m/s^2 in still air); a real airframe has its own
+(``drag_linear_per_s``, ``drag_quadratic_per_m``).
+
+Jacobians, with C = Exp(phi) C_nom: v_b = C_nom^T v + C_nom^T [v x] phi, so
+d f_b / d v = D C_nom^T and d f_b / d phi = D C_nom^T [v x], with D = -diag(k1 + 2 k2 |v_b,i|);
+the accelerometer bias adds to the measurement (H = I on its x, y).
+
+A thrust axis that is not the IMU's z (a board mounted 2 deg off: 0.34 m/s^2 in hover, PX4's
+sample log) or a tilted ground adds a body-fixed offset that no wind or velocity explains: it
+turns with the vehicle. It is learned outside the filter as the slow mean of the residual
+(``offset_tau_s``), as a consider-style correction: fast enough for a take-off, too slow to eat
+the velocity information the residual carries.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mav_ahrs.core.kalman import GateRecovery, Observation
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
+from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
+
+# MAV_TYPE values (common.xml) of vehicles lifted by rotors whose thrust is along body z.
+MULTIROTOR_MAV_TYPES = frozenset({2, 3, 4, 13, 14, 15, 29, 35})
+FIXED_WING_MAV_TYPES = frozenset({1})
+
+
+def vehicle_model_from_mav_type(mav_type: int | None) -> str:
+    """'multirotor', 'fixed_wing' or 'other' for a HEARTBEAT's MAV_TYPE."""
+    if mav_type in MULTIROTOR_MAV_TYPES:
+        return "multirotor"
+    if mav_type in FIXED_WING_MAV_TYPES:
+        return "fixed_wing"
+    return "other"
+
+
+def observe(
+    quat_wxyz: Quat,
+    velocity_ned_m_s: Vec3,
+    accel_bias_m_s2: Vec3,
+    mean_accel_m_s2: Vec3,
+    linear_per_s: float,
+    quadratic_per_m: float,
+    noise_var: float,
+    offset_m_s2: tuple[float, float] = (0.0, 0.0),
+) -> Observation:
+    c_bn = quat_to_dcm(quat_wxyz)
+    v_n = np.asarray(velocity_ned_m_s)
+    v_b = c_bn.T @ v_n
+    predicted = np.zeros(2)
+    slope = np.zeros((2, 2))
+    for i in range(2):
+        drag_i = -(linear_per_s + quadratic_per_m * abs(v_b[i])) * v_b[i]
+        predicted[i] = drag_i + accel_bias_m_s2[i] + offset_m_s2[i]
+        slope[i, i] = -(linear_per_s + 2.0 * quadratic_per_m * abs(v_b[i]))
+    residual = np.array([mean_accel_m_s2[0], mean_accel_m_s2[1]]) - predicted
+    c_t = c_bn.T[:2, :]
+    h = np.zeros((2, ERROR_STATE_SIZE))
+    h[:, VEL] = slope @ c_t
+    h[:, ATT] = slope @ c_t @ skew(v_n)
+    h[0, ACCEL_BIAS.start] = 1.0
+    h[1, ACCEL_BIAS.start + 1] = 1.0
+    return Observation(residual=residual, jacobian=h, noise_variance=np.full(2, noise_var))
+
+
+class DragControl:
+    """Whether the drag aid runs: a multirotor (configured, or from its HEARTBEAT), armed (where the
+    autopilot says), without GNSS."""
+
+    def __init__(self, params: EstimatorParams) -> None:
+        self.configured = params.vehicle_model
+        self.detected = "other"
+        self.armed: bool | None = None  # None: never said (only a configured multirotor is then trusted)
+        self.linear_per_s = params.drag_linear_per_s
+        self.quadratic_per_m = params.drag_quadratic_per_m
+        self.noise_var = params.drag_noise_m_s2**2
+        self.gate = GateRecovery(params.drag_gate_sigma, recovery_s=10.0)
+        self.offset_m_s2 = (0.0, 0.0)
+        self.offset_tau_s = 30.0
+        self.last_s: float | None = None
+
+    def learn_offset(self, t_s: float, residual: tuple[float, float]) -> None:
+        dt = t_s - self.last_s if self.last_s is not None else 0.0
+        self.last_s = t_s
+        a = min(1.0, max(0.0, dt) / self.offset_tau_s)
+        self.offset_m_s2 = (self.offset_m_s2[0] + a * residual[0], self.offset_m_s2[1] + a * residual[1])
+
+    @property
+    def vehicle_model(self) -> str:
+        return self.detected if self.configured == "auto" else self.configured
+
+    def precheck(self, gnss_in_use: bool, velocity_ned_m_s: Vec3) -> str:
+        if self.vehicle_model != "multirotor":
+            return "not a multirotor"
+        if gnss_in_use:
+            return "GNSS in use"
+        # No thrust, f_b,xy is the ground's tilt, not drag. An arming state never said counts as
+        # disarmed for a detected multirotor (a log before its first ARM record).
+        if self.armed is False or (self.armed is None and self.configured == "auto"):
+            return "disarmed"
+        if not all(map(math.isfinite, velocity_ned_m_s)):
+            return "non-finite velocity"
+        return ""
