@@ -463,6 +463,9 @@ class Service:
         (anyone can send an unsigned one); an unsigned one suspends writes while it stands."""
         armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
         self.vehicle_armed = armed
+        # The vehicle-model aid (rotor drag) needs the airframe and whether its rotors push.
+        self.pipeline.estimator.set_vehicle_type(int(msg.type))
+        self.pipeline.estimator.set_armed(armed)
         was = self.modes.armed_unverified
         self._mode_changed(self.modes.vehicle_armed(armed, signed))
         if self.modes.armed_unverified and not was:

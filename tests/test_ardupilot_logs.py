@@ -279,3 +279,30 @@ def test_evaluate_ardupilot_row_for_one_log() -> None:
     lines = ardupilot_target_lines(rows)
     assert any("heading RMSE deg after 60 s armed" in ln for ln in lines)
     assert all(("met" in ln) for ln in lines[1:])
+    # AND accuracy (measured: total 19.7 against EKF3's 26.7, tilt 0.58, yaw after 60 s armed 1.8 deg)
+    assert ours.total_rmse_deg < ekf.total_rmse_deg
+    assert ours.tilt_rmse_deg < 0.8 and ours.yaw_rmse_after60_deg < 3.0
+
+
+def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
+    # GIVEN ArduPlane's 37 deg-bank loiters, GPS_RAW_INT 0.17-0.30 s and the compass 0.1 s behind
+    # their stamps. WHEN replayed with default options: THEN the lags learned from the data keep the
+    # heading (measured: total 0.72, yaw 0.69 deg, 99 % within 2 sigma; 3.66 and 9 % with a fixed
+    # 0.1 s GNSS lag and no compass lag)
+    from mav_ahrs.evaluation import evaluate_ardupilot
+
+    ours, ekf = evaluate_ardupilot("plane")
+    assert ours.total_rmse_deg < 1.0 and ours.tilt_rmse_deg < 0.4
+    assert min(ours.within_2sigma) > 0.9
+
+
+def test_copter_without_gnss_holds_tilt_by_rotor_drag() -> None:
+    # GIVEN the cruise log's 40 m orbits at 10-12 m/s (20 deg of bank for a minute at a time) and
+    # WHEN replayed with the GNSS aid off: THEN the rotor-drag aid keeps the tilt (measured: tilt
+    # 0.52, heading 0.97 deg; 5.5 and 4.7 without the drag aid, the gravity aid reading the orbit's
+    # centripetal acceleration as tilt)
+    from mav_ahrs.evaluation import evaluate_ardupilot
+
+    ours, _ = evaluate_ardupilot("cruise", overrides=("estimator.enable_gnss_aid=false",))
+    assert ours.tilt_rmse_deg < 0.8 and ours.yaw_rmse_deg < 2.0
+    assert ours.within_2sigma[0] > 0.75 and ours.within_2sigma[1] > 0.85

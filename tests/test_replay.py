@@ -98,13 +98,14 @@ def test_pixhawk_bin_agrees_with_the_autopilot_ekf_before_the_crash() -> None:
     print("\n" + format_table(rows, phases_too=True))
     roll, pitch, hdg = (find_row(rows, "EKF1", q) for q in ("roll", "pitch", "heading"))
     assert roll and pitch and hdg
-    # THEN roll and pitch agree with the autopilot's EKF1 (which has GPS; we have none) within these
-    # bounds (measured: roll RMSE 3.3 max 11.8, pitch 2.0 / 6.0 deg; the larger excursions are
-    # sustained loiter accelerations that a GNSS-less AHRS reads as tilt)
-    assert roll.rmse < 5.0 and roll.max_abs < 16.0
-    assert pitch.rmse < 3.5 and pitch.max_abs < 10.0
-    # AND heading within these (measured: RMSE 7.9, max 14.1 deg)
-    assert hdg.rmse < 11.0 and hdg.max_abs < 20.0
+    # THEN roll and pitch agree with the autopilot's EKF1 within these bounds, our GNSS aid fed by
+    # the log's GPS records (measured: roll RMSE 1.55 max 6.4, pitch 1.13 / 5.5 deg; without the
+    # GPS records 3.4 / 13.8 and 2.3 / 6.7). EKF1 is trimmed by AHRS_TRIM_X = 1.18 deg: on the
+    # ground roll reads +1.3 deg against it (the replay's note says so).
+    assert roll.rmse < 2.0 and roll.max_abs < 8.0
+    assert pitch.rmse < 1.5 and pitch.max_abs < 7.0
+    # AND heading within these (measured: RMSE 6.6, max 13.2 deg)
+    assert hdg.rmse < 8.0 and hdg.max_abs < 16.0
     assert roll.coverage > 0.95 and hdg.coverage > 0.95
     # AND the height follows the barometric altitude the autopilot logged (measured RMSE 0.5 m)
     baro = find_row(rows, "BARO[0].Alt", "altitude")
@@ -118,10 +119,11 @@ def test_px4_ulog_agrees_with_vehicle_attitude() -> None:
     print("\n" + format_table(rows, phases_too=False))
     roll, pitch, hdg = (find_row(rows, "vehicle_attitude", q) for q in ("roll", "pitch", "heading"))
     assert roll and pitch and hdg
-    # measured: roll 0.23 / 1.21, pitch 0.28 / 0.59, heading 0.72 / 1.54 deg (RMSE / max)
-    assert roll.rmse < 0.6 and roll.max_abs < 2.5
-    assert pitch.rmse < 0.6 and pitch.max_abs < 2.0
-    assert hdg.rmse < 1.5 and hdg.max_abs < 3.0
+    # measured: roll 0.13 / 1.21, pitch 0.08 / 0.59, heading 0.40 / 0.80 deg (RMSE / max); issue 11's
+    # bound for this log is 0.3 deg. The vehicle is disarmed throughout: no rotor-drag aid.
+    assert roll.rmse < 0.3 and roll.max_abs < 2.0
+    assert pitch.rmse < 0.3 and pitch.max_abs < 1.5
+    assert hdg.rmse < 1.0 and hdg.max_abs < 2.0
     # no baro in this log: altitude is never claimed valid
     assert not any(s.name == "baro" and s.count for s in r.rates)
     assert find_row(rows, "vehicle_local_position.z", "altitude").n == 0  # type: ignore[union-attr]

@@ -767,8 +767,13 @@ class _Pass:
                 pipe.push_baro(item)
         elif isinstance(item, RefAttitude | RefAltitude):
             self.refs.add(item)
+        elif isinstance(item, Event) and item.kind == "vehicle":
+            if self.est is not None:  # the vehicle-model aid, picked as the live service picks it
+                self.est.set_vehicle_type(int(item.value))
         elif isinstance(item, Event):
             self.events.append(item)
+            if self.est is not None and item.kind in ("armed", "disarmed"):
+                self.est.set_armed(item.kind == "armed")
         elif pipe is not None:
             pipe.push(item)  # GNSS, position fixes and UNIX time
 

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from mav_ahrs.core.aid_sources.gnss import GnssFix
 from mav_ahrs.core.rotation import quat_to_euler
 from mav_ahrs.io.logs.modes import ardupilot_mode_name, vehicle_type_from_text
 from mav_ahrs.io.logs.records import (
@@ -36,7 +37,7 @@ from mav_ahrs.io.logs.records import (
     RefAttitude,
     refill,
 )
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
 
 os.environ.setdefault("MAVLINK20", "1")  # DFReader imports mavutil, which picks its dialect at import
 from pymavlink.DFReader import DFFormat, null_term  # type: ignore[import-untyped, unused-ignore]  # noqa: E402
@@ -313,6 +314,8 @@ class DataflashSource(MergedSource):
                     if unix is not None and self.unix_time_s is None:
                         self.unix_time_s, self.unix_time_at_s = unix, t
                     yield t, Position(t, "GPS", lat, lng, v[col["Alt"]], True, unix)
+                if "Spd" in col and "GCrs" in col:
+                    yield t, GnssSample(t, _gnss_fix(v, col, status), label)
             elif base == "MODE":
                 mode = v[col["Mode"]] if "Mode" in col else None
                 num = int(v[col["ModeNum"]]) if "ModeNum" in col else int(mode or 0)
@@ -337,6 +340,7 @@ class DataflashSource(MergedSource):
                 if not self.firmware and vehicle_type_from_text(text) is not None:
                     self.firmware = text
                     self.mav_type = vehicle_type_from_text(text)
+                    yield t, Event(t, "vehicle", str(self.mav_type))
 
     def _scale(self, fmt: Any, field: str) -> float:
         """SI scale of a field, from FMTU when the log has it (new format), else ArduPilot's units."""
@@ -349,6 +353,22 @@ class DataflashSource(MergedSource):
             raise ValueError(f"{fmt.name}.{field}: unit {unit!r} is not one of {sorted(expected)}")
         self.units_checked[f"{fmt.name}.{field}"] = f"FMTU {unit}"
         return expected[unit]
+
+
+def _gnss_fix(v: list[Any], col: dict[str, int], status: int) -> GnssFix:
+    """A GPS record as a fix: ground speed and course (deg) to north/east, VZ is down-positive (it is
+    the receiver's NED velocity); HDop is not an accuracy, so none is claimed."""
+    speed = float(v[col["Spd"]])
+    course = math.radians(float(v[col["GCrs"]]))
+    vz = float(v[col["VZ"]]) if "VZ" in col else None
+    return GnssFix(
+        fix_type=status,
+        latitude_deg=float(v[col["Lat"]]),
+        longitude_deg=float(v[col["Lng"]]),
+        altitude_m=float(v[col["Alt"]]),
+        velocity_ned_m_s=(speed * math.cos(course), speed * math.sin(course), vz),
+        satellites=int(v[col["NSats"]]) if "NSats" in col else None,
+    )
 
 
 def merge_by_time(items: Iterable[tuple[float, Item]], window_s: float) -> Iterator[Item]:

@@ -38,7 +38,8 @@ class RefAltitude:
 
 @dataclass(frozen=True, slots=True)
 class Event:
-    """Something the log marks: ``armed`` / ``disarmed`` / ``mode`` (value = mode name) / ``text``."""
+    """Something the log marks: ``armed`` / ``disarmed`` / ``mode`` (value = mode name) / ``text`` /
+    ``vehicle`` (value = the autopilot's MAV_TYPE, once)."""
 
     t_s: float
     kind: str

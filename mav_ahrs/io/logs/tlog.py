@@ -208,6 +208,8 @@ class MavlinkRefs:
             if msg.autopilot != _AUTOPILOT_INVALID and msg.type != _GCS:
                 self.autopilot = src
                 self.mav_type = int(msg.type)
+                t_first = self.t_s if self.t_s is not None else 0.0
+                return [Event(t_first, "vehicle", str(self.mav_type)), *self.feed(msg)]
         if self.autopilot is not None and src != self.autopilot:
             return []
         tb = getattr(msg, "time_boot_ms", None)

@@ -60,7 +60,7 @@ TOPICS: dict[str, tuple[str, ...]] = {
     "vehicle_local_position": ("timestamp", "z", "z_valid"),
     "vehicle_gps_position": ("timestamp", "time_utc_usec", "lat", "lon", "alt", "fix_type"),
     "sensor_gps": ("timestamp", "time_utc_usec", "lat", "lon", "alt", "fix_type"),
-    "vehicle_status": ("timestamp", "arming_state", "nav_state"),
+    "vehicle_status": ("timestamp", "arming_state", "nav_state", "system_type"),
 }  # fmt: skip
 
 
@@ -252,6 +252,7 @@ class UlogSource(MergedSource):
         accel: dict[int, tuple[float, tuple[float, float, float]]] = {}
         armed: bool | None = None
         nav: int | None = None
+        vehicle: int | None = None
         have = self._topics_seen = set()
         for topic, inst, v in self.reader:
             have.add(topic)
@@ -329,6 +330,9 @@ class UlogSource(MergedSource):
                         self.unix_time_s, self.unix_time_at_s = unix, t
                     yield t, Position(t, topic, v["lat"] * 1e-7, v["lon"] * 1e-7, v["alt"] * 1e-3, True, unix)
             elif topic == "vehicle_status":
+                if vehicle is None and v.get("system_type") is not None:
+                    vehicle = int(v["system_type"])
+                    yield t, Event(t, "vehicle", str(vehicle))
                 is_armed = v["arming_state"] == 2
                 if is_armed != armed:
                     armed = is_armed
