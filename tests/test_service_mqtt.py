@@ -77,6 +77,21 @@ def aq_rate(gcs: Gcs, a: float, b: float) -> tuple[float, float]:
     return len(msgs) / (b - a), (len(msgs) - 1) / span
 
 
+def aq_lag(gcs: Gcs, a: float, b: float) -> np.ndarray:
+    """ATTITUDE_QUATERNION arriving between wall times a and b: arrival minus sample time / SPEED (s).
+
+    The feeder paces sample time at SPEED x the wall clock, so this is constant (up to an offset) while
+    the outputs keep up, rises while they are held back, and falls while a backlog drains."""
+    pairs = list(zip(gcs.received, gcs.arrival, strict=True))
+    lags = [
+        t - m.time_boot_ms / 1000.0 / SPEED
+        for m, t in pairs
+        if a <= t <= b and m.get_type() == "ATTITUDE_QUATERNION"
+    ]
+    assert lags, f"no ATTITUDE_QUATERNION in [{a:.1f}, {b:.1f}]"
+    return np.array(lags)
+
+
 def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
     make_broker: Callable[..., Broker], start_service: Callable[..., ServiceProcess]
 ) -> None:
@@ -142,7 +157,13 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
     before = aq_rate(gcs, marks["before"], marks["kill"])
     outage = aq_rate(gcs, marks["kill"] + 0.2, marks["restart"])
     assert before[1] == pytest.approx(50.0, rel=0.05) and outage[1] == pytest.approx(50.0, rel=0.05)
-    assert outage[0] > 0.8 * before[0] and outage[0] > 0.8 * 50.0 * SPEED, (before, outage)
+    assert outage[0] > 0.8 * 50.0 * SPEED, (before, outage)
+    # ... and no output was held back by the outage: none came later behind the feeder's pace than
+    # those of the last second before the kill (not a wall rate ratio: on a loaded machine the window
+    # before may be a backlog draining faster than real time)
+    lag_before = float(np.median(aq_lag(gcs, marks["kill"] - 1.0, marks["kill"])))
+    lag_outage = float(aq_lag(gcs, marks["kill"], marks["restart"]).max())
+    assert lag_outage < lag_before + 0.5, (lag_outage - lag_before, before, outage)
     print(f"ATTITUDE_QUATERNION/s (wall, sample): before {before}, broker down {outage}")
 
     # ---- the schemas of docs/mqtt.md, and the same values as on MAVLink
