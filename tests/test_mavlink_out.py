@@ -33,10 +33,13 @@ def _run_estimator(seconds: float) -> EstimatorOutput:
             est.push_mag(t, (0.23, 0.05, -0.53))
         if k % 8 == 0:
             est.push_baro(t, 94500.0)
+        if k % 4 == 0:
+            est.output()  # at an output rate, as the service asks: the validity timers run on it
     return est.output()
 
 
 ALIGNED = _run_estimator(4.0)
+SETTLED = _run_estimator(8.0)  # heading confirmed too (heading_valid_confirm_s)
 ALIGNING = Estimator(PARAMS).output()
 
 
@@ -151,7 +154,7 @@ def test_heartbeat_is_an_onboard_controller_not_an_autopilot() -> None:
 
 
 def test_estimator_status_flags_and_accuracy_for_a_valid_solution() -> None:
-    msg = parse(OutputEncoder(1).estimator_status(ALIGNED, 7_000_000))
+    msg = parse(OutputEncoder(1).estimator_status(SETTLED, 7_000_000))
     expected = (
         mavlink2.ESTIMATOR_ATTITUDE
         | mavlink2.ESTIMATOR_VELOCITY_VERT
@@ -159,7 +162,7 @@ def test_estimator_status_flags_and_accuracy_for_a_valid_solution() -> None:
         | mavlink2.ESTIMATOR_CONST_POS_MODE
     )
     assert msg.flags == expected
-    assert msg.pos_vert_accuracy == f32(ALIGNED.sigma_altitude_m) and msg.pos_vert_accuracy > 0.0
+    assert msg.pos_vert_accuracy == f32(SETTLED.sigma_altitude_m) and msg.pos_vert_accuracy > 0.0
     assert msg.pos_horiz_accuracy == 0.0 and msg.hagl_ratio == 0.0 and msg.tas_ratio == 0.0
 
 
@@ -249,3 +252,12 @@ def test_ids_are_validated_and_the_system_id_can_be_set_later() -> None:
     # A heartbeat from system 0 later (a replayed log) keeps the id and is counted, not raised
     enc.system_id = 0
     assert parse(enc.heartbeat(4)).get_srcSystem() == 9 and enc.refused["system_id"] == 1
+
+
+def test_estimator_status_attitude_bit_needs_the_heading_too() -> None:
+    # The quaternion on the wire carries a yaw: a valid tilt with an unconfirmed heading is no good attitude.
+    assert SETTLED.flags & F.ATTITUDE_VALID and SETTLED.flags & F.HEADING_VALID
+    assert estimator_flags(SETTLED.flags) & mavlink2.ESTIMATOR_ATTITUDE
+    no_heading = SETTLED.flags & ~F.HEADING_VALID
+    assert not estimator_flags(F(no_heading)) & mavlink2.ESTIMATOR_ATTITUDE
+    assert estimator_flags(F(no_heading)) & mavlink2.ESTIMATOR_VELOCITY_VERT  # the rest stands

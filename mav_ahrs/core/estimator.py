@@ -214,6 +214,7 @@ class EstimatorState:
     covariance_reset_s: float = -math.inf
     disrupted_s: float = -math.inf  # last gap / reboot / near-full-scale IMU / covariance reset
     heading_sigma_ok_since_s: float | None = None
+    tilt_confirm_s: float | None = None  # first tilt-aid fusion after the last disruption
     aligned_s: float = -math.inf
     aligned_with_mag_s: float = -math.inf
 
@@ -991,7 +992,19 @@ class Estimator:
             _or_neg_inf(s.status["gnss"].time_last_fused_s),
             s.aligned_s,  # the alignment's levelling is a gravity measurement too
         )
-        if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad and tilt_aid_s > since:
+        # After a disruption one fusion is not enough (a widened P lets a wrong tilt's first
+        # innovations through): the tilt aid must have been fused, and its gate not tripped, for
+        # attitude_valid_confirm_s.
+        gravity = s.status["gravity"]
+        gravity_gated = gravity.rejected and gravity.reject_reason == "innovation gate"
+        if tilt_aid_s <= since or gravity_gated:
+            s.tilt_confirm_s = None
+        elif s.tilt_confirm_s is None:
+            s.tilt_confirm_s = tilt_aid_s
+        confirmed = s.aligned_s > since or (
+            s.tilt_confirm_s is not None and t - s.tilt_confirm_s >= p.attitude_valid_confirm_s
+        )
+        if max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad and tilt_aid_s > since and confirmed:
             f |= _F.ATTITUDE_VALID
         mag_fused_s = max(_or_neg_inf(mag_status.time_last_fused_s), s.aligned_with_mag_s)
         if sig_yaw < p.heading_valid_sigma_rad:

@@ -220,6 +220,9 @@ class EstimatorParams:
     # --- Validity thresholds ----------------------------------------------------------------
     attitude_valid_sigma_rad: float = math.radians(5.0)
     """Roll/pitch are valid only while their 1-sigma is below this."""
+    attitude_valid_confirm_s: float = 1.0
+    """After a disruption (gap, reboot, near-full-scale IMU, covariance reset) the tilt aid must
+    have fused, without tripping its gate, this long before roll/pitch are valid again."""
     heading_valid_sigma_rad: float = math.radians(15.0)
     """Heading is valid only while its 1-sigma is below this (for heading_valid_confirm_s)."""
     heading_valid_confirm_s: float = 3.0
@@ -265,6 +268,7 @@ class EstimatorParams:
                 "accel_bias_initial_sigma_m_s2",
                 "filter_rate_hz",
                 "alignment_duration_s",
+                "attitude_valid_confirm_s",
                 "alignment_timeout_s",
                 "alignment_gyro_std_max_rad_s",
                 "alignment_accel_std_max_m_s2",

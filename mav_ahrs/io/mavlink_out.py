@@ -168,7 +168,8 @@ def estimator_flags(flags: HealthFlags) -> int:
     the IMU clips; CONST_POS_MODE always after alignment, since we never have position aiding.
     """
     bits = 0
-    if flags & HealthFlags.ATTITUDE_VALID:
+    # "The attitude estimate is good": the quaternion on the wire has a yaw too, so both.
+    if flags & HealthFlags.ATTITUDE_VALID and flags & HealthFlags.HEADING_VALID:
         bits |= ESTIMATOR_ATTITUDE
     if flags & HealthFlags.ALTITUDE_VALID:
         bits |= ESTIMATOR_VELOCITY_VERT | ESTIMATOR_POS_VERT_ABS
