@@ -215,7 +215,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 ARDUPILOT_DIR = REPO_ROOT / ".." / "shared" / "data" / "ardupilot-sitl"
 ARDUPILOT_LOGS = ("cruise", "compass", "vibe", "plane")
 ARDUPILOT_CACHE = REPO_ROOT / "out" / "cache"
-# Issue 11's targets. Tilt and heading targets are for the GNSS aid switched off (run with --set).
+# Issue 11's targets. Tilt and heading targets are for the GNSS aid switched off: the rows labelled
+# NO_GNSS_LABEL (scripts/evaluate.py --ardupilot runs that pass too).
+NO_GNSS_LABEL = "no-GNSS"
+NO_GNSS_SET = "estimator.enable_gnss_aid=false"
 ARDUPILOT_TARGETS: dict[str, Any] = {
     "tilt_rmse_deg": {"cruise": 0.5, "compass": 0.5, "vibe": 0.5, "plane": 1.0},
     "heading_rmse_deg": {"cruise": 2.0, "vibe": 2.0, "plane": 2.0},
@@ -324,16 +327,17 @@ def ardupilot_target_lines(rows: list[Any]) -> list[str]:
         tag = f"{r.log}{' [' + r.label + ']' if r.label else ''}"
         checks: list[tuple[str, float, str, float]] = []
         e = ekf.get(r.log)
-        if e is not None:
+        gnss_off = r.label == NO_GNSS_LABEL
+        if e is not None and not gnss_off:
             checks.append(("total attitude RMSE deg, <= EKF3's", r.total_rmse_deg, "<=", e.total_rmse_deg))
         t = ARDUPILOT_TARGETS
-        if r.log in t["tilt_rmse_deg"]:
+        if gnss_off and r.log in t["tilt_rmse_deg"]:
             checks.append(("tilt RMSE deg (GNSS aid off)", r.tilt_rmse_deg, "<=", t["tilt_rmse_deg"][r.log]))
-        if r.log in t["heading_rmse_deg"]:
+        if gnss_off and r.log in t["heading_rmse_deg"]:
             checks.append(
                 ("heading RMSE deg (GNSS aid off)", r.yaw_rmse_deg, "<=", t["heading_rmse_deg"][r.log])
             )
-        if r.log in t["heading_after60_rmse_deg"]:
+        if gnss_off and r.log in t["heading_after60_rmse_deg"]:
             checks.append(
                 ("heading RMSE deg after 60 s armed (GNSS off)", r.yaw_rmse_after60_deg, "<=",
                  t["heading_after60_rmse_deg"][r.log])

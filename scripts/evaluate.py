@@ -39,6 +39,8 @@ def ardupilot(args: argparse.Namespace) -> int:
 
     from mav_ahrs.evaluation import (
         ARDUPILOT_LOGS,
+        NO_GNSS_LABEL,
+        NO_GNSS_SET,
         ardupilot_log,
         ardupilot_target_lines,
         format_ardupilot_table,
@@ -53,9 +55,14 @@ def ardupilot(args: argparse.Namespace) -> int:
     for n in names:  # decompress once, here, not in four racing workers
         ardupilot_log(n)
     jobs = [(n, tuple(args.set), args.label, compare) for n in names]
+    if not args.set:  # issue 11's tilt and heading targets are for the GNSS aid switched off
+        jobs += [(n, (NO_GNSS_SET,), NO_GNSS_LABEL, ()) for n in names]
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        rows = [r for group in pool.map(_ardupilot_one, jobs) for r in group]
-    sets = " ".join(f"--set {s}" for s in args.set) or "default options"
+        groups = list(pool.map(_ardupilot_one, jobs))
+    # One EKF3 row per log: the no-GNSS pass scores the same ATTITUDE again, so only ours is kept.
+    rows = [r for job, g in zip(jobs, groups, strict=True) for r in (g[:1] if job[2] == NO_GNSS_LABEL else g)]
+    sets = " ".join(f"--set {s}" for s in args.set)
+    sets = sets or f"default options; '{NO_GNSS_LABEL}' rows: --set {NO_GNSS_SET}"
     print(f"ArduPilot SITL logs vs SIM_STATE, armed segment ({sets}; {time.perf_counter() - t0:.0f} s wall)")
     print(format_ardupilot_table(rows))  # type: ignore[arg-type]
     print(

@@ -7,6 +7,7 @@ HIGHRES_IMU stream added the way ArduPilot 4.7-dev sends it). Skipped when share
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sqlite3
@@ -257,7 +258,12 @@ def test_truth_pairing_and_ekf3_figures_match_the_data_readme() -> None:
 
 
 def test_evaluate_ardupilot_row_for_one_log() -> None:
-    from mav_ahrs.evaluation import ardupilot_target_lines, evaluate_ardupilot, format_ardupilot_table
+    from mav_ahrs.evaluation import (
+        NO_GNSS_LABEL,
+        ardupilot_target_lines,
+        evaluate_ardupilot,
+        format_ardupilot_table,
+    )
 
     rows = evaluate_ardupilot("compass", label="t")
     ours, ekf = rows
@@ -277,8 +283,12 @@ def test_evaluate_ardupilot_row_for_one_log() -> None:
     table = format_ardupilot_table(rows)
     assert "compass mav-ahrs" in table.replace("  ", " ") or "compass" in table
     lines = ardupilot_target_lines(rows)
-    assert any("heading RMSE deg after 60 s armed" in ln for ln in lines)
+    assert any("<= EKF3's" in ln for ln in lines) and not any("GNSS aid off" in ln for ln in lines)
     assert all(("met" in ln) for ln in lines[1:])
+    # a no-GNSS row is held to the GNSS-off targets instead of EKF3's figure
+    off = ardupilot_target_lines([dataclasses.replace(ours, label=NO_GNSS_LABEL), ekf])
+    assert any("heading RMSE deg after 60 s armed" in ln for ln in off)
+    assert not any("EKF3" in ln for ln in off)
     # AND accuracy (measured: total 19.7 against EKF3's 26.7, tilt 0.58, yaw after 60 s armed 1.8 deg)
     assert ours.total_rmse_deg < ekf.total_rmse_deg
     assert ours.tilt_rmse_deg < 0.8 and ours.yaw_rmse_after60_deg < 3.0
