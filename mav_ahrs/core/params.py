@@ -164,10 +164,11 @@ class EstimatorParams:
     """1-sigma noise floor of GNSS horizontal velocity (the receiver's speed accuracy wins if larger)."""
     gnss_position_noise_m: float = 2.0
     """1-sigma noise floor of GNSS horizontal position (the receiver's hAcc wins if larger)."""
-    gnss_delay_s: float = 0.2
+    gnss_delay_s: float = 0.1
     """Age of a GNSS solution at its stamp (receiver plus link latency) until the data have taught
-    it (aid_sources.gnss.DelayEstimator, 0-0.6 s). ArduPilot SITL's GPS_RAW_INT measures 0.17-0.30 s
-    behind the IMU stamp against its truth; EKF3's EK3_GPS_DELAY default for a receiver is 0.22 s."""
+    it (mav_ahrs.core.latency, 0-0.6 s, from speed changes; a steady turn teaches nothing). On
+    ArduPilot's SITL GPS_RAW_INT is stamped 0.08 s before it arrives and describes the vehicle
+    0.17-0.30 s before arrival (against SIM_STATE); SIM_GPS_LAG_MS defaults to 100 ms."""
     gnss_gate_sigma: float = 5.0
     """Innovation gate for GNSS, in sigmas."""
     gnss_min_satellites: int = 6
