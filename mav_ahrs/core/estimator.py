@@ -215,6 +215,7 @@ class EstimatorState:
     disrupted_s: float = -math.inf  # last gap / reboot / near-full-scale IMU / covariance reset
     heading_sigma_ok_since_s: float | None = None
     tilt_confirm_s: float | None = None  # first tilt-aid fusion after the last disruption
+    heading_confirm_s: float | None = None  # first agreeing compass fusion after it
     aligned_s: float = -math.inf
     aligned_with_mag_s: float = -math.inf
 
@@ -995,9 +996,11 @@ class Estimator:
         # After a disruption one fusion is not enough (a widened P lets a wrong tilt's first
         # innovations through): the tilt aid must have been fused, and its gate not tripped, for
         # attitude_valid_confirm_s.
+        # A linearised update can shrink P faster than a large error: the innovations must be small too.
         gravity = s.status["gravity"]
         gravity_gated = gravity.rejected and gravity.reject_reason == "innovation gate"
-        if tilt_aid_s <= since or gravity_gated:
+        gravity_big = gravity.fused and max(map(abs, gravity.innovation), default=0.0) > _CONFIRM_TILT_M_S2
+        if tilt_aid_s <= since or gravity_gated or gravity_big:
             s.tilt_confirm_s = None
         elif s.tilt_confirm_s is None:
             s.tilt_confirm_s = tilt_aid_s
@@ -1012,10 +1015,23 @@ class Estimator:
                 s.heading_sigma_ok_since_s = t
         else:
             s.heading_sigma_ok_since_s = None
+        # After a disruption the compass must also have agreed (small innovations, no gate trips)
+        # for heading_valid_confirm_s.
+        mag_innovation = max(map(abs, mag_status.innovation), default=0.0)
+        mag_big = mag_status.fused and mag_innovation > _CONFIRM_HEADING_RAD
+        mag_gated = mag_status.rejected and mag_status.reject_reason == "innovation gate"
+        if mag_fused_s <= since or mag_big or mag_gated:
+            s.heading_confirm_s = None
+        elif s.heading_confirm_s is None:
+            s.heading_confirm_s = mag_fused_s
+        heading_confirmed = s.aligned_with_mag_s > since or (
+            s.heading_confirm_s is not None and t - s.heading_confirm_s >= p.heading_valid_confirm_s
+        )
         if (
             s.heading_sigma_ok_since_s is not None
             and t - s.heading_sigma_ok_since_s >= p.heading_valid_confirm_s
             and mag_fused_s > since
+            and heading_confirmed
             and t - mag_fused_s <= p.heading_gyro_only_max_s
         ):
             f |= _F.HEADING_VALID
@@ -1092,6 +1108,10 @@ class Estimator:
     def _aid_status_copy(self) -> dict[str, AidStatus]:
         return {k: v.snapshot() for k, v in self._s.status.items()}
 
+
+# Innovations that confirm a solution after a disruption: about 3 deg of tilt, 5 deg of heading.
+_CONFIRM_TILT_M_S2 = 0.5
+_CONFIRM_HEADING_RAD = math.radians(5.0)
 
 def _mask(keep: list[slice]) -> FloatArray:
     m = np.zeros(ERROR_STATE_SIZE)
