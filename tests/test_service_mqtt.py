@@ -15,6 +15,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,6 +34,7 @@ from conftest import (
 )
 
 from mav_ahrs import HealthFlags
+from mav_ahrs.core.estimator import AID_NAMES
 from mav_ahrs.core.rotation import quat_to_euler
 from sitl import simulate
 
@@ -44,7 +46,8 @@ DURATION_S = 90.0  # longer than the test: the feeder is stopped at the end
 PREFIX = "ahrs"
 OUTAGE_S = 4.0
 ATTITUDE_KEYS = {"t_s", "q", "roll_deg", "pitch_deg", "yaw_deg", "sigma_deg", "valid", "heading_valid"}
-AID_SOURCES = {"gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss"}  # docs/mqtt.md
+AID_SOURCES = set(AID_NAMES)  # every aid source of the estimator, each documented in docs/mqtt.md
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "mqtt.md"
 
 
 class GcsThread:
@@ -90,6 +93,11 @@ def aq_lag(gcs: Gcs, a: float, b: float) -> np.ndarray:
     ]
     assert lags, f"no ATTITUDE_QUATERNION in [{a:.1f}, {b:.1f}]"
     return np.array(lags)
+
+
+def test_docs_name_every_aid_source_of_the_health_message() -> None:
+    row = next(line for line in DOCS.read_text().splitlines() if line.startswith("| `aid` |"))
+    assert all(f"`{name}`" in row for name in AID_SOURCES), (sorted(AID_SOURCES), row)
 
 
 def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
