@@ -125,6 +125,12 @@ def _run_e2e(
             seen = any(verdict(m) for m in gcs.received)
             assert seen or gcs.pump(60.0, until=verdict), "no self-test verdict"
             gcs.pump(0.6)
+            if mqtt is not None:  # MQTT health is 1 Hz: wait for the first one after the verdict
+                end = time.monotonic() + 30.0
+                while time.monotonic() < end and not (
+                    mqtt.health() and mqtt.health()[-1].get("selftest", {}).get("state") != "pending"
+                ):
+                    gcs.pump(0.2)
     finally:
         stop_process(feeder)
         gcs.close()
