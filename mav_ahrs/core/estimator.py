@@ -727,8 +727,14 @@ class Estimator:
                 )
                 lag_s = s.mag.delay.lag_s
                 obs = mag_heading.observe(
-                    x.quat_wxyz, m, x.mag_bias_gauss, s.declination_rad, noise, s.mag.noise_var,
-                    yaw_rate_rad_s=yaw_rate, age_s=max(0.0, t - t_mag) + lag_s,
+                    x.quat_wxyz,
+                    m,
+                    x.mag_bias_gauss,
+                    s.declination_rad,
+                    noise,
+                    s.mag.noise_var,
+                    yaw_rate_rad_s=yaw_rate,
+                    age_s=max(0.0, t - t_mag) + lag_s,
                 )
                 if gnss_in_use:  # else tilt errors in turns would pass for compass lag
                     s.mag.learn_delay(t, float(obs.residual[0]), yaw_rate, lag_s)
@@ -993,17 +999,12 @@ class Estimator:
             _or_neg_inf(s.status["gnss"].time_last_fused_s),
             s.aligned_s,  # the alignment's levelling is a gravity measurement too
         )
-        # After a disruption one fusion is not enough (a widened P lets a wrong tilt's first
-        # innovations through): the tilt aid must have been fused, and its gate not tripped, for
-        # attitude_valid_confirm_s.
-        # A linearised update can shrink P faster than a large error: the innovations must be small too.
-        gravity = s.status["gravity"]
-        gravity_gated = gravity.rejected and gravity.reject_reason == "innovation gate"
-        gravity_big = gravity.fused and max(map(abs, gravity.innovation), default=0.0) > _CONFIRM_TILT_M_S2
-        if tilt_aid_s <= since or gravity_gated or gravity_big:
-            s.tilt_confirm_s = None
-        elif s.tilt_confirm_s is None:
-            s.tilt_confirm_s = tilt_aid_s
+        # After a disruption one fusion is not enough: a widened P lets a wrong tilt's first
+        # innovations through, and a linearised update shrinks P faster than a large error. The
+        # aid must have agreed (small innovations, no gate trips) for the confirmation time.
+        s.tilt_confirm_s = _agreeing_since(
+            s.tilt_confirm_s, tilt_aid_s, since, s.status["gravity"], _CONFIRM_TILT_M_S2
+        )
         confirmed = s.aligned_s > since or (
             s.tilt_confirm_s is not None and t - s.tilt_confirm_s >= p.attitude_valid_confirm_s
         )
@@ -1015,15 +1016,9 @@ class Estimator:
                 s.heading_sigma_ok_since_s = t
         else:
             s.heading_sigma_ok_since_s = None
-        # After a disruption the compass must also have agreed (small innovations, no gate trips)
-        # for heading_valid_confirm_s.
-        mag_innovation = max(map(abs, mag_status.innovation), default=0.0)
-        mag_big = mag_status.fused and mag_innovation > _CONFIRM_HEADING_RAD
-        mag_gated = mag_status.rejected and mag_status.reject_reason == "innovation gate"
-        if mag_fused_s <= since or mag_big or mag_gated:
-            s.heading_confirm_s = None
-        elif s.heading_confirm_s is None:
-            s.heading_confirm_s = mag_fused_s
+        s.heading_confirm_s = _agreeing_since(
+            s.heading_confirm_s, mag_fused_s, since, mag_status, _CONFIRM_HEADING_RAD
+        )
         heading_confirmed = s.aligned_with_mag_s > since or (
             s.heading_confirm_s is not None and t - s.heading_confirm_s >= p.heading_valid_confirm_s
         )
@@ -1112,6 +1107,19 @@ class Estimator:
 # Innovations that confirm a solution after a disruption: about 3 deg of tilt, 5 deg of heading.
 _CONFIRM_TILT_M_S2 = 0.5
 _CONFIRM_HEADING_RAD = math.radians(5.0)
+
+
+def _agreeing_since(
+    start_s: float | None, fused_s: float, since_s: float, status: AidStatus, limit: float
+) -> float | None:
+    """Since when an aid has agreed with the solution after the disruption at ``since_s`` (None:
+    not fused since, or its last innovation was above ``limit`` or tripped the gate)."""
+    gated = status.rejected and status.reject_reason == "innovation gate"
+    big = status.fused and max(map(abs, status.innovation), default=0.0) > limit
+    if fused_s <= since_s or gated or big:
+        return None
+    return fused_s if start_s is None else start_s
+
 
 def _mask(keep: list[slice]) -> FloatArray:
     m = np.zeros(ERROR_STATE_SIZE)
