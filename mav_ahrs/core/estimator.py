@@ -216,6 +216,7 @@ class EstimatorState:
     heading_sigma_ok_since_s: float | None = None
     tilt_confirm_s: float | None = None  # first tilt-aid fusion after the last disruption
     heading_confirm_s: float | None = None  # first agreeing compass fusion after it
+    agreeing: dict[str, bool] = field(default_factory=dict)  # aid -> its last fusion agreed
     aligned_s: float = -math.inf
     aligned_with_mag_s: float = -math.inf
 
@@ -908,6 +909,11 @@ class Estimator:
         if not passed:
             reject(status, "innovation gate")
             return False
+        # Agreement with the solution, judged against the measurement's own noise (with its motion
+        # inflation), not against P: after a disruption P is wide and passes anything.
+        noise = obs.gate_noise_variance if obs.gate_noise_variance is not None else obs.noise_variance
+        limit = _AGREE_SIGMA.get(status.name, 3.0) * np.sqrt(noise)
+        self._s.agreeing[status.name] = bool(np.all(np.abs(obs.residual) < limit))
         self._inject(joseph_update(self._s.filt.covariance, obs, sm, mask))
         accept(status, t)
         return True
@@ -1003,7 +1009,7 @@ class Estimator:
         # innovations through, and a linearised update shrinks P faster than a large error. The
         # aid must have agreed (small innovations, no gate trips) for the confirmation time.
         s.tilt_confirm_s = _agreeing_since(
-            s.tilt_confirm_s, tilt_aid_s, since, s.status["gravity"], _CONFIRM_TILT_M_S2
+            s.tilt_confirm_s, tilt_aid_s, since, s.status["gravity"], s.agreeing.get("gravity", True)
         )
         confirmed = s.aligned_s > since or (
             s.tilt_confirm_s is not None and t - s.tilt_confirm_s >= p.attitude_valid_confirm_s
@@ -1016,8 +1022,9 @@ class Estimator:
                 s.heading_sigma_ok_since_s = t
         else:
             s.heading_sigma_ok_since_s = None
+        # (a compass's gate trips are common near motors: only its fused disagreements count)
         s.heading_confirm_s = _agreeing_since(
-            s.heading_confirm_s, mag_fused_s, since, mag_status, _CONFIRM_HEADING_RAD
+            s.heading_confirm_s, mag_fused_s, since, mag_status, s.agreeing.get("mag_heading", True), False
         )
         heading_confirmed = s.aligned_with_mag_s > since or (
             s.heading_confirm_s is not None and t - s.heading_confirm_s >= p.heading_valid_confirm_s
@@ -1104,18 +1111,23 @@ class Estimator:
         return {k: v.snapshot() for k, v in self._s.status.items()}
 
 
-# Innovations that confirm a solution after a disruption: about 3 deg of tilt, 5 deg of heading.
-_CONFIRM_TILT_M_S2 = 0.5
-_CONFIRM_HEADING_RAD = math.radians(5.0)
+# A fused residual within this many sigmas of the measurement noise agrees with the solution: at
+# rest 1.5 m/s^2 (about 9 deg of tilt); 15 deg of heading (a real compass's innovations reach 10).
+_AGREE_SIGMA = {"gravity": 2.5, "mag_heading": 5.0}
 
 
 def _agreeing_since(
-    start_s: float | None, fused_s: float, since_s: float, status: AidStatus, limit: float
+    start_s: float | None,
+    fused_s: float,
+    since_s: float,
+    status: AidStatus,
+    agreed: bool,
+    gate_trips_count: bool = True,
 ) -> float | None:
     """Since when an aid has agreed with the solution after the disruption at ``since_s`` (None:
-    not fused since, or its last innovation was above ``limit`` or tripped the gate)."""
-    gated = status.rejected and status.reject_reason == "innovation gate"
-    big = status.fused and max(map(abs, status.innovation), default=0.0) > limit
+    not fused since, or its last fusion disagreed or its gate tripped)."""
+    gated = gate_trips_count and status.rejected and status.reject_reason == "innovation gate"
+    big = status.fused and not agreed
     if fused_s <= since_s or gated or big:
         return None
     return fused_s if start_s is None else start_s
