@@ -33,7 +33,7 @@ class LagEstimator:
 
     def update(self, t_s: float, residual_at: Callable[[float], float], variance: float) -> None:
         """``residual_at(lag)``: the observation's residual had the lag been ``lag``."""
-        keep = math.exp(-(t_s - self.last_s) / self.memory_s) if self.last_s is not None else 0.0
+        keep = math.exp(-max(t_s - self.last_s, 0.0) / self.memory_s) if self.last_s is not None else 0.0
         self.last_s = t_s
         for k, lag in enumerate(self.candidates):
             r = residual_at(lag)
