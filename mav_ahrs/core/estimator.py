@@ -678,8 +678,8 @@ class Estimator:
         velocity_aided = gnss_in_use or drag_on
         if drag_on:
             self._fuse_drag(t, mean_accel)
-        else:
-            s.status["drag"].active = False
+        else:  # not a stale "fused" in the health record while another aid carries the velocity
+            s.status["drag"].active = s.status["drag"].fused = False
 
         # Gravity / level.
         status = s.status["gravity"]
