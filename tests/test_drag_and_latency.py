@@ -79,3 +79,13 @@ def test_lag_learner_finds_a_known_lag_and_keeps_the_default_without_evidence() 
     # THEN the lag is learned to a step, and a signal that says nothing leaves the default
     assert abs(est.lag_s - 0.15) <= LagEstimator.STEP_S + 1e-9
     assert idle.lag_s == 0.1
+
+
+def test_a_gnss_fix_with_a_non_finite_vertical_velocity_is_refused() -> None:
+    from mav_ahrs.core.aid_sources.gnss import GnssControl, GnssFix
+    from mav_ahrs.core.params import EstimatorParams
+
+    control = GnssControl(EstimatorParams())
+    fix = GnssFix(3, 47.0, 8.0, 500.0, (1.0, 2.0, math.nan), satellites=10)
+    assert control.precheck(fix) == "non-finite fix"
+    assert control.precheck(GnssFix(3, 47.0, 8.0, 500.0, (1.0, 2.0, 0.5), satellites=10)) == ""

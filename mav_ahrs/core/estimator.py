@@ -793,8 +793,8 @@ class Estimator:
             s.drag.noise_var,
             s.drag.offset_m_s2,
         )
-        s.drag.learn_offset(t, (float(obs.residual[0]), float(obs.residual[1])))
-        self._gate_and_fuse(status, obs, s.drag.gate, t, _MASK_NO_MAG_BIAS)
+        if self._gate_and_fuse(status, obs, s.drag.gate, t, _MASK_NO_MAG_BIAS):  # no outlier in the mean
+            s.drag.learn_offset(t, (float(obs.residual[0]), float(obs.residual[1])))
 
     def _track_motion(self, t: float, velocity_aided: bool, tau_s: float = 1.0) -> None:
         """Low-passed horizontal acceleration of the aided velocity (see gravity_motion_inflation)."""

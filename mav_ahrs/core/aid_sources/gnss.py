@@ -121,7 +121,8 @@ class GnssControl:
         sacc = fix.speed_accuracy_m_s
         if sacc is not None and sacc > self.max_speed_accuracy_m_s:
             return "speed accuracy too poor"
-        values = (fix.latitude_deg, fix.longitude_deg, fix.velocity_ned_m_s[0], fix.velocity_ned_m_s[1])
+        vd = fix.velocity_ned_m_s[2]  # a log's VZ is fused when sent: it must be a number too
+        values = (fix.latitude_deg, fix.longitude_deg, *fix.velocity_ned_m_s[:2], 0.0 if vd is None else vd)
         if not all(map(math.isfinite, values)) or abs(fix.latitude_deg) > 90.0:
             return "non-finite fix"
         return ""
