@@ -49,10 +49,59 @@ def test_replay_on_a_pipe_prints_progress_as_it_goes(tmp_path: Path) -> None:
     lines = proc.stderr.splitlines()
     assert lines[0] == f"{log.name}: reading (3.0 MB)", lines
     percents = [int(m.group(1)) for ln in lines if (m := re.search(r": +(\d+)% replayed", ln))]
-    assert len(percents) >= 3 and percents == sorted(percents) and percents[-1] == 100, lines
+    assert len(percents) >= 5 and percents == sorted(percents) and percents[-1] == 100, lines
     assert lines[-1].endswith("; writing the report"), lines  # --no-plots: no "and plots"
     assert "\r" not in proc.stderr  # no terminal bar on a pipe
     assert "report:" in proc.stdout
+
+
+SMALL_LOGS = (
+    ("apm_copter_2013-10-13_18-50-10.tlog", 3),  # 0.7 MB, IMU at 1.9 Hz: NO SOLUTION, exit 3
+    ("ardusub_bluerov2_small.BIN", 0),  # 0.3 MB
+    ("px4_auav_x21_sample.ulg", 0),  # 4.1 MB
+)
+
+
+@needs_real
+@pytest.mark.parametrize(("name", "status"), SMALL_LOGS)
+def test_a_small_log_on_a_pipe_prints_a_line_per_tenth(tmp_path: Path, name: str, status: int) -> None:
+    """GIVEN a small real log (read in a second or less, in one or four 1 MiB chunks) WHEN `mav-ahrs replay
+    LOG 2>&1 | cat` THEN a progress line at each 10 % of its bytes, in order, then the report."""
+    log = REAL / name
+    proc = subprocess.run(
+        f"'{MAV_AHRS}' replay '{log}' --out '{tmp_path}' --no-plots 2>&1 | cat; exit ${{PIPESTATUS[0]}}",
+        shell=True, executable="/bin/bash", capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == status, proc.stdout
+    lines = proc.stdout.splitlines()
+    assert lines[0] == f"{name}: reading ({log.stat().st_size / 1e6:.1f} MB)", lines
+    progress = [ln for ln in lines if re.match(rf"{re.escape(name)}: +\d+% replayed, \d+ s", ln)]
+    percents = [int(re.findall(r"(\d+)% replayed", ln)[0]) for ln in progress]
+    assert len(percents) >= 5, lines
+    assert all(a < b for a, b in zip(percents, percents[1:], strict=False)), percents  # increasing
+    assert percents[-1] == 100 and progress[-1].endswith("; writing the report"), progress
+    # a line per tenth: no tenth skipped past the first item (a .bin/.ulg header holds no samples)
+    assert all(b - a <= 11 for a, b in zip(percents, percents[1:], strict=False)), percents
+    assert sum(ln.endswith("writing the report") for ln in lines) == 1, lines
+    assert "\r" not in proc.stdout and "Traceback" not in proc.stdout
+
+
+@needs_real
+@pytest.mark.parametrize("background", [False, True])
+def test_replay_reports_progress_by_bytes_at_each_percent(background: bool) -> None:
+    """The engine calls progress at each 1 % of the file's bytes, whether the log is decoded in this
+    process or in the background reader, and 1.0 exactly once, at the end."""
+    from mav_ahrs.replay.engine import ReplayOptions, replay_log
+
+    seen: list[float] = []
+    replay_log(
+        REAL / "ardusub_bluerov2_small.BIN", ReplayOptions(progress=seen.append, background=background)
+    )
+    assert seen[-1] == 1.0 and seen.count(1.0) == 1
+    assert seen == sorted(seen)
+    steps = [b - a for a, b in zip(seen, seen[1:-1], strict=False)]
+    assert max(steps) < 0.02, max(steps)  # 1 % plus one record
+    assert len(seen) >= 50
 
 
 def _tlog_with_bad_records(path: Path) -> None:

@@ -16,6 +16,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import threading
+from array import array
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -40,12 +41,14 @@ def _reader_main(conn: Any, path: str, fmt: str, ingest_cfg: IngestConfig | None
     try:
         source = open_source(Path(path), fmt, ingest_cfg)
         batch: list[Item] = []
+        at = array("q")  # the reader's byte position after each item (progress by bytes)
         for item in source:
             batch.append(item)
+            at.append(source.bytes_consumed)
             if len(batch) >= BATCH_ITEMS:
-                conn.send(("items", batch, source.bytes_consumed))
-                batch = []
-        conn.send(("items", batch, source.bytes_consumed))
+                conn.send(("items", batch, at.tobytes()))
+                batch, at = [], array("q")
+        conn.send(("items", batch, at.tobytes()))
         conn.send(
             (
                 "end",
@@ -104,8 +107,10 @@ class BackgroundSource:
                         f"the log reader process ended without finishing (exit code {self._proc.exitcode})"
                     ) from None
                 if kind == "items":
-                    items, self.bytes_consumed = payload
-                    yield from items
+                    items, at = payload
+                    for item, pos in zip(items, array("q", at), strict=True):
+                        self.bytes_consumed = pos
+                        yield item
                 elif kind == "end":
                     end = payload[0]
                     self.stats = end["stats"]

@@ -221,6 +221,8 @@ class Survey:
     position: Position | None = None
     unix_time_s: float | None = None
     notes: list[str] = field(default_factory=list)
+    kept_at: array[int] = field(default_factory=lambda: array("q"))
+    """With ``keep``: the source's byte position after each kept item (the replay's progress)."""
 
 
 def survey(
@@ -239,6 +241,7 @@ def survey(
     for item in items:
         if keep is not None:
             keep.append(item)
+            sv.kept_at.append(bytes_consumed())
             if len(keep) >= max_items:
                 break
         if isinstance(item, ImuSample):
@@ -800,18 +803,43 @@ def _replay(
     source, stream, kept, sv = _open(path, fmt, on_message, ingest_cfg, replay_source)
     setup = _setup(path, fmt, opts, sv, tlog_unix)
     run = _Pass(setup, opts, cal, on_output)
-    total = max(path.stat().st_size, 1)
-    n = 0
-    for item in itertools.chain(kept, stream):
-        n += 1
-        if tap is not None:
-            tap(item)
-        run.item(item)
-        if opts.progress is not None and n % 20000 == 0:
-            opts.progress(source.bytes_consumed / total)
-    if opts.progress is not None:
+    items = itertools.chain(kept, stream)
+    if opts.progress is None:
+        for item in items:
+            if tap is not None:
+                tap(item)
+            run.item(item)
+    else:
+        tick = _progress_ticker(opts.progress, max(path.stat().st_size, 1))
+        # The byte position after each item: the survey's record of the kept items, then the source's.
+        at = itertools.chain(sv.kept_at, iter(lambda: source.bytes_consumed, -1))
+        for item, pos in zip(items, at):  # noqa: B905 - `at` is endless; the items end the loop
+            if tap is not None:
+                tap(item)
+            run.item(item)
+            tick(pos)
         opts.progress(1.0)
     return _result(path, fmt, opts, source, setup, run, notes + run.notes)
+
+
+PROGRESS_STEP = 0.01  # progress is reported at each 1 % of the log's bytes...
+PROGRESS_EVERY_ITEMS = 1024  # ...and every so many items, so that a display by time gets its turn
+
+
+def _progress_ticker(show: Callable[[float], None], total: int) -> Callable[[int], None]:
+    """Call ``show(fraction of the log's bytes)`` at each 1 % and every PROGRESS_EVERY_ITEMS items: any
+    log, however small, gets its steps (the display decides what to print: a bar, or a line per 10 %).
+    The fraction stays below 1: 1.0 is the end of the pass, reported once, after the last item."""
+    step = max(int(total * PROGRESS_STEP), 1)
+    state = {"next": 0, "n": 0}
+
+    def tick(pos: int) -> None:
+        state["n"] += 1
+        if pos >= state["next"] or state["n"] % PROGRESS_EVERY_ITEMS == 0:
+            state["next"] = pos + step
+            show(min(pos / total, 0.999))
+
+    return tick
 
 
 def _result(

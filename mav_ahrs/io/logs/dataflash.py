@@ -137,6 +137,7 @@ class DataflashReader:
                         self._mult_lookup[chr(values[1])] = float(f"{values[2]:.7g}")
                     elif name == "FMTU":
                         self._units(fmt, values)
+                    self.bytes_consumed = offset + pos + flen  # exact, for progress by bytes
                     yield fmt, values
                 pos += flen
         st.bytes_read = offset + pos

@@ -138,6 +138,7 @@ class TlogReader:
                 st.bad_by_message[message_label(_message_id(buf, pos - n))] += 1
                 continue
             st.by_type[mtype] += 1
+            self.bytes_consumed = offset + pos  # exact, for progress by bytes (a chunk is 1 MiB)
             yield ts, msg
         st.bytes_read = offset + pos
         self.bytes_consumed = st.bytes_total

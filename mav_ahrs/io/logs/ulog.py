@@ -172,6 +172,7 @@ class UlogReader:
                     st.bad["short_data"] += 1
                     continue
                 st.by_type[sub.name] += 1
+                self.bytes_consumed = offset + pos  # exact, for progress by bytes (a chunk is 1 MiB)
                 yield sub.name, sub.multi_id, dict(zip(sub.fields, sub.unpack(body, 2), strict=True))
             elif mtype == 0x41:  # 'A'
                 multi_id, msg_id = body[0], body[1] | body[2] << 8
