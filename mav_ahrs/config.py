@@ -24,10 +24,10 @@ import typing
 from collections.abc import Sequence
 from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, Literal
-from urllib.parse import urlsplit
 
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.mqtt_url import MqttUrl, parse_mqtt_url
 
 ConnectionKind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
 _NETWORK_KINDS: dict[str, ConnectionKind] = {
@@ -39,7 +39,6 @@ _NETWORK_KINDS: dict[str, ConnectionKind] = {
 }
 _WINDOWS_PORT = re.compile(r"COM\d+([,:]|$)", re.IGNORECASE)
 DEFAULT_SERIAL_BAUD = 115200  # as pymavlink's mavutil
-DEFAULT_MQTT_PREFIX = "mav-ahrs"
 
 
 class ConfigError(ValueError):
@@ -127,37 +126,6 @@ def _host_port(original: str, rest: str, allow_port_zero: bool) -> tuple[str, in
     if not (0 if allow_port_zero else 1) <= port <= 65535:
         raise ValueError(f"{original!r}: port {port} is outside 1..65535")
     return host, port
-
-
-# ---------------------------------------------------------------------------- MQTT URL
-@dataclass(frozen=True)
-class MqttEndpoint:
-    tls: bool
-    host: str
-    port: int
-    prefix: str  # topic prefix, no leading or trailing "/"
-
-
-def parse_mqtt_url(url: str) -> MqttEndpoint:
-    """``mqtt://HOST[:PORT][/PREFIX]`` (port 1883) or ``mqtts://...`` (TLS, port 8883)."""
-    parts = urlsplit(url.strip())
-    if parts.scheme not in ("mqtt", "mqtts"):
-        raise ValueError(f"{url!r}: expected mqtt://HOST[:PORT][/PREFIX] or mqtts://...")
-    if parts.username is not None or parts.password is not None:
-        raise ValueError(f"{url!r}: put credentials in mqtt.username / mqtt.password, not in the URL")
-    if any(c in url for c in "?#+"):
-        raise ValueError(f"{url!r}: '?', '#' and '+' are not allowed (MQTT wildcards, URL query)")
-    try:
-        port = parts.port
-    except ValueError as e:
-        raise ValueError(f"{url!r}: {e}") from None
-    if not parts.hostname:
-        raise ValueError(f"{url!r}: no host")
-    tls = parts.scheme == "mqtts"
-    prefix = parts.path.strip("/") or DEFAULT_MQTT_PREFIX
-    if "//" in prefix:
-        raise ValueError(f"{url!r}: topic prefix {prefix!r} has an empty level")
-    return MqttEndpoint(tls, parts.hostname, port if port is not None else (8883 if tls else 1883), prefix)
 
 
 # ---------------------------------------------------------------------------- bounds
@@ -312,7 +280,7 @@ class MqttConfig:
     """MQTT publisher. ``url`` None: no MQTT."""
 
     url: str | None = None
-    """mqtt://HOST[:PORT][/PREFIX] or mqtts://... (TLS); the prefix defaults to 'mav-ahrs'."""
+    """mqtt://[USER[:PASS]@]HOST[:PORT][/PREFIX] or mqtts://... (TLS); the prefix defaults to 'mav-ahrs'."""
     username: str | None = None
     password: str | None = None
     ca_file: str | None = None
@@ -337,11 +305,12 @@ class MqttConfig:
                 raise ValueError(f"{name}: needs an mqtts:// url (mqtt.url is plain {self.url!r})")
         if self.ca_file is not None and self.url is not None:
             _readable_file("ca_file", self.ca_file, "a PEM CA bundle; leave the key out for the system's CAs")
-        if self.password is not None and self.username is None:
-            raise ValueError("password: given without a username")
+        url_user = parse_mqtt_url(self.url).username if self.url is not None else None
+        if self.password is not None and self.username is None and url_user is None:
+            raise ValueError("password: given without a username (mqtt.username or user@ in the URL)")
 
     @property
-    def endpoint(self) -> MqttEndpoint | None:
+    def endpoint(self) -> MqttUrl | None:
         return parse_mqtt_url(self.url) if self.url is not None else None
 
 
@@ -815,7 +784,6 @@ __all__ = [
     "ConnectionSpec",
     "FaultsConfig",
     "MqttConfig",
-    "MqttEndpoint",
     "RatesConfig",
     "SelftestConfig",
     "ServiceConfig",

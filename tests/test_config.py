@@ -14,7 +14,6 @@ from mav_ahrs.config import (
     ConfigError,
     ConnectionSpec,
     MqttConfig,
-    MqttEndpoint,
     RatesConfig,
     ServiceConfig,
     config_to_toml,
@@ -23,6 +22,7 @@ from mav_ahrs.config import (
     parse_mqtt_url,
 )
 from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.mqtt_url import MqttUrl
 
 
 def write(tmp_path: Path, text: str) -> str:
@@ -83,7 +83,7 @@ enable_mag_aid = false
     assert cfg.outputs == ("udpout:127.0.0.1:14570",)
     assert cfg.system_id == 1
     assert cfg.rates.attitude_hz == 25.0 and isinstance(cfg.rates.attitude_hz, float)
-    assert cfg.mqtt.endpoint == MqttEndpoint(tls=True, host="broker.local", port=8883, prefix="uav7")
+    assert cfg.mqtt.endpoint == MqttUrl(host="broker.local", port=8883, prefix="uav7", tls=True)
     assert cfg.mqtt.password == "1234"  # a string key takes the text even when it looks like a number
     assert cfg.ingest.imu_message == "HIGHRES_IMU"
     assert cfg.ingest.sensor_rotation == "CUSTOM" and cfg.ingest.sensor_rotation_rpy_deg == (0.0, 0.0, 45.0)
@@ -205,7 +205,7 @@ def test_round_trip_of_any_string_and_rate(
         (['outputs=["udpout:127.0.0.1:14550", "udpout:h:99999"]'], r"^outputs\[1\]: "),
         (["outputs=[1]"], r"^outputs\[0\]: expected a string"),
         (["mqtt.url=http://broker"], r"^mqtt\.url: "),
-        (["mqtt.url=mqtt://user:pw@broker"], r"^mqtt\.url: .*credentials"),
+        (["mqtt.password=pw"], r"^mqtt\.password: given without a username"),
         (["mqtt.queue_size=0"], r"^mqtt\.queue_size: "),
         (["ingest.imu_message=RAW_IMU9"], r"^ingest\.imu_message: "),
         (["ingest.sensor_rotation=YAW_10"], r"^ingest\.sensor_rotation: "),
@@ -293,8 +293,13 @@ def test_parse_connection_rejects_malformed_strings(text: str) -> None:
 
 
 def test_mqtt_url_defaults() -> None:
-    assert parse_mqtt_url("mqtt://broker") == MqttEndpoint(False, "broker", 1883, "mav-ahrs")
-    assert parse_mqtt_url("mqtts://broker:9999/a/b/") == MqttEndpoint(True, "broker", 9999, "a/b")
+    assert parse_mqtt_url("mqtt://broker") == MqttUrl("broker", 1883, "mav-ahrs", tls=False)
+    assert parse_mqtt_url("mqtt://broker/") == MqttUrl("broker", 1883, "mav-ahrs", tls=False)
+    assert parse_mqtt_url("mqtts://broker:9999/a/b/") == MqttUrl("broker", 9999, "a/b", tls=True)
+    # credentials in the URL, as docs/mqtt.md documents them, are accepted by the config check too
+    cfg = load_config(None, ["mqtt.url=mqtt://pilot:s%40cret@broker/x"])
+    assert cfg.mqtt.endpoint == MqttUrl("broker", 1883, "x", tls=False, username="pilot", password="s@cret")
+    assert load_config(None, ["mqtt.url=mqtt://pilot@broker/x", "mqtt.password=pw"]).mqtt.password == "pw"
     for bad in ("mqtt://", "mqtt://h/a/#", "mqtt://h:notaport", "ws://h"):
         with pytest.raises(ValueError):
             parse_mqtt_url(bad)

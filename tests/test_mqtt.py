@@ -119,6 +119,9 @@ def test_url_parsing_defaults_and_errors() -> None:
         "s@cret",
     )
     assert parse_mqtt_url("mqtts://[::1]").port == 8883
+    # one prefix rule for the config and the publisher: no path publishes under mav-ahrs/, not the root
+    assert MqttPublisher("mqtt://h").topic("attitude") == "mav-ahrs/attitude"
+    assert MqttPublisher("mqtt://h/").topic("attitude") == "mav-ahrs/attitude"
     for bad in (
         "tcp://h:1883/x",
         "mqtt:///x",

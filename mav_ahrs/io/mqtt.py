@@ -24,7 +24,6 @@ import os
 import secrets
 import ssl
 import time
-import urllib.parse
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -32,7 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 import aiomqtt
 
-from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.core.health import flag_names
+from mav_ahrs.io.mqtt_url import MqttUrl, parse_mqtt_url
 
 if TYPE_CHECKING:
     from mav_ahrs.core.estimator import EstimatorOutput
@@ -160,11 +160,6 @@ def altitude_payload(out: EstimatorOutput) -> dict[str, Any]:
     }
 
 
-def flag_names(flags: HealthFlags) -> list[str]:
-    """Names of the single-bit HealthFlags set in ``flags``, in definition order."""
-    return [member.name for member in HealthFlags if member.name is not None and member in flags]
-
-
 def health_payload(
     out: EstimatorOutput,
     counters: Mapping[str, int],
@@ -195,56 +190,6 @@ def health_payload(
         **({} if calibration is None else {"calibration": json_safe(dict(calibration))}),
         **({} if selftest is None else {"selftest": json_safe(dict(selftest))}),
     }
-
-
-# --------------------------------------------------------------------------------------------------
-# Broker URL
-
-
-@dataclass(frozen=True, slots=True)
-class MqttUrl:
-    """A parsed ``mqtt://`` / ``mqtts://`` URL."""
-
-    host: str
-    port: int
-    prefix: str  # without leading/trailing '/'; may be empty
-    tls: bool
-    username: str | None = None
-    password: str | None = None
-
-
-def parse_mqtt_url(url: str) -> MqttUrl:
-    """``mqtt://[user[:pass]@]HOST[:PORT][/prefix]`` (port 1883) or ``mqtts://...`` (TLS, port 8883).
-
-    Raises ValueError naming the problem (bad scheme, no host, bad port, wildcard in the prefix).
-    """
-    parts = urllib.parse.urlsplit(url)
-    scheme = parts.scheme.lower()
-    if scheme not in ("mqtt", "mqtts"):
-        raise ValueError(f"MQTT URL {url!r}: scheme must be mqtt:// or mqtts://, not {parts.scheme!r}://")
-    if not parts.hostname:
-        raise ValueError(f"MQTT URL {url!r}: no host")
-    try:
-        port = parts.port
-    except ValueError as exc:
-        raise ValueError(f"MQTT URL {url!r}: bad port ({exc})") from None
-    tls = scheme == "mqtts"
-    if port is None:
-        port = 8883 if tls else 1883
-    if port == 0:
-        raise ValueError(f"MQTT URL {url!r}: port 0")
-    if "?" in url or "#" in url:
-        raise ValueError(f"MQTT URL {url!r}: no '?' or '#' allowed (percent-encode them in credentials)")
-    prefix = urllib.parse.unquote(parts.path).strip("/")
-    if any(c in prefix for c in "+#\0") or "//" in prefix:
-        raise ValueError(
-            f"MQTT URL {url!r}: the topic prefix {prefix!r} must not contain '+', '#' or empty levels"
-        )
-    username = urllib.parse.unquote(parts.username) if parts.username is not None else None
-    password = urllib.parse.unquote(parts.password) if parts.password is not None else None
-    return MqttUrl(
-        host=parts.hostname, port=port, prefix=prefix, tls=tls, username=username, password=password
-    )
 
 
 # --------------------------------------------------------------------------------------------------
