@@ -91,8 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     if args.command == "evaluate":
-        from mav_ahrs.demo import format_table
-        from mav_ahrs.evaluation import evaluate
+        from mav_ahrs.evaluation import evaluate, format_table
         from sitl import scenario_names
 
         rows = []

@@ -15,7 +15,7 @@ import sys
 import time
 from typing import Any, TextIO
 
-from mav_ahrs.evaluation import SCENARIO_PARAMS, Metrics
+from mav_ahrs.evaluation import SCENARIO_PARAMS, Metrics, format_table
 
 PLAIN_LINE_EVERY_S = 5.0  # flight time between two lines of the plain (non-terminal) log
 REFRESH_S = 0.25  # the live view's refresh period (4 Hz)
@@ -25,25 +25,6 @@ _THROUGHPUT = frozenset(
     ("rx_messages", "tx_messages", "statustext", "filter_steps")
     + ("imu", "mag", "baro", "imu_accepted", "mag_accepted", "baro_accepted")
 )
-
-
-def format_table(rows: list[Metrics]) -> str:
-    head = (
-        f"{'scenario':<11}{'run':<10}{'rp rmse':>8}{'rp max':>8}{'hdg rmse':>9}{'hdg max':>8}"
-        f"{'alt rmse':>9}{'climb':>7}{'valid':>7}{'bg err':>8}{'2σ':>6}"
-    )
-    units = (
-        f"{'':<21}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m/s':>7}{'s':>7}{'deg/s':>8}{'frac':>6}"
-    )
-    lines = [head, units, "-" * len(head)]
-    for m in rows:
-        lines.append(
-            f"{m.scenario:<11}{m.label:<10}{m.roll_pitch_rmse_deg:8.2f}{m.roll_pitch_max_deg:8.2f}"
-            f"{m.heading_rmse_deg:9.2f}{m.heading_max_deg:8.2f}{m.altitude_rmse_m:9.2f}"
-            f"{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}{m.final_gyro_bias_error_deg_s:8.3f}"
-            f"{m.consistency_2sigma:6.2f}"
-        )
-    return "\n".join(lines)
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:

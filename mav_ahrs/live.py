@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from mav_ahrs.core.estimator import EstimatorOutput
-from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.core.health import HealthFlags, flag_names
 from mav_ahrs.evaluation import Metrics, score
 from mav_ahrs.pipeline.batch import BatchResult
 
@@ -47,11 +47,6 @@ OUTPUT_ORDER = (
     "STATUSTEXT",
     "COMMAND_ACK",
 )
-
-
-def flag_names(flags: HealthFlags | int) -> list[str]:
-    value = int(flags)
-    return [f.name for f in HealthFlags if f.value and value & f.value and f.name]
 
 
 def wrap_deg(a: float) -> float:

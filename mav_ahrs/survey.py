@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from datetime import UTC, datetime
 
 from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.wmm import decimal_year
 
 RELEARN_KM = 50.0
 EARTH_RADIUS_KM = 6371.0
@@ -29,13 +29,6 @@ class Site:
     altitude_m: float
     decimal_year: float
     source: str  # "GLOBAL_POSITION_INT" / "GPS_RAW_INT"
-
-
-def decimal_year(unix_s: float) -> float:
-    d = datetime.fromtimestamp(unix_s, UTC)
-    start = datetime(d.year, 1, 1, tzinfo=UTC).timestamp()
-    end = datetime(d.year + 1, 1, 1, tzinfo=UTC).timestamp()
-    return d.year + (unix_s - start) / (end - start)
 
 
 def distance_km(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
@@ -93,6 +86,7 @@ class SiteLearner:
         ):
             return None
         unix_s = self.unix_time_s if self.unix_time_s is not None else wall_unix_s
-        year = decimal_year(unix_s) if unix_s is not None else self.default_decimal_year
+        year = decimal_year(unix_s) if unix_s is not None else None
+        year = year if year is not None else self.default_decimal_year
         self.site = Site(lat_deg, lon_deg, alt_m, year, source)
         return self.site

@@ -38,7 +38,7 @@ from mav_ahrs.calibration.store import save_calibration
 from mav_ahrs.config import SelftestConfig, load_config
 from mav_ahrs.core.aid_sources.mag_heading import tilt_compensated_heading
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.core.wmm import geomagnetic_field
+from mav_ahrs.core.wmm import decimal_year, geomagnetic_field
 from mav_ahrs.faultlog import FaultLog
 from mav_ahrs.io.mavlink_out import (
     SENSOR_3D_ACCEL,
@@ -49,7 +49,6 @@ from mav_ahrs.io.mavlink_out import (
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 from mav_ahrs.selftest import SelfTest
 from mav_ahrs.service import Service
-from mav_ahrs.survey import decimal_year
 from sitl import simulate
 
 IMU_BITS = SENSOR_3D_GYRO | SENSOR_3D_ACCEL

@@ -354,9 +354,9 @@ def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, cas
     from mav_ahrs.calibration.store import CalibrationRecord, save_calibration
     from mav_ahrs.config import load_config
     from mav_ahrs.core.estimator import EstimatorOutput
+    from mav_ahrs.core.wmm import decimal_year
     from mav_ahrs.io.logs.tlog import survey_tlog
     from mav_ahrs.service import Service
-    from mav_ahrs.survey import decimal_year
 
     # GIVEN the stream an autopilot sends (SITL, with jitter, drops and duplicates), recorded as a tlog
     tlog = tmp_path / "hover.tlog"

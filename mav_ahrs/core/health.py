@@ -45,3 +45,9 @@ class HealthFlags(enum.IntFlag):
     """The covariance lost symmetry or positive definiteness and was rebuilt."""
     GNSS_AIDING = enum.auto()
     """GNSS velocity/position is in use (a fix was fused within gnss_timeout_s)."""
+
+
+def flag_names(flags: HealthFlags | int) -> list[str]:
+    """Names of the flags set in ``flags``, in definition order (NONE is never named)."""
+    value = int(flags)
+    return [f.name for f in HealthFlags if f.value and f.name and value & f.value]

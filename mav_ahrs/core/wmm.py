@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Final
 
 import numpy as np
@@ -34,6 +35,7 @@ __all__ = [
     "WMM2025_VALID_FROM",
     "WMM2025_VALID_UNTIL",
     "GeomagneticField",
+    "decimal_year",
     "geomagnetic_field",
 ]
 
@@ -364,3 +366,16 @@ def geomagnetic_field(
     north = x_sph * cos_psi - z_sph * sin_psi
     down = x_sph * sin_psi + z_sph * cos_psi
     return GeomagneticField(north_nt=float(north), east_nt=float(y_sph), down_nt=float(down))
+
+
+def decimal_year(unix_s: float) -> float | None:
+    """The WMM's time argument for a UNIX time (UTC), or None outside 2000..2100 (a boot clock, 0)."""
+    try:
+        d = datetime.fromtimestamp(unix_s, UTC)
+    except (OverflowError, OSError, ValueError):
+        return None
+    if not 2000 <= d.year <= 2100:
+        return None
+    start = datetime(d.year, 1, 1, tzinfo=UTC).timestamp()
+    end = datetime(d.year + 1, 1, 1, tzinfo=UTC).timestamp()
+    return d.year + (unix_s - start) / (end - start)

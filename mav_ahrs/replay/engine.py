@@ -33,7 +33,6 @@ from array import array
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +43,7 @@ from mav_ahrs.calibration.store import CalibrationError, load_calibration
 from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.core.wmm import decimal_year
 from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format
 from mav_ahrs.io.logs.records import Event, Item, ReadStats, RefAltitude, RefAttitude
@@ -280,18 +280,6 @@ def _pick(label: str | None, available: Iterable[str], what: str) -> str | None:
     return next((n for n in names if n.endswith("[0]")), names[0])
 
 
-def _decimal_year(unix_s: float) -> float | None:
-    try:
-        d = datetime.fromtimestamp(unix_s, UTC)
-    except (OverflowError, OSError, ValueError):
-        return None
-    if not 2000 <= d.year <= 2100:
-        return None
-    start = datetime(d.year, 1, 1, tzinfo=UTC).timestamp()
-    end = datetime(d.year + 1, 1, 1, tzinfo=UTC).timestamp()
-    return d.year + (unix_s - start) / (end - start)
-
-
 def _split_overrides(overrides: Iterable[str]) -> tuple[list[str], set[str]]:
     keys = set()
     for text in overrides:
@@ -485,7 +473,7 @@ def replay_log(
         opts, chosen = _tlog_streams(opts, tsv)
         ingest_cfg = tsv.ingest_config(**chosen, **ingest_over)
         tlog_survey = tsv
-        if tsv.first_wall_us is not None and _decimal_year(tsv.first_wall_us * 1e-6) is not None:
+        if tsv.first_wall_us is not None and decimal_year(tsv.first_wall_us * 1e-6) is not None:
             tlog_unix = tsv.first_wall_us * 1e-6
         if tsv.unix_time_s:
             tlog_unix = tsv.unix_time_s
@@ -601,7 +589,7 @@ def _setup(
         att, alt, _ = load_truth(truth_file)
         truth_series = [att, alt]
     unix = sv.unix_time_s if sv.unix_time_s is not None else tlog_unix
-    year = _decimal_year(unix) if unix is not None else None
+    year = decimal_year(unix) if unix is not None else None
     date_note = "unknown: the magnetic model's default date" if year is None else f"{year:.2f}"
     if year is not None:
         date_note += " (GNSS time)" if sv.unix_time_s is not None else " (ground-station clock of the tlog)"

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.core.health import HealthFlags, flag_names
 from mav_ahrs.replay.engine import AID_NAMES, ReplayResult
 from mav_ahrs.replay.metrics import Row, errors, phases
 
@@ -34,13 +34,9 @@ def _compare(result: ReplayResult) -> list[Any]:
     from mav_ahrs.replay.compare import compare_rows
 
     return compare_rows(result, result.peers)
+
+
 _FLAG_ORDER = [f for f in HealthFlags if f.value and f.name]
-
-
-def flag_names(value: int) -> str:
-    return "|".join(f.name for f in _FLAG_ORDER if value & f.value and f.name)
-
-
 REF_HOLD_S = 0.5
 """A reference column holds the reference's latest sample at or before the row's time, this long at most."""
 
@@ -80,7 +76,7 @@ def write_estimate_csv(result: ReplayResult, path: Path) -> int:
         for i in range(sol.t_s.size):
             f = int(sol.flags[i])
             if f not in names:
-                names[f] = flag_names(f)
+                names[f] = "|".join(flag_names(f))
             e = deg(sol.euler_rad[i])
             s = deg(sol.sigma_rpy_rad[i])
             b = deg(sol.gyro_bias_rad_s[i])
