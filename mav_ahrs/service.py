@@ -65,7 +65,18 @@ MSG_AHRS2 = mavlink2.MAVLINK_MSG_ID_AHRS2
 MSG_SYS_STATUS = mavlink2.MAVLINK_MSG_ID_SYS_STATUS
 MSG_ESTIMATOR_STATUS = mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
-SAMPLE_CLOCKED = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_ALTITUDE, MSG_AHRS2)
+# MQTT topics have their own schedules (config rates), so a ground station's SET_MESSAGE_INTERVAL
+# changes MAVLink only.
+MQTT_ATTITUDE = "mqtt:attitude"
+MQTT_ALTITUDE = "mqtt:altitude"
+SAMPLE_CLOCKED: tuple[int | str, ...] = (
+    MSG_ATTITUDE_QUATERNION,
+    MSG_ATTITUDE,
+    MSG_ALTITUDE,
+    MSG_AHRS2,
+    MQTT_ATTITUDE,
+    MQTT_ALTITUDE,
+)
 WALL_CLOCKED = (MSG_SYS_STATUS, MSG_ESTIMATOR_STATUS)
 # Flag changes worth a STATUSTEXT (severity per MAV_SEVERITY).
 _NOTICES: tuple[tuple[HealthFlags, str, str, int], ...] = (
@@ -214,13 +225,16 @@ class Service:
         self._outputs: list[Link] = []
         self._mqtt: Any = None
         self.vehicle_armed = False
-        self.intervals_s: dict[int, float | None] = {
+        mqtt_on = cfg.mqtt.url is not None
+        self.intervals_s: dict[int | str, float | None] = {
             MSG_ATTITUDE_QUATERNION: 1.0 / cfg.rates.attitude_hz,
             MSG_ATTITUDE: 1.0 / cfg.rates.attitude_hz,
             MSG_ALTITUDE: 1.0 / cfg.rates.altitude_hz,
             MSG_AHRS2: 1.0 / cfg.rates.ahrs2_hz if cfg.rates.ahrs2_hz > 0 else None,  # off by default
             MSG_SYS_STATUS: 1.0 / cfg.rates.health_hz,
             MSG_ESTIMATOR_STATUS: 1.0 / cfg.rates.health_hz,
+            MQTT_ATTITUDE: 1.0 / cfg.rates.attitude_hz if mqtt_on else None,
+            MQTT_ALTITUDE: 1.0 / cfg.rates.altitude_hz if mqtt_on else None,
         }
         self._defaults = dict(self.intervals_s)
         self._clock = self.pipeline.clock = SampleClock(self.intervals_s, SAMPLE_CLOCKED)
@@ -545,7 +559,10 @@ class Service:
             self.on_output(out)
         self._notice(out)
 
-    def _emit(self, msg_id: int, out: EstimatorOutput) -> None:
+    def _emit(self, msg_id: int | str, out: EstimatorOutput) -> None:
+        if isinstance(msg_id, str):
+            self._publish_mqtt(msg_id, out)
+            return
         enc = self.encoder
         if enc is None:
             return
@@ -554,18 +571,10 @@ class Service:
         try:
             if msg_id == MSG_ATTITUDE_QUATERNION:
                 data, name = enc.attitude_quaternion(out, t_ms), "ATTITUDE_QUATERNION"
-                if self._mqtt is not None:
-                    from mav_ahrs.io.mqtt import attitude_payload
-
-                    self._mqtt.publish_nowait("attitude", attitude_payload(out))
             elif msg_id == MSG_ATTITUDE:
                 data, name = enc.attitude(out, t_ms), "ATTITUDE"
             elif msg_id == MSG_ALTITUDE:
                 data, name = enc.altitude(out, t_us), "ALTITUDE"
-                if self._mqtt is not None:
-                    from mav_ahrs.io.mqtt import altitude_payload
-
-                    self._mqtt.publish_nowait("altitude", altitude_payload(out))
             elif msg_id == MSG_AHRS2:
                 p = self.estimator.params
                 data, name = enc.ahrs2(out, p.latitude_deg, p.longitude_deg), "AHRS2"
@@ -592,6 +601,16 @@ class Service:
             self.stats.counters["tx_nonfinite_skipped"] += 1
             return
         self._send(data, name)
+
+    def _publish_mqtt(self, key: str, out: EstimatorOutput) -> None:
+        if self._mqtt is None:
+            return
+        from mav_ahrs.io.mqtt import altitude_payload, attitude_payload
+
+        if key == MQTT_ATTITUDE:
+            self._mqtt.publish_nowait("attitude", attitude_payload(out))
+        elif key == MQTT_ALTITUDE:
+            self._mqtt.publish_nowait("altitude", altitude_payload(out))
 
     def _drop_rate_centi_percent(self) -> int:
         """SYS_STATUS drop_rate_comm: lost / (lost + received), in units of 0.01 %."""
@@ -1035,7 +1054,7 @@ class Service:
         return True
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
-        if msg_id not in self.intervals_s:
+        if msg_id not in self.intervals_s:  # an MQTT schedule has a str key: not reachable from here
             return int(mavlink2.MAV_RESULT_DENIED)
         if interval_us == -1:
             self.intervals_s[msg_id] = None

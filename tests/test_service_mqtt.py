@@ -26,6 +26,7 @@ from conftest import (
     MqttSubscriber,
     Received,
     ServiceProcess,
+    command_long,
     free_udp_port,
     site_overrides,
     start_feeder,
@@ -255,3 +256,56 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
         f"MQTT resumed {marks['resumed'] - marks['restart']:.1f} s after the restart; "
         f"first t_s after it {after[0]:.2f} (last before the kill {last_before_kill:.2f})"
     )
+
+
+def test_a_ground_station_switching_mavlink_outputs_off_leaves_mqtt_alone(
+    make_broker: Callable[..., Broker], start_service: Callable[..., ServiceProcess]
+) -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    broker = make_broker()
+    run = simulate("maneuver", seed=SEED, duration_s=DURATION_S)
+    p_in = free_udp_port()
+    gcs = Gcs(free_udp_port())
+    start_service(
+        "--input", f"udpin:{HOST}:{p_in}", "--out", f"udpout:{HOST}:{gcs.port}", "--set", "system_id=1",
+        "--mqtt", broker.url(PREFIX), *site_overrides(run),
+    )  # fmt: skip
+    feeder = start_feeder(p_in, duration_s=DURATION_S, speed=SPEED, seed=SEED)
+    marks: dict[str, float] = {}
+    off = (mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink2.MAVLINK_MSG_ID_ALTITUDE)
+
+    async def scenario() -> MqttSubscriber:
+        async with subscribed(broker.port, f"{PREFIX}/#") as sub:
+            await sub.wait_for(
+                lambda: len(sub.on("altitude")) > 5 and gcs.peer is not None, 25.0, "altitude and MAVLink"
+            )
+            # WHEN a ground station turns ATTITUDE_QUATERNION and ALTITUDE off (interval -1)
+            for msg_id in off:
+                gcs.send(command_long(gcs, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1))
+            marks["sent"] = time.monotonic()
+            await asyncio.sleep(1.0)
+            marks["from"] = time.monotonic()
+            await asyncio.sleep(3.0)
+            marks["to"] = time.monotonic()
+        return sub
+
+    try:
+        with GcsThread(gcs):
+            sub = asyncio.run(asyncio.wait_for(scenario(), 60.0))
+    finally:
+        stop_process(feeder)
+        gcs.close()
+
+    # THEN both commands were accepted and MAVLink stopped sending them
+    set_interval = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+    acks = [a for a in gcs.of("COMMAND_ACK", since=marks["sent"]) if a.command == set_interval]
+    assert [a.result for a in acks] == [mavlink2.MAV_RESULT_ACCEPTED] * 2, acks
+    assert gcs.of("ATTITUDE_QUATERNION", since=marks["from"]) == []
+    assert gcs.of("ALTITUDE", since=marks["from"]) == []
+    assert gcs.of("ATTITUDE", since=marks["from"]), "the other outputs go on"
+    # AND MQTT attitude and altitude go on at their configured rates (50 and 10 Hz of sample time)
+    for topic, rate_hz in (("attitude", 50.0), ("altitude", 10.0)):
+        t = np.array([m.body["t_s"] for m in sub.on(topic) if marks["from"] <= m.t_mono <= marks["to"]])
+        assert len(t) > 10, (topic, len(t))
+        assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(rate_hz, rel=0.1), topic
