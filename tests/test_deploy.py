@@ -221,3 +221,121 @@ def test_container_recipe_and_all_extra_fit_the_package() -> None:
                 assert (ROOT / src).exists(), src
     assert 'pip install --no-cache-dir ".[all]"' in recipe
     assert "ENV STATE_DIRECTORY=/var/lib/mav-ahrs" in recipe and "VOLUME /var/lib/mav-ahrs" in recipe
+
+
+# --------------------------------------------------------------------------------------------------
+# The container recipe without a container engine: what can be checked without building.
+
+
+def _dockerfile() -> list[tuple[str, str]]:
+    """deploy/Dockerfile as (INSTRUCTION, arguments), continuation lines joined, comments dropped."""
+    out: list[tuple[str, str]] = []
+    pending = ""
+    for raw in (ROOT / "deploy" / "Dockerfile").read_text().splitlines():
+        line = raw.strip()
+        if not pending and (not line or line.startswith("#")):
+            continue
+        pending += (" " if pending else "") + line.rstrip("\\").strip()
+        if line.endswith("\\"):
+            continue
+        word, _, rest = pending.partition(" ")
+        out.append((word.upper(), rest.strip()))
+        pending = ""
+    return out
+
+
+def test_container_recipe_refers_to_what_exists() -> None:
+    """Every file the recipe copies, the extras it installs, its Python, its entry point (a real
+    subcommand whose options, with the config it copies, parse), its port and its state directory."""
+    steps = _dockerfile()
+    kinds = [k for k, _ in steps]
+    assert kinds[0] == "FROM" and kinds.count("ENTRYPOINT") == 1
+    # the base image's Python satisfies requires-python
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    base = steps[0][1]
+    assert base.startswith("python:"), base
+    py = tuple(int(x) for x in base.split(":", 1)[1].split("-", 1)[0].split("."))
+    need = tuple(int(x) for x in project["requires-python"].removeprefix(">=").split("."))
+    assert py >= need, (base, project["requires-python"])
+    # every COPY source exists; the config lands where the entry point reads it
+    copied: dict[str, str] = {}
+    for kind, args in steps:
+        if kind == "COPY":
+            *srcs, dest = args.split()
+            for src in srcs:
+                assert (ROOT / src).exists(), src
+                copied[dest.rstrip("/") if not dest.endswith("/") else dest + Path(src).name] = src
+    # the extras of every `pip install ".[...]"` are extras of the package
+    installs = [a for k, a in steps if k == "RUN" and "pip install" in a]
+    assert installs
+    extras = set(project["optional-dependencies"])
+    for args in installs:
+        for group in args.split('".[')[1:]:
+            wanted = group.split("]", 1)[0].split(",")
+            assert set(wanted) <= extras, (wanted, sorted(extras))
+    # the entry point: `mav-ahrs run --config FILE`, a real subcommand, FILE copied into the image
+    entry = json.loads(dict(steps)["ENTRYPOINT"])
+    assert entry[:2] == ["mav-ahrs", "run"] and "--config" in entry, entry
+    assert entry[0] in project["scripts"]  # the console script the install puts on PATH
+    config_in_image = entry[entry.index("--config") + 1]
+    assert copied.get(config_in_image) == "examples/mav-ahrs.toml", copied
+    local = [MAV_AHRS, *entry[1:]]
+    local[local.index(config_in_image)] = str(ROOT / "examples" / "mav-ahrs.toml")
+    usage = ["--input", "/dev/ttyAMA0,921600", "--out", "udpout:192.168.1.10:14550"]  # the header's example
+    proc = subprocess.run(
+        [*local, *usage, "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        stdin=subprocess.DEVNULL,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert 'input = "/dev/ttyAMA0,921600"' in proc.stdout and "udpout:192.168.1.10:14550" in proc.stdout
+    # the port it exposes is the one the copied config listens on
+    exposed = [a for k, a in steps if k == "EXPOSE"]
+    listen = parse_connection(load_config(str(ROOT / "examples" / "mav-ahrs.toml")).input)
+    assert exposed == [f"{listen.port}/udp"], (exposed, listen)
+    # state: the directory it creates, owns, declares a volume and names in STATE_DIRECTORY is one
+    env = dict(a.split("=", 1) for k, a in steps if k == "ENV")
+    state = env["STATE_DIRECTORY"]
+    assert dict(steps)["VOLUME"] == state and dict(steps)["WORKDIR"] == state  # the last WORKDIR
+    assert any(k == "RUN" and f"mkdir -p {state}" in a and f"chown mav-ahrs {state}" in a for k, a in steps)
+    user = [a for k, a in steps if k == "USER"]
+    assert user == ["mav-ahrs"] and any("useradd" in a and "mav-ahrs" in a for k, a in steps if k == "RUN")
+
+
+def _container_engine() -> str | None:
+    """A docker or podman that answers (a CLI without its daemon does not)."""
+    for name in ("docker", "podman"):
+        exe = shutil.which(name)
+        if exe is None:
+            continue
+        try:
+            ok = subprocess.run([exe, "info"], capture_output=True, timeout=20).returncode == 0
+        except (OSError, subprocess.TimeoutExpired):
+            ok = False
+        if ok:
+            return exe
+    return None
+
+
+@pytest.mark.timeout(1800)
+def test_container_builds_and_runs_the_service() -> None:
+    """A real build where a container engine runs (it installs from PyPI: minutes, and the network)."""
+    engine = _container_engine()
+    if engine is None:
+        pytest.skip("no docker or podman daemon answers here: the recipe is checked without a build above")
+    tag = f"mav-ahrs-test:{os.getpid()}"
+    build = subprocess.run(
+        [engine, "build", "-f", "deploy/Dockerfile", "-t", tag, "."],
+        cwd=ROOT, capture_output=True, text=True, timeout=1700,
+    )  # fmt: skip
+    assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
+    try:
+        proc = subprocess.run(
+            [engine, "run", "--rm", tag, "--print-config"], capture_output=True, text=True, timeout=120
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert 'input = "udpin:0.0.0.0:14551"' in proc.stdout and "/var/lib/mav-ahrs" in proc.stdout
+    finally:
+        subprocess.run([engine, "rmi", "-f", tag], capture_output=True, timeout=120)
