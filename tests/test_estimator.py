@@ -161,6 +161,35 @@ def test_magnetometer_units_are_a_parameter() -> None:
     np.testing.assert_allclose(mgauss.quat_wxyz, gauss.quat_wxyz, atol=1e-9)
 
 
+def test_a_learned_site_is_saved_and_restored_with_the_state() -> None:
+    # GIVEN an estimator started without a site that learns one mid-run (as from a GPS fix)
+    run = sim("maneuver", duration_s=30.0)
+    site = params_for_site(run)
+    p = dataclasses.replace(site, latitude_deg=None, longitude_deg=None, altitude_m=None)
+    half = run.imu.t_s.size // 2
+    mag_half = int(np.searchsorted(run.mag.t_s, run.imu.t_s[half - 1], side="right"))
+    first = (run.imu.t_s[:half], run.imu.gyro_rad_s[:half], run.imu.accel_m_s2[:half])
+    rest = (run.imu.t_s[half:], run.imu.gyro_rad_s[half:], run.imu.accel_m_s2[half:])
+    est = Estimator(p)
+    run_batch(None, *first, run.mag.t_s[:mag_half], run.mag.field_gauss[:mag_half], estimator=est)
+    assert site.latitude_deg is not None and site.longitude_deg is not None
+    est.set_site(site.latitude_deg, site.longitude_deg, site.altitude_m or 0.0, site.decimal_year)
+    saved = est.get_state()
+    # WHEN a fresh estimator of the same (site-less) configuration is restored from the saved state
+    restored = Estimator(p)
+    restored.set_state(saved)
+    # THEN it has the site, and continues exactly as the original
+    assert restored.params.latitude_deg == site.latitude_deg
+    assert restored.output().flags & HealthFlags.SITE_UNKNOWN == 0
+    tail = (run.mag.t_s[mag_half:], run.mag.field_gauss[mag_half:])
+    a = run_batch(None, *rest, *tail, estimator=est)
+    b = run_batch(None, *rest, *tail, estimator=restored)
+    assert np.array_equal(a.quat_wxyz, b.quat_wxyz)
+    # AND restoring a state saved before the site was learned takes the site away again
+    restored.set_state(Estimator(p).get_state())
+    assert restored.params.latitude_deg is None
+
+
 def test_deterministic_and_save_restore_reproduces_exactly() -> None:
     run = sim("maneuver", duration_s=60.0)
     p = params_for_site(run)

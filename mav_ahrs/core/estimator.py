@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -201,6 +201,8 @@ class EstimatorState:
     baro_started: bool = False
     declination_rad: float = 0.0
     declination_known: bool = False
+    # A site learned after start (set_site): latitude, longitude (deg), altitude (m), decimal year.
+    learned_site: tuple[float, float, float, float] | None = None
     gravity: gravity.GravityControl | None = None
     mag: mag_heading.MagHeadingControl | None = None
     baro: baro_height.BaroHeightControl | None = None
@@ -226,6 +228,7 @@ class Estimator:
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
         self.params = params if params is not None else EstimatorParams()
+        self._configured_params = self.params  # a learned site (in the state) goes on top of these
         self.coeffs = Coefficients.from_params(self.params)
         self._vehicle_model_detected = "other"
         self._armed: bool | None = None
@@ -270,8 +273,15 @@ class Estimator:
         return copy.deepcopy(self._s)
 
     def set_state(self, state: EstimatorState) -> None:
-        """Restore a state from :meth:`get_state`; the output continues exactly."""
+        """Restore a state from :meth:`get_state`, with the site it had learned; the output continues
+        exactly."""
         self._s = copy.deepcopy(state)
+        p = self._configured_params
+        if state.learned_site is not None:
+            lat, lon, alt, year = state.learned_site
+            p = replace(p, latitude_deg=lat, longitude_deg=lon, altitude_m=alt, decimal_year=year)
+        if p != self.params:
+            self.params, self.coeffs = p, Coefficients.from_params(p)
 
     def set_vehicle_type(self, mav_type: int | None) -> None:
         """The autopilot's HEARTBEAT MAV_TYPE: picks the vehicle-model aid when vehicle_model='auto'."""
@@ -317,10 +327,9 @@ class Estimator:
         values at once; the gyro-bias states, which held the earth rate's body projection (<= 15 deg/h)
         meanwhile, re-learn it through the aids. A field reference measured at alignment is kept; the
         WMM's fills only what is unknown. SITE_UNKNOWN and HEADING_MAGNETIC clear. The site becomes
-        part of ``params`` (not of :meth:`get_state`). Raises ValueError on an invalid site.
+        part of ``params`` and of the state (:meth:`get_state` carries it). Raises ValueError on an
+        invalid site.
         """
-        from dataclasses import replace
-
         p = replace(
             self.params,
             latitude_deg=float(latitude_deg),
@@ -333,6 +342,7 @@ class Estimator:
         )
         self.params, self.coeffs = p, Coefficients.from_params(p)
         s = self._s
+        s.learned_site = (float(latitude_deg), float(longitude_deg), float(altitude_m), float(decimal_year))
         x = s.nominal
         lat, lon = math.radians(float(latitude_deg)), math.radians(float(longitude_deg))
         if s.aligned:
@@ -364,7 +374,9 @@ class Estimator:
             s.sigma_cache = None
 
     def reset(self) -> None:
+        site = self._s.learned_site  # the site stays learned (it is in params too)
         self._s = self._fresh_state()
+        self._s.learned_site = site
 
     @property
     def counters(self) -> dict[str, int]:
