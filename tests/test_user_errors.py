@@ -129,3 +129,12 @@ def test_fleet_with_a_missing_file_exits_non_zero(tmp_path: Path) -> None:
     assert "ardusub_bluerov2_small.BIN: ok" in proc.stderr  # the good log was still replayed
     assert (tmp_path / "o" / "fleet.csv").exists() or any((tmp_path / "o").glob("fleet*"))
     print(errors[0])
+
+
+def test_replay_of_a_missing_log_is_one_line(tmp_path: Path) -> None:
+    """A single log that is not there: its one error line, nothing before it, exit status 1."""
+    missing = tmp_path / "not_there.tlog"
+    proc = _run("replay", str(missing), "--out", str(tmp_path / "o"), "--no-plots")
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.splitlines() == [f"mav-ahrs replay: {missing}: No such file or directory"], proc.stderr
+    assert proc.stdout == ""

@@ -130,11 +130,12 @@ def _fleet_progress(done: int, total: int, row: LogSummary) -> None:
     print(f"[{done}/{total}] {Path(row.log).name}: {status}", file=sys.stderr, flush=True)
 
 
-def _size_mb(path: str) -> str:
+def _size_mb(path: str) -> str | None:
+    """The file's size for the 'reading' line; None when it cannot be read (its one error line follows)."""
     try:
         return f"{os.path.getsize(path) / 1e6:.1f} MB"
     except OSError:
-        return "size unknown"
+        return None
 
 
 def _not_a_log_file(path: str) -> str | None:
@@ -210,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
         if not args.quiet:
             tty = sys.stderr.isatty()
             show = _progress(name, not args.no_plots) if tty else pipe_progress(name, not args.no_plots)
-            print(f"{name}: reading ({_size_mb(paths[0])})", file=sys.stderr, flush=True)
+            size = _size_mb(paths[0])
+            if size is not None:
+                print(f"{name}: reading ({size})", file=sys.stderr, flush=True)
         from mav_ahrs.replay.fleet import out_dirs
 
         rows = [replay_to_dir(paths[0], out_dirs(paths, args.out)[0], settings, show)]
