@@ -198,7 +198,6 @@ class EstimatorState:
     origin_lat_rad: float = 0.0
     origin_lon_rad: float = 0.0
     power_on_height_m: float = 0.0
-    baro_started: bool = False
     declination_rad: float = 0.0
     declination_known: bool = False
     # A site learned after start (set_site): latitude, longitude (deg), altitude (m), decimal year.
@@ -557,10 +556,11 @@ class Estimator:
         s = self._s
         p = self.params
         x = s.nominal
+        assert s.baro is not None
         yaw = 0.0
         if a.mean_baro_height_m is not None:
             x.height_m = a.mean_baro_height_m
-            s.baro_started = True
+            s.baro.started = True
         s.power_on_height_m = x.height_m
         s.origin_lat_rad, s.origin_lon_rad = x.latitude_rad, x.longitude_rad
         s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
@@ -583,7 +583,7 @@ class Estimator:
 
         cov = s.filt.covariance
         cov[:, :] = 0.0
-        _set_diag(cov, POS, [1.0, 1.0, p.baro_noise_m**2 if s.baro_started else 100.0])
+        _set_diag(cov, POS, [1.0, 1.0, p.baro_noise_m**2 if s.baro.started else 100.0])
         _set_diag(cov, VEL, [0.1**2 if a.stationary else 5.0**2] * 3)
         _set_diag(cov, ATT, [math.radians(20.0) ** 2, math.radians(20.0) ** 2, math.pi**2])
         bg_sigma = (
@@ -762,10 +762,11 @@ class Estimator:
             _, height = s.pending_baro
             s.pending_baro = None
             status = s.status["baro_height"]
-            status.active = p.enable_baro_aid
-            if not p.enable_baro_aid:
+            action = s.baro.action()
+            status.active = action != "disabled"
+            if action == "disabled":
                 reject(status, "disabled")
-            elif not s.baro_started:
+            elif action == "start":
                 # First baro after an unaided start: take its height rather than fuse a huge step.
                 x.height_m = height
                 s.power_on_height_m = height
@@ -773,7 +774,7 @@ class Estimator:
                 cov[POS_D, :] = 0.0
                 cov[:, POS_D] = 0.0
                 cov[POS_D, POS_D] = s.baro.noise_var
-                s.baro_started = True
+                s.baro.started = True
                 accept(status, t)
             else:
                 obs = baro_height.observe(x.height_m, height, s.baro.noise_var)
@@ -1001,7 +1002,8 @@ class Estimator:
         mag_status = s.status["mag_heading"]
         if s.last_mag_s is None or t - s.last_mag_s > 2.0:
             f |= _F.NO_MAG
-        if s.last_baro_s is None or t - s.last_baro_s > p.baro_timeout_s:
+        assert s.baro is not None
+        if not s.baro.within_timeout(t, s.last_baro_s):
             f |= _F.NO_BARO
         if not s.aligned:
             return HealthFlags(f | _F.ALIGNING)
@@ -1061,10 +1063,7 @@ class Estimator:
         if self.gnss_in_use():
             f |= _F.GNSS_AIDING
         baro_status = s.status["baro_height"]
-        if (
-            baro_status.time_last_fused_s is not None
-            and t - baro_status.time_last_fused_s <= p.baro_timeout_s
-        ):
+        if s.baro.within_timeout(t, baro_status.time_last_fused_s):
             f |= _F.ALTITUDE_VALID
         return HealthFlags(f)
 

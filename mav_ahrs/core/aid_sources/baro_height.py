@@ -30,7 +30,22 @@ def observe(height_nominal_m: float, baro_height_m: float, noise_var: float) -> 
 
 
 class BaroHeightControl:
+    """Start, fuse or refuse each sample, and whether the height is still baro-aided."""
+
     def __init__(self, params: EstimatorParams) -> None:
+        self.enabled = params.enable_baro_aid
         self.gate = GateRecovery(params.baro_gate_sigma, recovery_s=2.0)
         self.noise_var = params.baro_noise_m**2
         self.timeout_s = params.baro_timeout_s
+        self.started = False  # the vertical channel has been set from a baro height
+
+    def action(self) -> str:
+        """What to do with a new sample: ``disabled``, ``start`` (take its height) or ``fuse``."""
+        if not self.enabled:
+            return "disabled"
+        return "fuse" if self.started else "start"
+
+    def within_timeout(self, t_s: float, last_s: float | None) -> bool:
+        """A sample (received or fused) at ``last_s`` is recent enough at ``t_s`` for the height to count
+        as baro-aided."""
+        return last_s is not None and t_s - last_s <= self.timeout_s
