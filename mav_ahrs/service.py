@@ -272,6 +272,10 @@ class Service:
     async def run(self, stop: asyncio.Event | None = None) -> None:
         stop = stop or asyncio.Event()
         cfg = self.cfg
+        if cfg.mqtt.url is not None:  # a missing extra is the one start-up line, before any link opens
+            from mav_ahrs.extras import require
+
+            require("aiomqtt", "mqtt", "--mqtt (mqtt.url)")
         self.selftest.start()
         async with contextlib.AsyncExitStack() as stack:
             if cfg.faults.db is not None:
@@ -290,9 +294,6 @@ class Service:
             for text in cfg.outputs:
                 self._outputs.append(await stack.enter_async_context(open_link(text, 64)))
             if cfg.mqtt.url is not None:
-                from mav_ahrs.extras import require
-
-                require("aiomqtt", "mqtt", "--mqtt (mqtt.url)")
                 from mav_ahrs.io.mqtt import MqttPublisher
 
                 m = cfg.mqtt

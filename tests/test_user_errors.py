@@ -60,8 +60,11 @@ def _last_line(proc: subprocess.CompletedProcess[str], status: int, prefix: str)
 def test_mqtt_without_aiomqtt_names_the_extra(tmp_path: Path) -> None:
     env = _hidden(tmp_path, "aiomqtt")
     args = ("run", "--input", f"udpin:{HOST}:{free_udp_port()}", "--mqtt", f"mqtt://{HOST}:1/x", *QUIET)
-    line = _last_line(_run(*args, env=env), 1, "mav-ahrs: cannot start: ")
+    proc = _run(*args, env=env)
+    line = _last_line(proc, 1, "mav-ahrs: cannot start: ")
     assert "aiomqtt" in line and 'pip install "mav-ahrs[mqtt]"' in line, line
+    # checked before any link opens: nothing about links or the service coming up precedes it
+    assert not any(w in proc.stderr for w in ("udpin", "listening", "service up")), proc.stderr
     print(line)
 
 
