@@ -78,6 +78,10 @@ SAMPLE_CLOCKED: tuple[int | str, ...] = (
     MQTT_ALTITUDE,
 )
 WALL_CLOCKED = (MSG_SYS_STATUS, MSG_ESTIMATOR_STATUS)
+# A change of these pushes ESTIMATOR_STATUS and HEARTBEAT at once (Service._push_validity).
+_VALIDITY = HealthFlags.ATTITUDE_VALID | HealthFlags.HEADING_VALID | HealthFlags.ALTITUDE_VALID
+VALIDITY_PUSH_MIN_S = 0.2
+VALIDITY_LOSS_MIN_S = 0.02
 # Flag changes worth a STATUSTEXT (severity per MAV_SEVERITY).
 _NOTICES: tuple[tuple[HealthFlags, str, str, int], ...] = (
     (HealthFlags.ATTITUDE_VALID, "AHRS: attitude valid", "AHRS: attitude INVALID", 2),
@@ -125,6 +129,7 @@ class ServiceStats:
                 "tx_nonfinite_skipped",
                 "statustext",
                 "statustext_suppressed",
+                "validity_pushes",
                 "bit_events",
                 "faultlog_rows",
                 "faultlog_errors",
@@ -239,6 +244,8 @@ class Service:
         self._defaults = dict(self.intervals_s)
         self._clock = self.pipeline.clock = SampleClock(self.intervals_s, SAMPLE_CLOCKED)
         self._last_flags = HealthFlags.NONE
+        self._last_validity_push = -math.inf
+        self._validity_pending = self._validity_lost = False
         self._last_seq: dict[tuple[int, int], int] = {}
         self._started_wall = time.monotonic()
         # Built-in test: input checks per sample, the rest at faults.flush_hz; events -> STATUSTEXT + log.
@@ -559,6 +566,7 @@ class Service:
         if self.on_output is not None:
             self.on_output(out)
         self._notice(out)
+        self._push_validity(out)
 
     def _emit(self, msg_id: int | str, out: EstimatorOutput) -> None:
         if isinstance(msg_id, str):
@@ -634,12 +642,35 @@ class Service:
         self._last_flags = out.flags
         if not changed:
             return
+        if changed & _VALIDITY:
+            self._validity_pending = True
+            self._validity_lost |= bool(changed & _VALIDITY & ~out.flags)
+            self._push_validity(out)
         for flag, on_text, off_text, severity in _NOTICES:
             if not changed & flag:
                 continue
             text = on_text if out.flags & flag else off_text
             if text:
                 self.statustext(severity, text)
+
+    def _push_validity(self, out: EstimatorOutput) -> None:
+        """ESTIMATOR_STATUS and HEARTBEAT at once when a validity flag changed: a ground station must not
+        go on trusting a solution for up to a health interval after it became invalid. A loss goes out
+        at once (VALIDITY_LOSS_MIN_S apart at most), a gain after VALIDITY_PUSH_MIN_S; one held back
+        goes out at a later sample (``_validity_pending``), so a flapping flag cannot flood the link."""
+        if not self._validity_pending or self.encoder is None:
+            return
+        now = time.monotonic()
+        if now - self._last_validity_push < (
+            VALIDITY_LOSS_MIN_S if self._validity_lost else VALIDITY_PUSH_MIN_S
+        ):
+            return
+        self._validity_pending = self._validity_lost = False
+        self._last_validity_push = now
+        self.stats.counters["validity_pushes"] += 1
+        if self.intervals_s.get(MSG_ESTIMATOR_STATUS) is not None:
+            self._emit(MSG_ESTIMATOR_STATUS, out)
+        self._send(self._heartbeat_bytes(), "HEARTBEAT")
 
     def statustext(
         self, severity: int, text: str, bucket: str = "notice", min_interval_s: float | None = None

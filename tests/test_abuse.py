@@ -299,3 +299,52 @@ def test_param_request_list_is_not_reflected_to_its_sender(rig: Callable[..., Ri
     n_params = values[0].param_count
     assert n_params <= len(values) <= 2 * n_params  # answered on the output, and 20 requests != 20 lists
     assert r.counters()["counters"]["reply_rate_limited"] >= 10
+
+
+# ---------------------------------------------------------------------------- validity on the wire
+def test_a_lost_validity_is_on_the_wire_at_once_not_at_the_next_health_tick() -> None:
+    from conftest import CaptureLink
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from mav_ahrs.core.health import HealthFlags
+    from mav_ahrs.io.mavlink_out import ESTIMATOR_ATTITUDE
+    from sitl import simulate
+    from sitl.mavlink_out import encode_run
+
+    # GIVEN an in-process service (no health task runs: nothing sends ESTIMATOR_STATUS on the wall
+    # clock) fed the SITL's stream until its attitude is valid
+    run = simulate("static", seed=2, duration_s=40.0)
+    site = [f"estimator.{k}={v}" for k, v in (("latitude_deg", run.site.latitude_deg),
+                                               ("longitude_deg", run.site.longitude_deg))]  # fmt: skip
+    service = Service(load_config(None, ["system_id=1", *site]))
+    capture = CaptureLink()
+    service._outputs.append(capture)  # type: ignore[arg-type]
+    packets = iter(encode_run(run, heartbeat_hz=1.0))
+    for p in packets:
+        service.feed_bytes(p.data)
+        if p.t_s > 15.0 and service.estimator.output().flags & HealthFlags.ATTITUDE_VALID:
+            break
+    assert service.estimator.output().flags & HealthFlags.ATTITUDE_VALID
+    capture.messages.clear()
+    # WHEN the gyro goes to +-32767 mrad/s (inside a 2000 deg/s range) for 0.5 s
+    parser, sender = mavlink2.MAVLink(None), mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    sign, t_bad = 1, None
+    for p in packets:
+        data = p.data
+        for msg in parser.parse_buffer(p.data) or []:
+            if msg.get_type() == "RAW_IMU":
+                t_bad = p.t_s if t_bad is None else t_bad
+                sign = -sign
+                msg.xgyro, msg.ygyro, msg.zgyro = 32767 * sign, -32767 * sign, 32767 * sign
+                data = msg.pack(sender)
+        service.feed_bytes(data)
+        if t_bad is not None and p.t_s > t_bad + 0.5:
+            break
+    # THEN the attitude is invalid, and an ESTIMATOR_STATUS without the attitude bit and a HEARTBEAT
+    # that is no longer ACTIVE went out with it, within the attack, without any health tick
+    assert not service.estimator.output().flags & HealthFlags.ATTITUDE_VALID
+    status = capture.of_type("ESTIMATOR_STATUS")
+    assert status and not status[-1].flags & ESTIMATOR_ATTITUDE, [s.flags for s in status]
+    beats = capture.of_type("HEARTBEAT")
+    assert beats and beats[-1].system_status != mavlink2.MAV_STATE_ACTIVE
+    assert service.stats.counters["validity_pushes"] >= 1
