@@ -118,3 +118,44 @@ def test_the_default_backend_is_numpy_and_numba_is_not_even_imported() -> None:
     env = {k: v for k, v in os.environ.items() if k != "MAV_AHRS_KERNELS"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=ROOT)
     assert out.stdout.split() == ["numpy", "False"], out.stderr
+
+
+REAL_ULG = ROOT.parent / "shared" / "data" / "real" / "px4_auav_x21_sample.ulg"
+
+
+@pytest.mark.skipif(not REAL_ULG.exists(), reason="../shared/data/real not beside the checkout")
+def test_replay_fast_on_a_short_log_keeps_numpy_and_never_imports_numba() -> None:
+    # GIVEN a real 4 MB log (~16 k IMU samples), replayed as `mav-ahrs replay --fast` asks (auto)
+    code = (
+        "import sys; from pathlib import Path; from mav_ahrs.replay.engine import ReplayOptions, replay_log; "
+        "from mav_ahrs.core import kernels; "
+        f"r = replay_log(Path({str(REAL_ULG)!r}), ReplayOptions(kernels='auto', background=False)); "
+        "print([n for n in r.notes if n.startswith('kernels:')], kernels.load(), 'numba' in sys.modules)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MAV_AHRS_KERNELS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=ROOT)
+    # THEN the numpy kernels ran, the note says why, and numba (0.5 s, 120 MB) was never loaded
+    line = out.stdout.strip().splitlines()[-1]
+    assert "too few for the compiled kernels" in line, out.stdout + out.stderr
+    assert line.endswith("numpy False"), line
+
+
+def test_auto_picks_numba_on_a_long_log_and_the_estimate_extrapolates_the_survey() -> None:
+    from mav_ahrs.replay.engine import FAST_MIN_IMU_SAMPLES, Survey, _auto_kernels, estimated_imu_samples
+
+    sv = Survey()
+    sv.imu_times["IMU[0]"] = [0.005 * k for k in range(12_000)]  # the survey's minute at 200 Hz
+    sv.bytes_read = 1_000_000
+    assert estimated_imu_samples(sv, 30_000_000) == 360_000
+    assert estimated_imu_samples(sv, 500_000) == 12_000  # a survey never reads more than the file
+    before = kernels.load()
+    try:
+        note = _auto_kernels(sv, 30_000_000)
+        if kernels.numba_installed():
+            assert note.startswith("kernels: numba") and kernels.load() == "numba"
+        else:
+            assert "not installed" in note and kernels.load() == "numpy"
+        assert 360_000 >= FAST_MIN_IMU_SAMPLES
+        assert _auto_kernels(sv, 1_000_000).startswith("kernels: numpy") and kernels.load() == "numpy"
+    finally:
+        kernels.select(before)

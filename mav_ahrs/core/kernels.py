@@ -185,6 +185,26 @@ def load() -> str:
     return _BACKEND
 
 
+def select(backend: str) -> str:
+    """Use ``backend`` ("numpy" or "numba") from now on in this process, whatever :func:`load` chose:
+    a replay passes its choice explicitly. ImportError if numba is asked for and not installed."""
+    global _KERNELS, _BACKEND
+    if backend not in ("numba", "numpy"):
+        raise ValueError(f"kernels {backend!r}: expected numba or numpy")
+    chosen = compiled() if backend == "numba" else None
+    if backend == "numba" and chosen is None:
+        raise ImportError('the numba kernels need numba: pip install "mav-ahrs[fast]"')
+    _KERNELS, _BACKEND = chosen, backend
+    return backend
+
+
+def numba_installed() -> bool:
+    """Whether numba can be imported, without importing it (it costs ~0.5 s and 120 MB)."""
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
+
+
 _COMPILED: list[Kernels | None] = []
 
 

@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.add_argument(
         "--fast", action="store_true",
-        help="compiled filter kernels (numba, pip install mav-ahrs[fast]): MAV_AHRS_KERNELS=numba",
+        help="compiled filter kernels (numba, pip install mav-ahrs[fast]) on logs long enough to pay back "
+        "their load time (MAV_AHRS_KERNELS=numba without --fast: always)",
     )  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="replay N logs at once on local processes")
     p.add_argument(
@@ -181,8 +182,6 @@ def main(argv: list[str] | None = None) -> int:
         except MissingExtra as exc:
             print(f"mav-ahrs replay: {exc}", file=sys.stderr)
             return EXIT_ERROR
-    if args.fast:  # before any Estimator exists; local --jobs workers inherit it
-        os.environ["MAV_AHRS_KERNELS"] = "numba"
     from mav_ahrs.replay.compare import parse_compare
 
     try:
@@ -193,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(
         rate_hz=args.rate, min_imu_rate_hz=args.min_imu_rate, imu=args.imu, mag=args.mag, baro=args.baro,
         window_s=args.window, overrides=tuple(args.set), plots=not args.no_plots, tlog_out=args.tlog_out,
-        calibration=args.calibration, compare=compare,
+        calibration=args.calibration, compare=compare, kernels="auto" if args.fast else None,
     )  # fmt: skip
     if args.realtime:
         from mav_ahrs.replay.realtime import rebroadcast

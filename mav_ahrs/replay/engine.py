@@ -90,6 +90,10 @@ class ReplayOptions:
     are two cores, no per-message hook, and this is not a daemonic worker (a fleet's)."""
     compare: tuple[str, ...] = ()
     """Open filters run on the same samples beside ours (mav_ahrs.replay.compare): "vqf", "fusion"."""
+    kernels: str | None = None
+    """The filter's kernels: "numpy" (the reference), "numba" (compiled, the ``fast`` extra), "auto"
+    (numba when the log is long enough to pay back their load time, FAST_MIN_IMU_SAMPLES, and numba
+    is installed; else numpy), or None: as this process already chose (mav_ahrs.core.kernels.load)."""
 
 
 # ---------------------------------------------------------------------------- results
@@ -223,6 +227,8 @@ class Survey:
     notes: list[str] = field(default_factory=list)
     kept_at: array[int] = field(default_factory=lambda: array("q"))
     """With ``keep``: the source's byte position after each kept item (the replay's progress)."""
+    bytes_read: int = 0
+    """The source's byte position where the survey stopped."""
 
 
 def survey(
@@ -266,7 +272,35 @@ def survey(
             break
         if bytes_consumed() > max_bytes:
             break
+    sv.bytes_read = bytes_consumed()
     return sv
+
+
+FAST_MIN_IMU_SAMPLES = 200_000
+"""``kernels="auto"``: below this many IMU samples (estimated from the survey) the compiled kernels'
+load time (~0.5 s with the cache warm, numba's 120-150 MB) is not paid back by their ~5 us per sample
+(measured with scripts/bench_replay.py: slower on the 12-16 k-sample real logs, faster on 360 k)."""
+
+
+def estimated_imu_samples(sv: Survey, file_bytes: int) -> int:
+    """The log's IMU samples, extrapolated from the survey's share of the file."""
+    n = max((len(t) for t in sv.imu_times.values()), default=0)
+    if sv.bytes_read <= 0:
+        return n
+    return int(n * max(file_bytes, sv.bytes_read) / sv.bytes_read)
+
+
+def _auto_kernels(sv: Survey, file_bytes: int) -> str:
+    """Choose and select the kernels for ``kernels="auto"``; the note says which and why."""
+    n = estimated_imu_samples(sv, file_bytes)
+    if n < FAST_MIN_IMU_SAMPLES:
+        kernels.select("numpy")
+        return f"kernels: numpy (about {n} IMU samples: too few for the compiled kernels to pay back)"
+    if not kernels.numba_installed():
+        kernels.select("numpy")
+        return 'kernels: numpy (numba is not installed: pip install "mav-ahrs[fast]")'
+    kernels.select("numba")
+    return f"kernels: numba (about {n} IMU samples)"
 
 
 def _pick(label: str | None, available: Iterable[str], what: str) -> str | None:
@@ -482,7 +516,10 @@ def replay_log(
         use_background = tap is None and on_message is None and background.available()
     # Started before the survey so that the child decodes while this process surveys.
     replay_source = background.BackgroundSource(path, fmt, ingest_cfg) if use_background else None
-    kernels.load()  # compiled kernels load (numba: ~0.5 s) while the child decodes the survey's minute
+    if opts.kernels in ("numpy", "numba"):
+        kernels.select(opts.kernels)  # compiled kernels load (numba: ~0.5 s) while the child decodes
+    elif opts.kernels is None:
+        kernels.load()
     try:
         result = _replay(path, fmt, opts, tap, on_output, on_message, ingest_cfg, tlog_unix, replay_source)
         if tlog_survey is not None:
@@ -789,6 +826,8 @@ def _replay(
             raise ValueError(str(exc)) from exc
         notes.append(f"calibration {opts.calibration} applied to the samples (as the live service does)")
     source, stream, kept, sv = _open(path, fmt, on_message, ingest_cfg, replay_source)
+    if opts.kernels == "auto":
+        notes.append(_auto_kernels(sv, path.stat().st_size))
     setup = _setup(path, fmt, opts, sv, tlog_unix)
     run = _Pass(setup, opts, cal, on_output)
     items = itertools.chain(kept, stream)

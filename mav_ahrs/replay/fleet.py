@@ -58,12 +58,15 @@ class Settings:
     """Decode in a second process (ReplayOptions.background); a fleet's parallel jobs set it False."""
     compare: tuple[str, ...] = ()
     """Open filters beside ours on the same samples (ReplayOptions.compare): vqf, fusion."""
+    kernels: str | None = None
+    """ReplayOptions.kernels: "auto" for ``--fast``."""
 
     def options(self, progress: Callable[[float], None] | None = None) -> ReplayOptions:
         return ReplayOptions(
             rate_hz=self.rate_hz, min_imu_rate_hz=self.min_imu_rate_hz, imu=self.imu, mag=self.mag,
             baro=self.baro, window_s=self.window_s, overrides=self.overrides, progress=progress,
             calibration=self.calibration, background=self.background, compare=self.compare,
+            kernels=self.kernels,
         )  # fmt: skip
 
     @property
