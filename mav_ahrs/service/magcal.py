@@ -1,7 +1,7 @@
 """The service's side of the MAVLink compass calibration (docs/calibration.md, "Over MAVLink").
 
-:class:`MagCalLink` is a piece of :class:`mav_ahrs.service.Service` kept in its own file: it answers
-MAV_CMD_DO_START_MAG_CAL / DO_ACCEPT_MAG_CAL / DO_CANCEL_MAG_CAL (after the service's lockout and
+:class:`MagCalLink` is a part of the service, handed its ports (:class:`MagCalPorts`): it answers
+MAV_CMD_DO_START_MAG_CAL / DO_ACCEPT_MAG_CAL / DO_CANCEL_MAG_CAL (after the commands' lockout and
 signature check), feeds the raw compass samples to a pure
 :class:`mav_ahrs.calibration.magcal_session.MagCalSession`, sends MAG_CAL_PROGRESS while it runs and
 MAG_CAL_REPORT when it ends (repeated at 1 Hz until accepted or cancelled, for a while), and on
@@ -18,13 +18,14 @@ import datetime as _dt
 import logging
 import math
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs import mavparams
-from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.magcal_session import (
     MagCalOptions,
     MagCalResult,
@@ -34,7 +35,10 @@ from mav_ahrs.calibration.magcal_session import (
     mag_record,
 )
 from mav_ahrs.calibration.store import CalibrationRecord, save_calibration
+from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.io.mavlink_out import OutputEncoder
 from mav_ahrs.io.samples import MagSample
+from mav_ahrs.service.power_on import CalibrationSlot
 
 log = logging.getLogger("mav_ahrs.magcal")
 
@@ -57,9 +61,27 @@ COUNTERS = (
 )
 
 
+@dataclass(frozen=True)
+class MagCalPorts:
+    """What the compass calibration is handed: the store's place and the calibration slot it writes,
+    ``apply`` to put a record in use at once, the mode's write permission, and the ways out."""
+
+    calibration_file: str | None
+    sensor_id: str | None
+    slot: CalibrationSlot
+    params: Callable[[], EstimatorParams]
+    apply: Callable[[CalibrationRecord], None]
+    writes_allowed: Callable[[], bool]
+    encoder: Callable[[], OutputEncoder | None]
+    send: Callable[[bytes, str], None]
+    text: Callable[[int, str, str], bool]  # (severity, text, rate-limit bucket)
+    occurrence: Callable[[str, dict[str, Any]], None]
+    counters: dict[str, int]
+
+
 class MagCalLink:
-    def __init__(self, service: Any) -> None:
-        self.svc = service
+    def __init__(self, ports: MagCalPorts) -> None:
+        self.ports = ports
         self.session: MagCalSession | None = None
         self.saved = False  # the current session's fit is in the store
         self._reports_sent = 0
@@ -70,7 +92,7 @@ class MagCalLink:
 
     # ------------------------------------------------------------------ samples
     def raw_sample(self, sample: MagSample) -> None:
-        """Every raw compass sample, before any calibration correction (the service's push_sample top)."""
+        """Every raw compass sample, before any calibration correction (the pipeline's raw tap)."""
         s = self.session
         if s is None or not s.status.running:
             return
@@ -103,7 +125,7 @@ class MagCalLink:
             return int(mavlink2.MAV_RESULT_FAILED)
         if self.session is not None and self.session.status.running:
             return int(mavlink2.MAV_RESULT_ACCEPTED)  # as ArduPilot: a running calibration goes on
-        p = self.svc.active_estimator_params
+        p = self.ports.params()
         field = field_strength_for(
             p.mag_field_gauss, p.latitude_deg, p.longitude_deg, p.altitude_m, p.decimal_year
         )
@@ -115,14 +137,14 @@ class MagCalLink:
         self._attempt_seen = 1
         self._last_raw_wall = time.monotonic()
         self._next_progress = 0.0
-        self.svc.stats.counters["magcal_started"] += 1
+        self.ports.counters["magcal_started"] += 1
         log.info("compass calibration started: field %s G, %s", field, options)
         self._text(SEV_INFO, f"Mag({COMPASS_ID}) cal started")
         self.send_progress()
         return int(mavlink2.MAV_RESULT_ACCEPTED)
 
     def _accept(self, mask: int) -> int:
-        c = self.svc.stats.counters
+        c = self.ports.counters
         s = self.session
         result = s.result if s is not None else None
         if (
@@ -147,7 +169,7 @@ class MagCalLink:
         if self.session is not None:
             self.session.cancel()
             self.session = None
-            self.svc.stats.counters["magcal_cancelled"] += 1
+            self.ports.counters["magcal_cancelled"] += 1
             self._text(SEV_INFO, f"Mag({COMPASS_ID}) cal cancelled")
         return int(mavlink2.MAV_RESULT_ACCEPTED)
 
@@ -164,7 +186,7 @@ class MagCalLink:
         result = s.result
         assert result is not None
         if result.status is MagCalStatus.SUCCESS:
-            self.svc.stats.counters["magcal_success"] += 1
+            self.ports.counters["magcal_success"] += 1
             self._text(SEV_INFO, result.text(COMPASS_ID))
             log.info("compass calibration succeeded:\n%s", result.report.text() if result.report else "")
             if s.options.autosave:
@@ -175,8 +197,8 @@ class MagCalLink:
         self.send_report()
 
     def _failed(self, result: MagCalResult, retrying: bool) -> None:
-        self.svc.stats.counters["magcal_failed"] += 1
-        self.svc._lockout_event(
+        self.ports.counters["magcal_failed"] += 1
+        self.ports.occurrence(
             "magcal_failed",
             {"status": result.status.name, "attempt": result.attempt, "reasons": list(result.reasons[:4])},
         )
@@ -187,19 +209,18 @@ class MagCalLink:
 
     def _save(self, result: MagCalResult) -> bool:
         """The fit into the calibration store (atomically) and into use. False (texted) if it cannot be."""
-        svc = self.svc
-        cfg = svc.cfg
-        if cfg.calibration_file is None:
+        ports, slot = self.ports, self.ports.slot
+        if ports.calibration_file is None:
             self._text(SEV_WARNING, f"Mag({COMPASS_ID}) not saved: no calibration_file configured")
             return False
-        err = svc.calibration_error
+        err = slot.error
         if err is not None and err.reason != "missing":  # never overwrite it (corrupt, another sensor's)
             return self._save_failed(f"calibration file refused ({err.reason})", str(err))
-        path = Path(cfg.calibration_file)
+        path = Path(ports.calibration_file)
         # The store's newest content: pending CAL_* parameter writes stay in it (and stay pending).
-        pending: CalibrationRecord | None = svc.pending_calibration
-        base: CalibrationRecord | None = pending or svc.calibration
-        sensor_id = base.sensor_id if base is not None else (cfg.sensor_id or mavparams.DEFAULT_SENSOR_ID)
+        pending: CalibrationRecord | None = slot.pending
+        base: CalibrationRecord | None = pending or slot.record
+        sensor_id = base.sensor_id if base is not None else (ports.sensor_id or mavparams.DEFAULT_SENSOR_ID)
         date = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         record = mag_record(base, result, sensor_id, date)
         try:
@@ -207,13 +228,12 @@ class MagCalLink:
         except OSError as e:
             return self._save_failed(f"save failed: {e.strerror or e}", str(e))
         # In effect at once: the record in use gets the new mag section (and nothing pending).
-        in_use = record if pending is None else mag_record(svc.calibration, result, sensor_id, date)
+        in_use = record if pending is None else mag_record(slot.record, result, sensor_id, date)
         if pending is not None:
-            svc.pending_calibration = record
-        svc.calibration = in_use
-        svc.corrector = Corrector.from_record(in_use)
-        svc.estimator.reset_mag_bias()  # its hard-iron states learned the old, uncorrected input
-        svc.calibration_error = None
+            slot.pending = record
+        slot.record = in_use
+        ports.apply(in_use)  # the correction, and the hard-iron states reset (they learned the old input)
+        slot.error = None
         self.saved = True
         self._reports_sent = 0
         log.info("compass calibration saved to %s", path)
@@ -221,18 +241,18 @@ class MagCalLink:
         return True
 
     def _save_failed(self, short: str, detail: str) -> bool:
-        self.svc.stats.counters["magcal_save_errors"] += 1
-        self.svc._lockout_event("magcal_save_failed", {"error": detail})
+        self.ports.counters["magcal_save_errors"] += 1
+        self.ports.occurrence("magcal_save_failed", {"error": detail})
         self._text(SEV_ERROR, f"Mag({COMPASS_ID}) not saved: {short}")
         log.error("compass calibration not saved: %s", detail)
         return False
 
     # ------------------------------------------------------------------ messages
     def _text(self, severity: int, text: str) -> None:
-        self.svc.statustext(severity, text[:50], bucket=f"magcal:{text}")
+        self.ports.text(severity, text[:50], f"magcal:{text}")
 
     def send_progress(self) -> None:
-        enc, s = self.svc.encoder, self.session
+        enc, s = self.ports.encoder(), self.session
         if enc is None or s is None:
             return
         p = s.progress()
@@ -245,16 +265,16 @@ class MagCalLink:
             p.completion_mask,
             p.direction,
         )
-        self.svc._send(data, "MAG_CAL_PROGRESS")
+        self.ports.send(data, "MAG_CAL_PROGRESS")
 
     def send_report(self) -> None:
-        enc, s = self.svc.encoder, self.session
+        enc, s = self.ports.encoder(), self.session
         if enc is None or s is None or s.result is None or s.status.running:
             return
         r = s.result
         data = enc.mag_cal_report(COMPASS_ID, 1 << COMPASS_ID, int(r.status), self.saved, r.report_fields())
         self._reports_sent += 1
-        self.svc._send(data, "MAG_CAL_REPORT")
+        self.ports.send(data, "MAG_CAL_REPORT")
 
     def tick(self, now: float) -> None:
         """Progress while running, the report once ended; the no-data and factory-mode checks."""
@@ -262,7 +282,7 @@ class MagCalLink:
         if s is None:
             return
         if s.status.running:
-            if not self.svc.modes.writes_allowed:
+            if not self.ports.writes_allowed():
                 s.fail("cal stopped: factory mode left")
                 self._after_change()
             elif now - self._last_raw_wall > NO_DATA_S:
