@@ -20,6 +20,7 @@ import numpy as np
 from mav_ahrs.core import baro as baro_model
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core import kernels
+from mav_ahrs.core import mag_learner as mag_fit
 from mav_ahrs.core.aid_sources import baro_height, drag, gnss, gravity, horizontal_constraint, mag_heading
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
 from mav_ahrs.core.error_model import error_dynamics, process_noise_diagonal, transition_matrix
@@ -120,6 +121,12 @@ _COUNTER_NAMES = (
     "gnss_overwritten",
     "filter_steps",
     "covariance_resets",
+    "mag_hard_iron_suspect",
+    "mag_learner_fits",
+    "mag_learner_accepted",
+    "mag_learner_handoffs",
+    "mag_learner_yaw_resets",
+    "mag_learner_fused",
 )
 
 
@@ -207,6 +214,10 @@ class EstimatorState:
     baro: baro_height.BaroHeightControl | None = None
     gnss: gnss.GnssControl | None = None
     drag: drag.DragControl | None = None
+    mag_learner: mag_fit.MagLearner | None = None
+    # The WMM's field strength (gauss) and inclination (rad) at the site, the learner's priors.
+    wmm_field: tuple[float, float] | None = None
+    hard_iron_suspect_checked: bool = False
     status: dict[str, AidStatus] = field(default_factory=lambda: {n: AidStatus(n) for n in AID_NAMES})
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNTER_NAMES, 0))
     last_bad_input_s: float = -math.inf
@@ -245,6 +256,19 @@ class Estimator:
         s.drag = drag.DragControl(p)
         s.drag.detected = self._vehicle_model_detected
         s.drag.armed = self._armed
+        s.mag_learner = mag_fit.MagLearner(
+            mag_fit.MagFitConfig(
+                soft_iron=p.enable_mag_learner_soft_iron,
+                soft_iron_vertical=False,
+                field_prior_sigma=p.mag_learner_field_prior_fraction,
+                max_sigma_gauss=p.mag_learner_max_sigma_gauss,
+                max_rms_gauss=p.mag_learner_max_rms_gauss,
+                min_heading_sectors=p.mag_learner_min_heading_sectors,
+            ),
+            p.mag_learner_sample_interval_s,
+            p.mag_learner_window_s,
+            p.mag_learner_fit_interval_s,
+        )
         s.nominal.latitude_rad = self.coeffs.latitude_rad
         s.nominal.longitude_rad = math.radians(p.longitude_deg) if p.longitude_deg is not None else 0.0
         s.nominal.height_m = p.altitude_m if p.altitude_m is not None else 0.0
@@ -258,6 +282,7 @@ class Estimator:
             )
             if not s.declination_known:
                 s.declination_rad, s.declination_known = math.radians(field_model.declination_deg), True
+            s.wmm_field = (field_model.total_nt * 1e-5, math.radians(field_model.inclination_deg))
         norm = p.mag_field_gauss
         incl = math.radians(p.mag_inclination_deg) if p.mag_inclination_deg is not None else None
         if field_model is not None:
@@ -290,6 +315,9 @@ class Estimator:
 
     def set_armed(self, armed: bool) -> None:
         """The autopilot's arming state: the drag aid needs thrust along body z."""
+        if self._armed is not None and armed != self._armed and self._s.mag_learner is not None:
+            # Motor current changes the compass offset (interference): a new window for the learner.
+            self._s.mag_learner.clear()
         self._armed = armed
         assert self._s.drag is not None
         self._s.drag.armed = armed
@@ -307,6 +335,13 @@ class Estimator:
         """
         s = self._s
         s.nominal.mag_bias_gauss = (0.0, 0.0, 0.0)
+        if s.mag_learner is not None:  # its samples and fit were of the old input
+            s.mag_learner = mag_fit.MagLearner(
+                s.mag_learner.config,
+                s.mag_learner.sample_interval_s,
+                s.mag_learner.capacity * s.mag_learner.sample_interval_s,
+                s.mag_learner.fit_interval_s,
+            )
         cov = s.filt.covariance
         cov[MAG_BIAS, :] = 0.0
         cov[:, MAG_BIAS] = 0.0
@@ -342,6 +377,7 @@ class Estimator:
         self.params, self.coeffs = p, Coefficients.from_params(p)
         s = self._s
         s.learned_site = (float(latitude_deg), float(longitude_deg), float(altitude_m), float(decimal_year))
+        s.wmm_field = (fm.total_nt * 1e-5, math.radians(fm.inclination_deg))
         x = s.nominal
         lat, lon = math.radians(float(latitude_deg)), math.radians(float(longitude_deg))
         if s.aligned:
@@ -360,17 +396,24 @@ class Estimator:
         turn = math.remainder(decl - s.declination_rad, 2.0 * math.pi)
         s.declination_rad, s.declination_known = decl, True
         if s.aligned and turn != 0.0:
-            x.quat_wxyz = quat_normalize(quat_multiply(quat_from_rotvec(0.0, 0.0, turn), x.quat_wxyz))
-            c, sn = math.cos(turn), math.sin(turn)
-            rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-            v = rz @ np.asarray(x.velocity_ned_m_s)
-            x.velocity_ned_m_s = (float(v[0]), float(v[1]), float(v[2]))
-            t = np.eye(ERROR_STATE_SIZE)
-            for block in (POS, VEL, ATT):
-                t[block, block] = rz
-            cov = t @ s.filt.covariance @ t.T
-            s.filt.covariance = 0.5 * (cov + cov.T)
-            s.sigma_cache = None
+            self._turn_heading(turn)
+
+    def _turn_heading(self, turn: float) -> None:
+        """Turn the attitude about the down axis by ``turn`` (rad); roll and pitch do not move, the
+        NED velocity and the NED blocks of P (position, velocity, attitude) turn with it."""
+        s = self._s
+        x = s.nominal
+        x.quat_wxyz = quat_normalize(quat_multiply(quat_from_rotvec(0.0, 0.0, turn), x.quat_wxyz))
+        c, sn = math.cos(turn), math.sin(turn)
+        rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+        v = rz @ np.asarray(x.velocity_ned_m_s)
+        x.velocity_ned_m_s = (float(v[0]), float(v[1]), float(v[2]))
+        t = np.eye(ERROR_STATE_SIZE)
+        for block in (POS, VEL, ATT):
+            t[block, block] = rz
+        cov = t @ s.filt.covariance @ t.T
+        s.filt.covariance = 0.5 * (cov + cov.T)
+        s.sigma_cache = None
 
     def reset(self) -> None:
         site = self._s.learned_site  # the site stays learned (it is in params too)
@@ -721,23 +764,45 @@ class Estimator:
             s.last_mag_fused_input_s = t_mag
             status = s.status["mag_heading"]
             status.active = p.enable_mag_aid
-            corrected_m = _sub(m, x.mag_bias_gauss)
-            _, pitch, _ = quat_to_euler(x.quat_wxyz)
             # P as fused so far in this step, not cached: the cache is keyed on the step, and the
             # fusions below change P again (a cached value would be the output's stale sigma).
             sig_roll, sig_pitch, _ = self._attitude_sigmas()
             tilt_trusted = max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad
+            learner = s.mag_learner if p.enable_mag_learner else None
+            if learner is not None and tilt_trusted and learner.due(t):
+                self._run_mag_learner(t, m)
+            soft = learner.soft_iron if learner is not None and learner.accepted else None
+            suspect = (
+                soft is None and learner is not None and s.wmm_field is not None and self._hard_iron_suspect()
+            )
+            corrected_m = _sub(m, x.mag_bias_gauss)
+            if soft is not None:
+                cm = soft @ np.asarray(corrected_m)
+                corrected_m = (float(cm[0]), float(cm[1]), float(cm[2]))
+            _, pitch, _ = quat_to_euler(x.quat_wxyz)
             reason = (
                 s.mag.precheck(x.quat_wxyz, corrected_m, pitch, t_mag, tilt_trusted)
                 if p.enable_mag_aid
                 else "disabled"
             )
+            if suspect and not reason:
+                reason = "hard iron unknown (field strength off the WMM)"
+            # The learner takes the samples the compass check passes (a disturbance is not the
+            # installation's iron); before its first fit every sample, and its residual test guards.
+            if learner is not None and tilt_trusted and (not learner.accepted or reason in ("", "disabled")):
+                _, _, yaw_now = quat_to_euler(x.quat_wxyz)
+                learner.add(t_mag, m, quat_rotate(_conj(x.quat_wxyz), (0.0, 0.0, 1.0)), yaw_now)
             if reason:
                 reject(status, reason)
             else:
                 noise = correlated_noise_variance(
                     p.mag_heading_noise_rad, p.mag_error_correlation_s, mag_interval
                 )
+                fit_noise = learner.heading_noise_var if learner is not None and soft is not None else 0.0
+                # The learned correction leaves the fit's residual unexplained: part of the noise.
+                noise += correlated_noise_variance(
+                    math.sqrt(fit_noise), p.mag_error_correlation_s, mag_interval
+                ) if fit_noise > 0.0 else 0.0
                 lag_s = s.mag.delay.lag_s
                 obs = mag_heading.observe(
                     x.quat_wxyz,
@@ -748,6 +813,7 @@ class Estimator:
                     s.mag.noise_var,
                     yaw_rate_rad_s=yaw_rate,
                     age_s=max(0.0, t - t_mag) + lag_s,
+                    soft_iron=soft,
                 )
                 if gnss_in_use:  # else tilt errors in turns would pass for compass lag
                     s.mag.learn_delay(t, float(obs.residual[0]), yaw_rate, lag_s)
@@ -789,6 +855,119 @@ class Estimator:
             self._horizontal_constraint(t, drag_on)
         self._track_motion(t, velocity_aided)
         self._check_covariance(t)
+
+    def _hard_iron_suspect(self) -> bool:
+        """Before any accepted fit: a field reference that the data have moved far off the WMM's
+        strength (mag_hard_iron_suspect_fraction) means an uncompensated hard iron of at least the
+        difference (a passing disturbance does not move the reference). The hard-iron sigma grows
+        to that difference and the yaw sigma to the heading error it can cause, and the heading is
+        not fused until the learner has a fit."""
+        s = self._s
+        assert s.wmm_field is not None and s.mag is not None
+        wmm_norm, wmm_incl = s.wmm_field
+        ref = s.mag.reference_norm_gauss
+        if ref is None:
+            return False
+        off = abs(ref - wmm_norm)
+        if off <= self.params.mag_hard_iron_suspect_fraction * wmm_norm:
+            return False
+        if not s.hard_iron_suspect_checked:
+            s.hard_iron_suspect_checked = True
+            s.counters["mag_hard_iron_suspect"] += 1
+            cov = s.filt.covariance
+            for i in range(MAG_BIAS.start, MAG_BIAS.stop):
+                cov[i, :] = 0.0
+                cov[:, i] = 0.0
+                cov[i, i] = off * off
+            horizontal = wmm_norm * math.cos(wmm_incl)
+            turn = math.asin(min(1.0, off / max(horizontal, 1e-6)))
+            a = ATT.start + 2
+            cov[a, a] = max(cov[a, a], turn * turn)
+            s.sigma_cache = None
+        return True
+
+    def _run_mag_learner(self, t: float, m: Vec3) -> None:
+        """Fit the learner's window and give an accepted fit to the filter (mav_ahrs.core.mag_learner).
+
+        * The filter's hard iron agrees with the fit (Mahalanobis distance^2 <= 25 over both
+          covariances) and the fit knows it better (half the variance or less): the fit is fused
+          as a measurement of the MAG_BIAS states (independent of the heading, so with its own
+          covariance), which keeps their correlations with the yaw.
+        * It disagrees, or the soft iron changed: the filter's hard iron was wrong (never learned, or
+          learned through a wrong heading). The fit replaces it with its covariance and no
+          correlations, and a yaw more than 3 sigma off the heading the compass now gives is reset
+          to it (as EKF3's yaw reset does; the velocity turns with it, so that the vehicle-model aids
+          do not pull the old yaw back). The field reference becomes the fit's strength and dip.
+        """
+        s = self._s
+        x = s.nominal
+        learner = s.mag_learner
+        assert learner is not None and s.mag is not None
+        prior_f, prior_incl = s.wmm_field if s.wmm_field is not None else (None, None)
+        had_fit = learner.accepted > 0
+        old_b = np.asarray(x.mag_bias_gauss)
+        f = learner.run(t, prior_f, prior_incl, old_b if had_fit else None)
+        s.counters["mag_learner_fits"] += 1
+        if not f.accepted:
+            return
+        s.counters["mag_learner_accepted"] += 1
+        cov = s.filt.covariance
+        new_b = f.hard_iron_gauss
+        new_soft = f.significant_soft_iron(learner.soft_iron)
+        cov_b = f.hard_iron_cov + np.eye(3) * 1e-8
+        diff = new_b - old_b
+        held = cov[MAG_BIAS, MAG_BIAS]
+        try:
+            d2 = float(diff @ np.linalg.solve(held + cov_b, diff))
+        except np.linalg.LinAlgError:
+            d2 = math.inf
+        soft_change = float(np.max(np.abs(new_soft - learner.soft_iron)))
+        horizontal = math.sqrt(max(f.field_gauss**2 - f.vertical_gauss**2, 1e-6))
+        excess = max(0.0, f.rms_gauss**2 - learner.config.noise_gauss**2)
+        if d2 <= 25.0 and soft_change <= 0.02:
+            if float(np.trace(held)) <= 2.0 * float(np.trace(cov_b)):
+                return  # the filter knows it as well already
+            # Decorrelated: R must be diagonal (cov_b = V diag(w) V^T, measure V^T b).
+            w, vecs = np.linalg.eigh(cov_b)
+            h = np.zeros((3, ERROR_STATE_SIZE))
+            h[:, MAG_BIAS] = vecs.T
+            obs = Observation(residual=vecs.T @ diff, jacobian=h, noise_variance=np.maximum(w, 1e-10))
+            sm, _, _ = gate(obs, cov, 1.0)
+            self._inject(joseph_update(cov, obs, sm))
+            learner.heading_noise_var = excess / horizontal**2
+            s.sigma_cache = None
+            s.counters["mag_learner_fused"] += 1
+            return
+        x.mag_bias_gauss = (float(new_b[0]), float(new_b[1]), float(new_b[2]))
+        learner.soft_iron = new_soft
+        learner.heading_noise_var = excess / horizontal**2
+        cov[MAG_BIAS, :] = 0.0
+        cov[:, MAG_BIAS] = 0.0
+        cov[MAG_BIAS, MAG_BIAS] = cov_b
+        roll, pitch, yaw = quat_to_euler(x.quat_wxyz)
+        heading = mag_heading.tilt_compensated_heading(
+            tuple(new_soft @ (np.asarray(m) - new_b)), roll, pitch
+        ) + s.declination_rad
+        turn = math.remainder(heading - yaw, 2.0 * math.pi)
+        sig_b = math.sqrt(max(float(cov_b[0, 0]), float(cov_b[1, 1])))
+        heading_var = (sig_b / horizontal) ** 2 + self.params.mag_heading_noise_rad**2
+        a = ATT.start + 2
+        if turn * turn > 9.0 * (float(cov[a, a]) + heading_var):
+            self._turn_heading(turn)
+            cov = s.filt.covariance
+            cov[a, :] = 0.0
+            cov[:, a] = 0.0
+            cov[a, a] = heading_var
+            s.counters["mag_learner_yaw_resets"] += 1
+        s.sigma_cache = None
+        # The reference: the field as the new correction gives it (the fit's F is of its own scale).
+        ref_norm, ref_incl = mag_heading.field_norm_and_inclination(
+            x.quat_wxyz, tuple(new_soft @ (np.asarray(m) - new_b))
+        )
+        s.mag.set_reference(ref_norm, ref_incl)
+        s.mag.reference_confirmed = True
+        learner.handoffs += 1
+        s.counters["mag_learner_handoffs"] += 1
 
     def _fuse_drag(self, t: float, mean_accel: Vec3) -> None:
         s = self._s

@@ -136,6 +136,35 @@ class EstimatorParams:
     """Random-walk noise of the hard-iron states (slow drift from current and temperature)."""
     mag_bias_learn_min_rate_rad_s: float = 0.1
     """Hard-iron states learn only while the low-passed rotation rate exceeds this (observability)."""
+    enable_mag_learner: bool = True
+    """Learn the hard iron (and the horizontal soft iron) in flight from the raw magnetometer samples
+    over rotation (mav_ahrs.core.mag_learner: a sphere fit with the field-along-gravity constraint,
+    independent of heading); an accepted fit becomes the MAG_BIAS value with its own covariance."""
+    mag_learner_sample_interval_s: float = 0.2
+    """One raw magnetometer sample (with the filter's body-down vector) every this many seconds goes
+    to the learner (decimation: consecutive compass samples carry the same errors)."""
+    mag_learner_window_s: float = 240.0
+    """The learner fits the samples of this long a window (the newest ones)."""
+    mag_learner_fit_interval_s: float = 5.0
+    """A fit runs at most this often (numpy least squares over the window, a few ms)."""
+    enable_mag_learner_soft_iron: bool = True
+    """Fit the horizontal soft iron (the xx, yy, xy of S in m = S (u - b)) as well as the hard iron."""
+    mag_learner_max_sigma_gauss: float = 0.015
+    """A fit is accepted only if its horizontal hard-iron 1-sigma is below this (15 mG: about 6 deg
+    of heading at a 150 mG horizontal field; later fits over more turns refine it)."""
+    mag_learner_max_rms_gauss: float = 0.02
+    """A fit is accepted only if its RMS residual is below this (ArduPilot's COMPASS_CAL_FIT is 16 mG)."""
+    mag_learner_min_heading_sectors: int = 6
+    """A fit is accepted only if the corrected field's heading covered this many of eight 45 deg
+    sectors (the vehicle turned through at least 270 deg while the window filled)."""
+    mag_learner_field_prior_fraction: float = 0.05
+    """1-sigma of the WMM field-strength prior of the fit, as a fraction (the WMM inclination's is
+    3 deg); without a known site the fit has no field prior."""
+    mag_hard_iron_suspect_fraction: float = 0.2
+    """A compass whose field strength (with the hard iron subtracted) differs from the WMM's by more
+    than this fraction, before the learner has accepted a fit, carries an unknown hard iron of at
+    least that difference: the hard-iron sigma grows to it and the yaw sigma by what it can turn
+    the heading, so HEADING_VALID does not claim a heading the compass cannot give yet."""
     mag_field_gauss: float | None = None
     """Reference field strength. None: WMM from the site, else measured at alignment."""
     mag_inclination_deg: float | None = None
@@ -288,6 +317,10 @@ class EstimatorParams:
                 "mag_reference_new_s",
                 "mag_reference_first_s",
                 "mag_bias_noise_gauss_sqrt_s",
+                "mag_learner_max_sigma_gauss",
+                "mag_learner_max_rms_gauss",
+                "mag_learner_field_prior_fraction",
+                "mag_hard_iron_suspect_fraction",
                 "baro_noise_m",
                 "baro_gate_sigma",
                 "baro_timeout_s",
@@ -318,6 +351,12 @@ class EstimatorParams:
             raise ValueError(f"gnss_delay_s: {self.gnss_delay_s} is outside [0, 1]")
         if self.gnss_min_satellites < 0:
             raise ValueError("gnss_min_satellites: must be >= 0")
+        if self.mag_learner_sample_interval_s <= 0 or self.mag_learner_fit_interval_s <= 0:
+            raise ValueError("mag_learner_sample_interval_s, mag_learner_fit_interval_s: must be > 0")
+        if self.mag_learner_window_s < 10 * self.mag_learner_sample_interval_s:
+            raise ValueError("mag_learner_window_s: must hold at least 10 samples")
+        if not 1 <= self.mag_learner_min_heading_sectors <= 8:
+            raise ValueError("mag_learner_min_heading_sectors: must be within [1, 8]")
         if self.mag_bias_learn_min_rate_rad_s < 0:
             raise ValueError("mag_bias_learn_min_rate_rad_s: must be >= 0")
         if self.latitude_deg is not None and not -90.0 <= self.latitude_deg <= 90.0:

@@ -57,13 +57,20 @@ def observe(
     gate_noise_var: float | None = None,
     yaw_rate_rad_s: float = 0.0,
     age_s: float = 0.0,
+    soft_iron: np.ndarray | None = None,
 ) -> Observation:
     """``age_s``: how long before the current state the field was sensed (the sample's wait for the
     filter step plus the sensor's latency); the heading is compared with the yaw of that time,
-    taken back at ``yaw_rate_rad_s``."""
+    taken back at ``yaw_rate_rad_s``. ``soft_iron``: S of the learned correction m = S (u - b)
+    (mav_ahrs.core.mag_learner); None is S = I."""
     roll, pitch, yaw = quat_to_euler(quat_wxyz)
     c_bh = level_matrix(roll, pitch)
     m = np.asarray(mag_meas_gauss) - np.asarray(mag_bias_gauss)
+    if soft_iron is not None:
+        m = soft_iron @ m
+        c_bh_b = c_bh @ soft_iron  # d m_h / d(-b)
+    else:
+        c_bh_b = c_bh
     m_h = c_bh @ m
     horizontal_sq = float(m_h[0] ** 2 + m_h[1] ** 2)
     heading = math.atan2(-m_h[1], m_h[0]) + declination_rad
@@ -71,7 +78,7 @@ def observe(
     h = np.zeros((1, ERROR_STATE_SIZE))
     tan_pitch = math.tan(pitch)
     h[0, ATT] = [tan_pitch * math.cos(yaw), tan_pitch * math.sin(yaw), 1.0]
-    h[0, MAG_BIAS] = np.array([m_h[1], -m_h[0], 0.0]) @ c_bh / max(horizontal_sq, 1e-12)
+    h[0, MAG_BIAS] = np.array([m_h[1], -m_h[0], 0.0]) @ c_bh_b / max(horizontal_sq, 1e-12)
     return Observation(
         residual=np.array([residual]),
         jacobian=h,
