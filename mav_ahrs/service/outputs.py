@@ -117,12 +117,13 @@ class Outputs:
 
     def due(self, out: EstimatorOutput, due: list[Any]) -> None:
         """The sample-clocked outputs the pipeline's clock made due at this IMU sample."""
+        # Flags first: a validity loss must reach the ground station before this sample's attitude.
+        self._notice(out)
+        self.push_validity(out)
         for msg_id in due:
             self.emit(msg_id, out)
         if self.on_output is not None:
             self.on_output(out)
-        self._notice(out)
-        self.push_validity(out)
 
     def emit(self, msg_id: int | str, out: EstimatorOutput) -> None:
         if isinstance(msg_id, str):
