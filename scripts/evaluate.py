@@ -27,7 +27,7 @@ def _one(job: tuple[str, int, bool]) -> Metrics:
 
 
 def _ardupilot_one(job: tuple[str, tuple[str, ...], str, tuple[str, ...]]) -> list[object]:
-    from mav_ahrs.evaluation import evaluate_ardupilot
+    from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     name, sets, label, compare = job
     return evaluate_ardupilot(name, sets, label, compare)
@@ -36,7 +36,7 @@ def _ardupilot_one(job: tuple[str, tuple[str, ...], str, tuple[str, ...]]) -> li
 def ardupilot(args: argparse.Namespace) -> int:
     import time
 
-    from mav_ahrs.evaluation import (
+    from mav_ahrs.replay.ardupilot import (
         ARDUPILOT_LOGS,
         NO_GNSS_LABEL,
         NO_GNSS_SET,

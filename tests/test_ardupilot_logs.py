@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mav_ahrs.evaluation import ARDUPILOT_DIR, ardupilot_log
 from mav_ahrs.io.held import HeldTracker
 from mav_ahrs.io.ingest import Ingest, IngestConfig
 from mav_ahrs.io.logs.tlog import TlogReader, survey_tlog
 from mav_ahrs.io.samples import BaroSample, MagSample
+from mav_ahrs.replay.ardupilot import ARDUPILOT_DIR, ardupilot_log
 from mav_ahrs.replay.engine import ReplayOptions, replay_log
 from mav_ahrs.replay.truth import (
     TruthCollector,
@@ -258,7 +258,7 @@ def test_truth_pairing_and_ekf3_figures_match_the_data_readme() -> None:
 
 
 def test_evaluate_ardupilot_row_for_one_log() -> None:
-    from mav_ahrs.evaluation import (
+    from mav_ahrs.replay.ardupilot import (
         NO_GNSS_LABEL,
         ardupilot_target_lines,
         evaluate_ardupilot,
@@ -299,7 +299,7 @@ def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
     # their stamps. WHEN replayed with default options: THEN the lags learned from the data keep the
     # heading (measured: total 0.79, yaw 0.75 deg, 94 % within 2 sigma; 3.66 and 9 % with a fixed
     # 0.1 s GNSS lag and no compass lag)
-    from mav_ahrs.evaluation import evaluate_ardupilot
+    from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, ekf = evaluate_ardupilot("plane")
     assert ours.total_rmse_deg < 1.0 and ours.tilt_rmse_deg < 0.4
@@ -311,7 +311,7 @@ def test_copter_without_gnss_holds_tilt_by_rotor_drag() -> None:
     # WHEN replayed with the GNSS aid off: THEN the rotor-drag aid keeps the tilt (measured: tilt
     # 0.52, heading 0.97 deg; 5.5 and 4.7 without the drag aid, the gravity aid reading the orbit's
     # centripetal acceleration as tilt)
-    from mav_ahrs.evaluation import evaluate_ardupilot
+    from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, _ = evaluate_ardupilot("cruise", overrides=("estimator.enable_gnss_aid=false",))
     assert ours.tilt_rmse_deg < 0.8 and ours.yaw_rmse_deg < 2.0

@@ -13,7 +13,7 @@ import pytest
 from conftest import MAV_AHRS
 from test_ardupilot_logs import cut_tlog
 
-from mav_ahrs.evaluation import ARDUPILOT_DIR, ardupilot_log
+from mav_ahrs.replay.ardupilot import ARDUPILOT_DIR, ardupilot_log
 from mav_ahrs.replay.compare import compare_rows, euler_at, parse_compare
 from mav_ahrs.replay.engine import ReplayOptions, replay_log
 

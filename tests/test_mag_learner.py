@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mav_ahrs.core import mag_learner as ml
-from mav_ahrs.evaluation import ARDUPILOT_DIR
+from mav_ahrs.replay.ardupilot import ARDUPILOT_DIR
 
 # Helsinki-like field: 150 mG horizontal, 500 mG down (NED, gauss).
 FIELD_NED = np.array([0.145, 0.026, 0.504])
@@ -99,7 +99,7 @@ _NO_COMPASS_LOG = not (ARDUPILOT_DIR / "compass.tlog.xz").exists()
 def test_compass_log_heading_without_gnss() -> None:
     # GIVEN ArduPilot's SITL log with an uncompensated (+120, -80, +90) mG hard iron, soft iron and
     # motor interference, replayed with the GNSS aid off (before the learner: 92 deg after 60 s)
-    from mav_ahrs.evaluation import evaluate_ardupilot
+    from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours = evaluate_ardupilot("compass", ("estimator.enable_gnss_aid=false",))[0]
     # THEN heading after the first 60 s armed is within a generous 10 deg, tilt is unharmed

@@ -73,9 +73,8 @@ def load_log(
     from collections import defaultdict
 
     from mav_ahrs.io.ingest import IngestConfig
-    from mav_ahrs.io.logs import detect_format
+    from mav_ahrs.io.logs import detect_format, open_source
     from mav_ahrs.io.samples import ImuSample, MagSample
-    from mav_ahrs.replay.engine import open_source
 
     fmt = detect_format(path)
     imus: dict[str, list[tuple[float, ...]]] = defaultdict(list)

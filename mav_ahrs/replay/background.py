@@ -36,7 +36,7 @@ def available() -> bool:
 
 
 def _reader_main(conn: Any, path: str, fmt: str, ingest_cfg: IngestConfig | None) -> None:
-    from mav_ahrs.replay.engine import open_source
+    from mav_ahrs.io.logs import open_source
 
     try:
         source = open_source(Path(path), fmt, ingest_cfg)

@@ -45,7 +45,7 @@ from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.wmm import decimal_year
 from mav_ahrs.io.ingest import IngestConfig
-from mav_ahrs.io.logs import detect_format
+from mav_ahrs.io.logs import detect_format, open_source
 from mav_ahrs.io.logs.records import Event, Item, ReadStats, RefAltitude, RefAttitude
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position
 from mav_ahrs.pipeline import OutputHandler, SampleClock, SamplePipeline, SiteHooks, Taps
@@ -202,21 +202,6 @@ class ReplayResult:
 
 
 # ---------------------------------------------------------------------------- sources
-def open_source(path: Path, fmt: str, ingest_cfg: IngestConfig | None = None) -> Any:
-    if fmt == "tlog":
-        from mav_ahrs.io.logs.tlog import TlogSource
-
-        assert ingest_cfg is not None
-        return TlogSource(path, ingest_cfg)
-    if fmt == "bin":
-        from mav_ahrs.io.logs.dataflash import DataflashSource
-
-        return DataflashSource(path)
-    from mav_ahrs.io.logs.ulog import UlogSource
-
-    return UlogSource(path)
-
-
 @dataclass
 class Survey:
     imu_times: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))

@@ -8,8 +8,12 @@ and counted in the reader's :class:`ReadStats`, never raised.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
+
+if TYPE_CHECKING:
+    from mav_ahrs.io.ingest import IngestConfig
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 
@@ -29,4 +33,22 @@ def detect_format(path: str | Path) -> str:
     raise ValueError(f"{path}: not a .tlog, DataFlash .bin or ULog file (first bytes {head[:9].hex()})")
 
 
-__all__ = ["Event", "Item", "Position", "ReadStats", "RefAltitude", "RefAttitude", "detect_format"]
+def open_source(path: Path, fmt: str, ingest_cfg: IngestConfig | None = None) -> Any:
+    """The reader of one log (``fmt`` from :func:`detect_format`); a .tlog needs ``ingest_cfg``."""
+    if fmt == "tlog":
+        from mav_ahrs.io.logs.tlog import TlogSource
+
+        assert ingest_cfg is not None
+        return TlogSource(path, ingest_cfg)
+    if fmt == "bin":
+        from mav_ahrs.io.logs.dataflash import DataflashSource
+
+        return DataflashSource(path)
+    from mav_ahrs.io.logs.ulog import UlogSource
+
+    return UlogSource(path)
+
+
+__all__ = [
+    "Event", "Item", "Position", "ReadStats", "RefAltitude", "RefAttitude", "detect_format", "open_source",
+]  # fmt: skip
