@@ -26,19 +26,11 @@ from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, Literal
 
 from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.io.connection import ConnectionSpec, parse_connection
 from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.mqtt_url import MqttUrl, parse_mqtt_url
-
-ConnectionKind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
-_NETWORK_KINDS: dict[str, ConnectionKind] = {
-    "udpin": "udpin",
-    "udp": "udpin",
-    "udpout": "udpout",
-    "tcp": "tcp",
-    "tcpin": "tcpin",
-}
-_WINDOWS_PORT = re.compile(r"COM\d+([,:]|$)", re.IGNORECASE)
-DEFAULT_SERIAL_BAUD = 115200  # as pymavlink's mavutil
+from mav_ahrs.io.startup import StartupError
+from mav_ahrs.io.stream_requests import StreamsConfig
 
 
 class ConfigError(ValueError):
@@ -47,85 +39,6 @@ class ConfigError(ValueError):
     def __init__(self, message: str, key: str | None = None) -> None:
         super().__init__(message)
         self.key = key
-
-
-class StartupError(Exception):
-    """A resource the config names cannot be used at start-up: an endpoint that does not resolve or
-    bind, a certificate file that is missing. The message is one line that names the endpoint or file
-    and the fix; ``mav-ahrs run`` prints it and exits with status 1, without a traceback."""
-
-
-# ---------------------------------------------------------------------------- connection strings
-@dataclass(frozen=True)
-class ConnectionSpec:
-    """A parsed MAVProxy-style connection string."""
-
-    kind: ConnectionKind
-    host: str | None = None
-    port: int | None = None
-    device: str | None = None
-    baud: int | None = None
-
-    def __str__(self) -> str:
-        if self.kind == "serial":
-            return f"{self.device},{self.baud}"
-        host = f"[{self.host}]" if self.host and ":" in self.host else self.host
-        return f"{self.kind}:{host}:{self.port}"
-
-
-_CONNECTION_HELP = (
-    "expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial device "
-    "such as /dev/ttyACM0,921600 or /dev/ttyAMA0:921600"
-)
-
-
-def parse_connection(s: str) -> ConnectionSpec:
-    """Parse ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` (a client), ``tcpin:HOST:PORT``
-    (a server: the autopilot or a router connects to us) (``udp:`` = ``udpin:``),
-    or a serial device ``DEVICE[,BAUD]`` / ``DEVICE[:BAUD]`` (``/dev/...`` or ``COMn``).
-
-    ``HOST`` may be a bracketed IPv6 address. Raises ValueError with a readable message.
-    """
-    text = s.strip()
-    scheme, sep, rest = text.partition(":")
-    scheme = scheme.lower()
-    if sep and scheme in _NETWORK_KINDS:
-        kind = _NETWORK_KINDS[scheme]
-        host, port = _host_port(s, rest, allow_port_zero=kind == "udpin")
-        return ConnectionSpec(kind, host=host, port=port)
-    if text.startswith(("/", "./")) or _WINDOWS_PORT.match(text):
-        device, baud = text, DEFAULT_SERIAL_BAUD
-        for delim in (",", ":"):
-            head, sep, tail = text.rpartition(delim)
-            if sep and tail.isdigit() and head:
-                device, baud = head, int(tail)
-                break
-            if sep and delim == "," and head:
-                raise ValueError(f"{s!r}: baud {tail!r} is not a positive integer")
-        if baud <= 0:
-            raise ValueError(f"{s!r}: baud must be > 0")
-        return ConnectionSpec("serial", device=device, baud=baud)
-    raise ValueError(f"{s!r}: {_CONNECTION_HELP}")
-
-
-def _host_port(original: str, rest: str, allow_port_zero: bool) -> tuple[str, int]:
-    if rest.startswith("["):
-        host, sep, tail = rest[1:].partition("]")
-        if not sep or not tail.startswith(":"):
-            raise ValueError(f"{original!r}: {_CONNECTION_HELP}")
-        port_text = tail[1:]
-    else:
-        host, sep, port_text = rest.rpartition(":")
-        if not sep:
-            raise ValueError(f"{original!r}: {_CONNECTION_HELP}")
-    if not host or any(c.isspace() or c in "/[]" for c in host) or (":" in host and not rest.startswith("[")):
-        raise ValueError(f"{original!r}: bad host {host!r}")
-    if not port_text.isdigit():
-        raise ValueError(f"{original!r}: port {port_text!r} is not a number")
-    port = int(port_text)
-    if not (0 if allow_port_zero else 1) <= port <= 65535:
-        raise ValueError(f"{original!r}: port {port} is outside 1..65535")
-    return host, port
 
 
 # ---------------------------------------------------------------------------- bounds
@@ -355,36 +268,6 @@ class SelftestConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v < 1):
                 raise ValueError(f"{name}: must be in [0, 1) (got {v!r})")
-
-
-@dataclass(frozen=True)
-class StreamsConfig:
-    """What the service asks the autopilot to send (mav_ahrs/io/stream_requests.py, docs/autopilot.md).
-
-    At start-up and after an autopilot reboot, each input message is asked for with
-    MAV_CMD_SET_MESSAGE_INTERVAL; what is refused or not acknowledged is asked for again with
-    REQUEST_DATA_STREAM (ArduPilot's SRn_* groups). ``check_after_s`` later the rates received are
-    logged in one line, with what to set on the autopilot when they fall short. The messages are the
-    configured ``ingest.imu_message`` / ``mag_message`` / ``baro_message``, plus GPS_RAW_INT (the site
-    and the GNSS aid), ATTITUDE (the autopilot's own estimate, for comparison) and SYSTEM_TIME (1 Hz)."""
-
-    request: bool = True
-    """Ask the autopilot for the streams (false: take what it sends, e.g. when a router's GCS sets them)."""
-    imu_hz: float = 200.0
-    """Rate asked for the IMU message (and the magnetometer's, if it comes in another message)."""
-    baro_hz: float = 25.0
-    """Rate asked for the barometer message (not asked separately when it is HIGHRES_IMU)."""
-    gps_hz: float = 5.0
-    """Rate asked for GPS_RAW_INT (0: not asked for)."""
-    attitude_hz: float = 10.0
-    """Rate asked for the autopilot's ATTITUDE (0: not asked for)."""
-    check_after_s: float = 5.0
-    """Seconds of received messages judged, once the requests are answered, before the one-line verdict."""
-    ack_timeout_s: float = 1.0
-    """Wait this long for each COMMAND_ACK (the command is sent twice before it counts as unanswered)."""
-
-    def __post_init__(self) -> None:
-        check_bounds("streams", self)
 
 
 def _id_ok(v: int | None, lo: int = 1) -> bool:
@@ -703,7 +586,7 @@ def _build(data: dict[str, Any]) -> ServiceConfig:
             kwargs[name] = _coerce(key, value, hints[name])
         try:
             top[section] = cls(**kwargs)
-            if section in ("estimator", "ingest"):  # not our dataclasses: their bounds are checked here
+            if section in ("estimator", "ingest", "streams"):  # not ours: their bounds are checked here
                 check_bounds(section, top[section])
         except ValueError as e:
             # The dataclasses' own messages start with the field name.

@@ -269,7 +269,7 @@ class MqttPublisher:
             try:
                 self._tls_context = ssl.create_default_context(ssl.Purpose.SERVER_AUTH, cafile=ca_file)
             except (OSError, ssl.SSLError) as exc:
-                from mav_ahrs.config import StartupError
+                from mav_ahrs.io.startup import StartupError
 
                 why = getattr(exc, "strerror", None) or getattr(exc, "reason", None) or exc
                 raise StartupError(

@@ -23,8 +23,35 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs.config import StreamsConfig
 from mav_ahrs.io.ingest import IMU_MESSAGES, IngestConfig
+
+
+@dataclass(frozen=True)
+class StreamsConfig:
+    """What the service asks the autopilot to send (mav_ahrs/io/stream_requests.py, docs/autopilot.md).
+
+    At start-up and after an autopilot reboot, each input message is asked for with
+    MAV_CMD_SET_MESSAGE_INTERVAL; what is refused or not acknowledged is asked for again with
+    REQUEST_DATA_STREAM (ArduPilot's SRn_* groups). ``check_after_s`` later the rates received are
+    logged in one line, with what to set on the autopilot when they fall short. The messages are the
+    configured ``ingest.imu_message`` / ``mag_message`` / ``baro_message``, plus GPS_RAW_INT (the site
+    and the GNSS aid), ATTITUDE (the autopilot's own estimate, for comparison) and SYSTEM_TIME (1 Hz)."""
+
+    request: bool = True
+    """Ask the autopilot for the streams (false: take what it sends, e.g. when a router's GCS sets them)."""
+    imu_hz: float = 200.0
+    """Rate asked for the IMU message (and the magnetometer's, if it comes in another message)."""
+    baro_hz: float = 25.0
+    """Rate asked for the barometer message (not asked separately when it is HIGHRES_IMU)."""
+    gps_hz: float = 5.0
+    """Rate asked for GPS_RAW_INT (0: not asked for)."""
+    attitude_hz: float = 10.0
+    """Rate asked for the autopilot's ATTITUDE (0: not asked for)."""
+    check_after_s: float = 5.0
+    """Seconds of received messages judged, once the requests are answered, before the one-line verdict."""
+    ack_timeout_s: float = 1.0
+    """Wait this long for each COMMAND_ACK (the command is sent twice before it counts as unanswered)."""
+
 
 log = logging.getLogger("mav_ahrs.streams")
 

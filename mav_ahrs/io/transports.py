@@ -17,7 +17,8 @@ import socket
 from collections.abc import AsyncIterator
 from typing import Any
 
-from mav_ahrs.config import ConnectionSpec, StartupError, parse_connection
+from mav_ahrs.io.connection import ConnectionSpec, parse_connection
+from mav_ahrs.io.startup import StartupError
 
 log = logging.getLogger("mav_ahrs.link")
 
@@ -245,7 +246,7 @@ class StreamLink(Link):
 
     async def __aenter__(self) -> StreamLink:
         if self.spec.kind == "serial":  # a missing extra is one start-up line, not a dead input
-            from mav_ahrs.extras import require
+            from mav_ahrs.io.startup import require
 
             require("serial_asyncio_fast", "serial", f"serial input {self.spec}")
         self._task = asyncio.create_task(self._pump(), name=f"link {self.name}")

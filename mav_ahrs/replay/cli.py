@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"mav-ahrs replay: {why}", file=sys.stderr)
             return 2
     if not args.no_plots and not args.realtime:  # before minutes of replay, not after them
-        from mav_ahrs.extras import MissingExtra, require
+        from mav_ahrs.io.startup import MissingExtra, require
 
         try:
             require("matplotlib", "plot", "plotting the replay", "or replay with --no-plots")

@@ -216,7 +216,7 @@ def write_faults(result: ReplayResult, out_dir: Path) -> Path | None:
 
 # ---------------------------------------------------------------------------- plots
 def _plt() -> Any:
-    from mav_ahrs.extras import require
+    from mav_ahrs.io.startup import require
 
     matplotlib = require("matplotlib", "plot", "plotting the replay", "or replay with --no-plots")
 

@@ -274,7 +274,7 @@ class Service(ServiceSurface):
         stop = stop or asyncio.Event()
         cfg = self.cfg
         if cfg.mqtt.url is not None:  # a missing extra is the one start-up line, before any link opens
-            from mav_ahrs.extras import require
+            from mav_ahrs.io.startup import require
 
             require("aiomqtt", "mqtt", "--mqtt (mqtt.url)")
         self.selftest.start()

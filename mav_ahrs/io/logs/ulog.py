@@ -105,7 +105,7 @@ class UlogReader:
         self.dropouts_ms = 0
 
     def __iter__(self) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        from mav_ahrs.extras import require
+        from mav_ahrs.io.startup import require
 
         ULog = require("pyulog", "replay", f"reading the PX4 log {self.path.name}").ULog  # noqa: N806
 

@@ -1,8 +1,9 @@
-"""Optional dependencies: a missing one is one line naming the ``pip install "mav-ahrs[extra]"`` to run.
+"""What cannot be used at start-up: :class:`StartupError`, and optional dependencies, a missing one
+being one line naming the ``pip install "mav-ahrs[extra]"`` to run.
 
 ``require("aiomqtt", "mqtt", "--mqtt")`` returns the module, or raises :class:`MissingExtra`, a
-:class:`~mav_ahrs.config.StartupError`, so ``mav-ahrs run`` prints it as its one start-up line (exit 1)
-and a replay reports it as the log's error.
+:class:`StartupError`, so ``mav-ahrs run`` prints it as its one start-up line (exit 1) and a replay
+reports it as the log's error.
 """
 
 from __future__ import annotations
@@ -10,7 +11,12 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-from mav_ahrs.config import StartupError
+
+class StartupError(Exception):
+    """A resource the config names cannot be used at start-up: an endpoint that does not resolve or
+    bind, a certificate file that is missing. The message is one line that names the endpoint or file
+    and the fix; ``mav-ahrs run`` prints it and exits with status 1, without a traceback."""
+
 
 _PACKAGES = {"serial_asyncio_fast": "pyserial-asyncio-fast", "serial": "pyserial"}
 
