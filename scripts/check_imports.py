@@ -15,7 +15,8 @@ bottom: a room's floor is one above the highest room it imports, so every arrow 
 
 Exit status 1 (and a line per finding) if:
 
-* the module graph has a cycle (modules importing each other, directly or round a loop);
+* the module graph has a cycle (modules importing each other, directly or round a loop; imports
+  under ``if TYPE_CHECKING:`` are never run and do not count here, but do count as room arrows);
 * the room graph has a cycle: an arrow running back up (no floors can be drawn then);
 * a file in mav_ahrs/service/ is over 500 lines, or a function in it over 80 lines.
 
@@ -45,13 +46,31 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def imports_of(path: Path, modules: set[str]) -> set[str]:
+def _type_checking_nodes(tree: ast.AST) -> set[int]:
+    """ids of the nodes inside ``if TYPE_CHECKING:`` blocks (imported for annotations only)."""
+    inside: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and (
+            (isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING")
+            or (isinstance(node.test, ast.Attribute) and node.test.attr == "TYPE_CHECKING")
+        ):
+            for stmt in node.body:
+                inside |= {id(n) for n in ast.walk(stmt)}
+    return inside
+
+
+def imports_of(path: Path, modules: set[str], runtime_only: bool = False) -> set[str]:
     """The mav_ahrs modules a file imports (a name imported from a package that is a module counts
-    as that module: ``from mav_ahrs.io import ingest``)."""
+    as that module: ``from mav_ahrs.io import ingest``). ``runtime_only``: without the imports
+    under ``if TYPE_CHECKING:``, which are never executed and so cannot make an import cycle."""
     name = module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    skip = _type_checking_nodes(tree) if runtime_only else set()
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.Import):
             targets = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -151,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     files = sorted(p for p in PACKAGE.rglob("*.py") if "__pycache__" not in p.parts)
     modules = {module_name(p) for p in files}
     graph = {module_name(p): imports_of(p, modules) for p in files}
+    runtime_graph = {module_name(p): imports_of(p, modules, runtime_only=True) for p in files}
     rooms: dict[str, set[str]] = defaultdict(set)
     why: dict[tuple[str, str], set[str]] = defaultdict(set)
     inside: dict[str, set[str]] = defaultdict(set)
@@ -173,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     def counts(cycle_rooms: set[str | None]) -> bool:
         return not args.scope or bool(cycle_rooms & set(args.scope))
 
-    for cycle in cycles(graph):
+    for cycle in cycles(runtime_graph):  # rooms (below) count type-only imports too
         text = "module cycle: " + " <-> ".join(cycle)
         (problems if counts({room_of(m) for m in cycle}) else elsewhere).append(text)
     room_cycles = cycles(rooms)

@@ -17,12 +17,14 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.replay.engine import ReplayResult, Series, Solution
+
+if TYPE_CHECKING:  # annotations only: the engine imports compare, which imports this module
+    from mav_ahrs.replay.engine import ReplayResult, Series, Solution
 
 FloatArray = np.ndarray
 QUANTITIES = ("roll", "pitch", "heading", "altitude")
