@@ -113,7 +113,7 @@ class TlogRecorder:
             self._fh.flush()  # to the OS: a crash of ours loses nothing already flushed
         except (OSError, ValueError) as e:  # ValueError: the file was closed under us
             self._buf.clear()
-            self._fail(f"write failed: {e.strerror or e}")
+            self._fail(f"write failed: {getattr(e, 'strerror', None) or e}")
             return
         self.bytes_written += len(self._buf)
         self._buf.clear()

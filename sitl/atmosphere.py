@@ -22,12 +22,14 @@ R_GEOPOT_M = 6356766.0  # ISA earth radius for geopotential height
 
 def geopotential_from_geometric(h_m: ArrayLike) -> Array:
     h = np.asarray(h_m, dtype=float)
-    return R_GEOPOT_M * h / (R_GEOPOT_M + h)
+    out: Array = R_GEOPOT_M * h / (R_GEOPOT_M + h)
+    return out
 
 
 def geometric_from_geopotential(hgp_m: ArrayLike) -> Array:
     hgp = np.asarray(hgp_m, dtype=float)
-    return R_GEOPOT_M * hgp / (R_GEOPOT_M - hgp)
+    out: Array = R_GEOPOT_M * hgp / (R_GEOPOT_M - hgp)
+    return out
 
 
 def pressure_from_altitude(h_m: ArrayLike) -> Array:

@@ -76,7 +76,9 @@ class BackgroundSource:
         # fork starts in milliseconds, but forking a process that has other threads can leave the child
         # holding a lock no thread will release: then spawn (a fresh interpreter, ~0.5 s).
         method = "fork" if os.name == "posix" and threading.active_count() == 1 else "spawn"
-        ctx = multiprocessing.get_context(method)
+        ctx: multiprocessing.context.ForkContext | multiprocessing.context.SpawnContext = (
+            multiprocessing.get_context("fork") if method == "fork" else multiprocessing.get_context("spawn")
+        )
         self._conn, child_conn = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
             target=_reader_main,

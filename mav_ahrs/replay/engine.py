@@ -451,10 +451,10 @@ class _SeriesBuilder:
 
 
 def _time_sorted(a: FloatArray) -> FloatArray:
-    a = a[np.all(np.isfinite(a), axis=1)]
-    if a.size and np.any(np.diff(a[:, 0]) < 0):
-        a = a[np.argsort(a[:, 0], kind="stable")]
-    return a
+    out: FloatArray = a[np.all(np.isfinite(a), axis=1)]
+    if out.size and np.any(np.diff(out[:, 0]) < 0):
+        out = out[np.argsort(out[:, 0], kind="stable")]
+    return out
 
 
 # ---------------------------------------------------------------------------- replay

@@ -215,7 +215,7 @@ def run_fleet(
         with Client(cluster if cluster is not None else dask) as client:  # type: ignore[no-untyped-call]
             futures = client.map(replay_to_dir, list(paths), dirs, [settings] * len(paths), pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
-            for future in as_completed(futures):
+            for future in as_completed(futures):  # type: ignore[no-untyped-call, unused-ignore]
                 finished(index[future.key], future.result())
     elif jobs > 1 and len(paths) > 1:
         settings = dataclasses.replace(settings, background=False)

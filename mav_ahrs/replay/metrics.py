@@ -288,7 +288,7 @@ def sitl_metrics(result: ReplayResult, truth_csv: str | Path) -> Any:
     rows = data[idx]
 
     def cols(*names: str) -> FloatArray:
-        return rows[:, [col[n] for n in names]]
+        return np.asarray(rows[:, [col[n] for n in names]], dtype=float)
 
     truth = SimpleNamespace(
         euler_rad=cols("roll_rad", "pitch_rad", "yaw_rad"),

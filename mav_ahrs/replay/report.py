@@ -89,9 +89,9 @@ def write_estimate_csv(result: ReplayResult, path: Path) -> int:
                  f"{extra[i, 0]:.6f}", *("" if math.isnan(v) else f"{v:.4f}" for v in extra[i, 1:])]
             )  # fmt: skip
     try:  # Parquet as well when pyarrow is installed (optional)
-        import pyarrow as pa  # type: ignore[import-not-found, unused-ignore]
-        import pyarrow.csv as pacsv  # type: ignore[import-not-found, unused-ignore]
-        import pyarrow.parquet as pq  # type: ignore[import-not-found, unused-ignore]
+        import pyarrow as pa  # type: ignore[import-not-found, import-untyped, unused-ignore]
+        import pyarrow.csv as pacsv  # type: ignore[import-not-found, import-untyped, unused-ignore]
+        import pyarrow.parquet as pq  # type: ignore[import-not-found, import-untyped, unused-ignore]
     except ImportError:
         pass
     else:

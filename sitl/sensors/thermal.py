@@ -35,7 +35,7 @@ class TemperatureProfile:
             k = np.asarray(self.cfg.knots, dtype=float)
             return np.asarray(np.interp(t, k[:, 0], k[:, 1]), dtype=np.float64)
         rise = self.cfg.self_heating_c * (1.0 - np.exp(-t / self.cfg.self_heating_tau_s))
-        return self.ambient_c + rise
+        return np.asarray(self.ambient_c + rise, dtype=np.float64)
 
 
 def make_temperature_profile(cfg: TemperatureConfig, rng: np.random.Generator) -> TemperatureProfile:

@@ -370,9 +370,9 @@ def survey_tlog(
             sv.first_wall_us = wall_us
         mtype = msg.get_type()
         for item in refs.feed(msg):
-            plausible = isinstance(item, Position) and plausible_position(item.lat_deg, item.lon_deg)
-            if plausible and sv.position is None:
-                sv.position = item
+            if isinstance(item, Position) and sv.position is None:
+                if plausible_position(item.lat_deg, item.lon_deg):
+                    sv.position = item
         if mtype == "HEARTBEAT" and sv.autopilot is None and refs.autopilot is not None:
             sv.autopilot = int(msg.autopilot)
         if mtype in _IMU_PREFERENCE:
