@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
 from mav_ahrs import Estimator, EstimatorParams, HealthFlags
 from mav_ahrs.core.aid_sources.baro_height import BaroHeightControl, observe
-from mav_ahrs.core.state import POS_D
+from mav_ahrs.core.state import POS_D, VEL_D
 
 
 def test_the_first_sample_starts_the_channel_and_later_ones_are_fused() -> None:
@@ -38,6 +39,42 @@ def test_the_observation_is_height_minus_nominal_with_minus_one_on_down() -> Non
     assert obs.residual.tolist() == [1.5]
     assert obs.jacobian[0, POS_D] == -1.0 and np.count_nonzero(obs.jacobian) == 1
     assert obs.noise_variance.tolist() == [0.16]
+
+
+def test_an_old_sample_is_compared_with_the_height_of_its_time() -> None:
+    # GIVEN a vehicle at 100 m climbing at 2 m/s (v_D = -2) and a baro sample sensed 0.1 s ago
+    obs = observe(100.0, 99.8, 0.16, velocity_down_m_s=-2.0, age_s=0.1)
+    # THEN the sample agrees with the height of 0.1 s ago (99.8 m): no residual, and an error in
+    # the climb rate moves the predicted height by the age
+    assert abs(obs.residual[0]) < 1e-12
+    assert obs.jacobian[0, POS_D] == -1.0 and obs.jacobian[0, VEL_D] == 0.1
+
+
+def test_a_climb_is_not_followed_late_when_the_baro_waits_for_the_filter_step() -> None:
+    # GIVEN an estimator at its default filter rate (12.5 Hz, slower than the IMU: a 10 Hz baro
+    # sample waits up to 80 ms for its step), at rest for 10 s, then 3 s at 1 m/s^2 up, then a steady
+    # 3 m/s climb; the accelerometer reads the normal gravity of the height plus the acceleration
+    from mav_ahrs.core.baro import pressure_from_altitude
+    from mav_ahrs.core.earth import normal_gravity
+
+    est = Estimator(EstimatorParams(latitude_deg=47.0, longitude_deg=8.0, altitude_m=0.0))
+    worst = 0.0
+    for k in range(200 * 40):
+        t = k * 0.005
+        if t < 10.0:
+            h, a = 0.0, 0.0
+        elif t < 13.0:
+            h, a = 0.5 * (t - 10.0) ** 2, 1.0
+        else:
+            h, a = 4.5 + 3.0 * (t - 13.0), 0.0
+        est.push_imu(t, (0.0, 0.0, 0.0), (0.0, 0.0, -a - normal_gravity(math.radians(47.0), h)))
+        if k % 20 == 0:
+            est.push_baro(t, pressure_from_altitude(h))
+        if t > 20.0:
+            worst = max(worst, abs(est.output().altitude_amsl_m - h))
+    # THEN the height in the climb is within 5 cm of the truth (taking each sample as of its filter
+    # step trailed by 15 cm on average and 19 cm at worst)
+    assert worst < 0.05, worst
 
 
 def test_altitude_validity_follows_the_timeout_in_the_estimator() -> None:

@@ -825,7 +825,7 @@ class Estimator:
 
         # Barometric height, at the baro's own rate.
         if s.pending_baro is not None:
-            _, height = s.pending_baro
+            t_baro, height = s.pending_baro
             s.pending_baro = None
             status = s.status["baro_height"]
             action = s.baro.action()
@@ -843,7 +843,9 @@ class Estimator:
                 s.baro.started = True
                 accept(status, t)
             else:
-                obs = baro_height.observe(x.height_m, height, s.baro.noise_var)
+                # The sample waited for this filter step: compare it with the height of its time.
+                age_s = max(0.0, t - t_baro) + s.baro.delay_s
+                obs = baro_height.observe(x.height_m, height, s.baro.noise_var, x.velocity_ned_m_s[2], age_s)
                 self._gate_and_fuse(status, obs, s.baro.gate, t, _MASK_NO_MAG_BIAS)
 
         if (

@@ -177,6 +177,10 @@ class EstimatorParams:
     """Innovation gate for barometric height, in sigmas."""
     baro_timeout_s: float = 1.0
     """Altitude is flagged invalid when no baro sample was fused for this long."""
+    baro_delay_s: float = 0.0
+    """Barometer latency behind the stamp its sample arrives with (the wait for the filter step is
+    added per sample). Not learned: against 0.4 m of baro noise a 50 ms lag at 1 m/s (5 cm) is not
+    separable from the data."""
 
     # --- Horizontal channel constraint (no GNSS) --------------------------------------------
     horizontal_velocity_sigma_m_s: float = 5.0
@@ -347,6 +351,8 @@ class EstimatorParams:
                 raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")
         if not 0.0 <= self.mag_delay_s <= 0.5:
             raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
+        if not 0.0 <= self.baro_delay_s <= 0.5:
+            raise ValueError(f"baro_delay_s: {self.baro_delay_s} is outside [0, 0.5]")
         if not 0.0 <= self.gnss_delay_s <= 1.0:
             raise ValueError(f"gnss_delay_s: {self.gnss_delay_s} is outside [0, 1]")
         if self.gnss_min_satellites < 0:

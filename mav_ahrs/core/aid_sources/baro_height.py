@@ -16,14 +16,23 @@ import numpy as np
 
 from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
-from mav_ahrs.core.state import ERROR_STATE_SIZE, POS_D
+from mav_ahrs.core.state import ERROR_STATE_SIZE, POS_D, VEL_D
 
 
-def observe(height_nominal_m: float, baro_height_m: float, noise_var: float) -> Observation:
+def observe(
+    height_nominal_m: float,
+    baro_height_m: float,
+    noise_var: float,
+    velocity_down_m_s: float = 0.0,
+    age_s: float = 0.0,
+) -> Observation:
+    """``age_s``: how long before the current state the pressure was sensed (the sample's wait plus
+    the sensor's latency); the baro is compared with the height of that time, h + v_D * age."""
     h = np.zeros((1, ERROR_STATE_SIZE))
     h[0, POS_D] = -1.0
+    h[0, VEL_D] = age_s
     return Observation(
-        residual=np.array([baro_height_m - height_nominal_m]),
+        residual=np.array([baro_height_m - (height_nominal_m + velocity_down_m_s * age_s)]),
         jacobian=h,
         noise_variance=np.array([noise_var]),
     )
@@ -38,6 +47,7 @@ class BaroHeightControl:
         self.noise_var = params.baro_noise_m**2
         self.timeout_s = params.baro_timeout_s
         self.started = False  # the vertical channel has been set from a baro height
+        self.delay_s = params.baro_delay_s
 
     def action(self) -> str:
         """What to do with a new sample: ``disabled``, ``start`` (take its height) or ``fuse``."""
