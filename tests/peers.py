@@ -7,12 +7,16 @@ looks stuck or repeated. It can go silent, reboot (its clock restarts), sign, or
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import json
 import math
 import random
 import socket
 import threading
 import time
-from typing import Any
+from collections.abc import AsyncIterator
+from typing import Any, TypeVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -148,3 +152,20 @@ def crash_datagram() -> bytes:
     """The issue's single RAW_IMU with time_usec = 2**64 - 1 from system 1."""
     m = mav(1, 1)
     return bytes(m.raw_imu_encode(2**64 - 1, 0, 0, -1000, 0, 0, 0, 230, 52, -530, 0, 2500).pack(m))
+
+
+T = TypeVar("T")
+
+
+async def collect(gen: AsyncIterator[T], out: list[tuple[float, T]], stop: asyncio.Event) -> None:
+    """Append (arrival time, item) from a MAVSDK subscription until ``stop`` is set."""
+    async with contextlib.aclosing(gen) as items:  # type: ignore[type-var]
+        async for item in items:
+            out.append((time.monotonic(), item))
+            if stop.is_set():
+                return
+
+
+def fields(msg: Any) -> dict[str, Any]:
+    """The fields of a MAVSDK mavlink_direct message."""
+    return dict(json.loads(msg.fields_json))

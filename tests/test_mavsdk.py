@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 from conftest import HOST, ServiceProcess, free_udp_port, site_overrides, start_feeder, stop_process
+from peers import collect, fields
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.core.rotation import quat_to_euler, wrap_pi
@@ -97,17 +98,6 @@ async def mavsdk_ground_station(port: int) -> AsyncIterator[System]:
         yield systems[0]
 
 
-async def collect(gen: AsyncIterator[T], out: list[tuple[float, T]], stop: asyncio.Event) -> None:
-    """Append (arrival time, item) from a MAVSDK subscription until ``stop`` is set."""
-    async with contextlib.aclosing(gen) as items:  # type: ignore[type-var]
-        async for item in items:
-            out.append((time.monotonic(), item))
-            if stop.is_set():
-                return
-
-
-def fields(msg: Any) -> dict[str, Any]:
-    return dict(json.loads(msg.fields_json))
 
 
 def sample_rate_hz(stamps_ms: list[int]) -> float:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import math
 import os
 import socket
@@ -43,6 +42,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 from conftest import HOST, ServiceProcess, free_udp_port, site_overrides, start_feeder, stop_process
+from peers import collect, fields
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.core.rotation import quat_to_euler, wrap_pi
@@ -166,16 +166,6 @@ async def mavsdk_behind_router(port: int) -> AsyncIterator[tuple[Mavsdk, System]
         yield drone, systems[0]
 
 
-async def collect(gen: AsyncIterator[T], out: list[tuple[float, T]], stop: asyncio.Event) -> None:
-    async with contextlib.aclosing(gen) as items:  # type: ignore[type-var]
-        async for item in items:
-            out.append((time.monotonic(), item))
-            if stop.is_set():
-                return
-
-
-def fields(msg: Any) -> dict[str, Any]:
-    return dict(json.loads(msg.fields_json))
 
 
 def truth_index(run: Any, t_s: float) -> int:
