@@ -297,8 +297,9 @@ def test_evaluate_ardupilot_row_for_one_log() -> None:
 def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
     # GIVEN ArduPlane's 37 deg-bank loiters, GPS_RAW_INT 0.17-0.30 s and the compass 0.1 s behind
     # their stamps. WHEN replayed with default options: THEN the lags learned from the data keep the
-    # heading (measured: total 0.79, yaw 0.75 deg, 94 % within 2 sigma; 3.66 and 9 % with a fixed
-    # 0.1 s GNSS lag and no compass lag)
+    # heading (measured: total 0.63, yaw 0.59 deg, 99 % within 2 sigma; earlier 3.66 and 9 % with a
+    # fixed 0.1 s GNSS lag and no compass lag, and 0.93 and 85 % when the baro was taken as of its
+    # filter step's time without its latency)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, ekf = evaluate_ardupilot("plane")

@@ -52,28 +52,32 @@ def test_an_old_sample_is_compared_with_the_height_of_its_time() -> None:
 
 def test_a_climb_is_not_followed_late_when_the_baro_waits_for_the_filter_step() -> None:
     # GIVEN an estimator at its default filter rate (12.5 Hz, slower than the IMU: a 10 Hz baro
-    # sample waits up to 80 ms for its step), at rest for 10 s, then 3 s at 1 m/s^2 up, then a steady
-    # 3 m/s climb; the accelerometer reads the normal gravity of the height plus the acceleration
+    # sample waits up to 80 ms for its step, and reads its default latency late), at rest for 10 s,
+    # then 3 s at 1 m/s^2 up, then a steady 3 m/s climb; the accelerometer reads the normal gravity of
+    # the height plus the acceleration
     from mav_ahrs.core.baro import pressure_from_altitude
     from mav_ahrs.core.earth import normal_gravity
 
-    est = Estimator(EstimatorParams(latitude_deg=47.0, longitude_deg=8.0, altitude_m=0.0))
+    def height_and_accel(t: float) -> tuple[float, float]:
+        if t < 10.0:
+            return 0.0, 0.0
+        if t < 13.0:
+            return 0.5 * (t - 10.0) ** 2, 1.0
+        return 4.5 + 3.0 * (t - 13.0), 0.0
+
+    p = EstimatorParams(latitude_deg=47.0, longitude_deg=8.0, altitude_m=0.0)
+    est = Estimator(p)
     worst = 0.0
     for k in range(200 * 40):
         t = k * 0.005
-        if t < 10.0:
-            h, a = 0.0, 0.0
-        elif t < 13.0:
-            h, a = 0.5 * (t - 10.0) ** 2, 1.0
-        else:
-            h, a = 4.5 + 3.0 * (t - 13.0), 0.0
+        h, a = height_and_accel(t)
         est.push_imu(t, (0.0, 0.0, 0.0), (0.0, 0.0, -a - normal_gravity(math.radians(47.0), h)))
-        if k % 20 == 0:
-            est.push_baro(t, pressure_from_altitude(h))
+        if k % 20 == 0:  # the baro senses the height of baro_delay_s before its stamp
+            est.push_baro(t, pressure_from_altitude(height_and_accel(t - p.baro_delay_s)[0]))
         if t > 20.0:
             worst = max(worst, abs(est.output().altitude_amsl_m - h))
     # THEN the height in the climb is within 5 cm of the truth (taking each sample as of its filter
-    # step trailed by 15 cm on average and 19 cm at worst)
+    # step, without the latency, trailed by 24 cm on average and 30 cm at worst)
     assert worst < 0.05, worst
 
 

@@ -177,10 +177,12 @@ class EstimatorParams:
     """Innovation gate for barometric height, in sigmas."""
     baro_timeout_s: float = 1.0
     """Altitude is flagged invalid when no baro sample was fused for this long."""
-    baro_delay_s: float = 0.0
+    baro_delay_s: float = 0.03
     """Barometer latency behind the stamp its sample arrives with (the wait for the filter step is
     added per sample). Not learned: against 0.4 m of baro noise a 50 ms lag at 1 m/s (5 cm) is not
-    separable from the data."""
+    separable from the data. 0.03 s from ArduPilot SITL's four development logs, where it beat 0
+    and 0.06 on every one (altitude and attitude; their plain ISA height reads 58 ms behind
+    SIM_STATE); a MEMS baro's conversion and averaging take some tens of ms."""
 
     # --- Horizontal channel constraint (no GNSS) --------------------------------------------
     horizontal_velocity_sigma_m_s: float = 5.0
