@@ -5,8 +5,9 @@ of its dozen operations costs a microsecond or two of call overhead, more than t
 compiled loop does the whole update in a few. Both implementations compute the same thing (tested
 against each other to 1e-12, and the estimator end to end), and the numpy one is the reference.
 
-The default is numpy. ``MAV_AHRS_KERNELS=numba`` (``pip install mav-ahrs[fast]``) uses the compiled
-kernels: worth it for replaying fleets of logs (``mav-ahrs replay --fast`` sets it), not for the live
+The default is numpy. ``MAV_AHRS_KERNELS=numba`` (``pip install mav-ahrs[fast]``) makes a process use
+the compiled kernels; a replay passes its own choice to :func:`select` (``mav-ahrs replay --fast``
+takes numba only for a log long enough to pay back its load time). They are not for the live
 service, because numba costs about 160 MB of memory per process (LLVM) and the live service needs
 0.5 % of a core anyway. The choice is made once per process, at the first :func:`load` (an
 :class:`~mav_ahrs.Estimator` calls it when it is made, so that compiling, or loading the machine code
