@@ -15,7 +15,7 @@ import random
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Coroutine
 from typing import Any, TypeVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -169,3 +169,13 @@ async def collect(gen: AsyncIterator[T], out: list[tuple[float, T]], stop: async
 def fields(msg: Any) -> dict[str, Any]:
     """The fields of a MAVSDK mavlink_direct message."""
     return dict(json.loads(msg.fields_json))
+
+
+def run_async(coro: Coroutine[Any, Any, T], timeout_s: float = 60.0) -> T:
+    """``asyncio.run`` of ``coro``, cancelled with TimeoutError after ``timeout_s``."""
+
+    async def guarded() -> T:
+        async with asyncio.timeout(timeout_s):
+            return await coro
+
+    return asyncio.run(guarded())

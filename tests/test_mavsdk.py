@@ -14,14 +14,14 @@ import contextlib
 import json
 import math
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
 from conftest import HOST, ServiceProcess, free_udp_port, site_overrides, start_feeder, stop_process
-from peers import collect, fields
+from peers import collect, fields, run_async
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.core.rotation import quat_to_euler, wrap_pi
@@ -36,19 +36,10 @@ except (ImportError, OSError) as exc:  # the wheel's libcmavsdk.so could not loa
     pytest.skip(f"mavsdk 4.x native binding unavailable: {exc!r}", allow_module_level=True)
 
 pytestmark = pytest.mark.timeout(120)
-T = TypeVar("T")
 SEED = 3
 SPEED = 2.0  # x real time: 50 Hz of sample time arrives at 100 Hz of wall time
 OUR_ID = (1, 200)
 AQ = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-
-
-def run_async(coro: Coroutine[Any, Any, T], timeout_s: float = 60.0) -> T:
-    async def guarded() -> T:
-        async with asyncio.timeout(timeout_s):
-            return await coro
-
-    return asyncio.run(guarded())
 
 
 @dataclass

@@ -34,15 +34,15 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
 from conftest import HOST, ServiceProcess, free_udp_port, site_overrides, start_feeder, stop_process
-from peers import collect, fields
+from peers import collect, fields, run_async
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.core.rotation import quat_to_euler, wrap_pi
@@ -60,7 +60,6 @@ pytestmark = [
     pytest.mark.timeout(150),
     pytest.mark.skipif(not os.access(MAVPROXY, os.X_OK), reason=f"MAVProxy not installed at {MAVPROXY}"),
 ]
-T = TypeVar("T")
 SEED = 5
 SPEED = 2.0
 DURATION_S = 40.0
@@ -140,14 +139,6 @@ def routed(start_service: Callable[..., ServiceProcess], tmp_path: Path) -> Iter
         mp_log.close()
 
 
-def run_async(coro: Coroutine[Any, Any, T], timeout_s: float = 90.0) -> T:
-    async def guarded() -> T:
-        async with asyncio.timeout(timeout_s):
-            return await coro
-
-    return asyncio.run(guarded())
-
-
 @contextlib.asynccontextmanager
 async def mavsdk_behind_router(port: int) -> AsyncIterator[tuple[Mavsdk, System]]:
     try:
@@ -203,7 +194,7 @@ def test_mavsdk_behind_mavproxy_gets_our_attitude_beside_the_autopilots(routed: 
             out.update(quats=quats, eulers=eulers, raw_q=raw_q, raw_att=raw_att)
             return out
 
-    got = run_async(scenario())
+    got = run_async(scenario(), timeout_s=90.0)
     run = routed.run
     # GIVEN the vehicle as MAVSDK sees it behind the router: found by the autopilot's HEARTBEAT, with us
     # as a second component
