@@ -81,6 +81,28 @@ def test_a_climb_is_not_followed_late_when_the_baro_waits_for_the_filter_step() 
     assert worst < 0.05, worst
 
 
+def test_a_sample_older_than_the_timeout_is_refused_and_counted() -> None:
+    # GIVEN a still estimator at 200 Hz with a 10 Hz baro for 10 s, then 10 s without baro
+    from mav_ahrs.core.baro import pressure_from_altitude
+
+    est = Estimator(EstimatorParams(latitude_deg=47.0, longitude_deg=8.0, altitude_m=0.0))
+    for k in range(4000):
+        t = k * 0.005
+        est.push_imu(t, (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665))
+        if k % 20 == 0 and t <= 10.0:
+            est.push_baro(t, 101325.0)
+    before = est.output().altitude_amsl_m
+    # WHEN a sample arrives stamped 8 s behind the IMU (after the last one, so in order) with a
+    # 100 m different height
+    accepted = est.push_baro(12.0, pressure_from_altitude(100.0))
+    for k in range(4000, 4100):
+        est.push_imu(k * 0.005, (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665))
+    # THEN it is refused and counted, and the height did not move
+    assert not accepted
+    assert est.counters["baro_rejected_time"] == 1
+    assert abs(est.output().altitude_amsl_m - before) < 0.05
+
+
 def test_altitude_validity_follows_the_timeout_in_the_estimator() -> None:
     # GIVEN a level, still estimator with baro at 10 Hz and a 0.5 s baro timeout
     p = dataclasses.replace(EstimatorParams(latitude_deg=47.0, longitude_deg=8.0), baro_timeout_s=0.5)

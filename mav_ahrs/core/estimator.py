@@ -546,6 +546,10 @@ class Estimator:
             return self._bad(c, "baro_rejected_range", t)
         if _repeats_or_steps_back(s.last_baro_s, t):
             return self._bad(c, "baro_rejected_time", t)
+        if s.imu_time_s is not None and s.imu_time_s - t > self.params.baro_timeout_s:
+            # Older than the timeout: not a current height, and compared with the height of its
+            # time it would move the climb rate by its age times its residual.
+            return self._bad(c, "baro_rejected_time", t)
         s.last_baro_s = t
         c["baro_accepted"] += 1
         height = baro_model.altitude_from_pressure(pressure)
