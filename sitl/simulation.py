@@ -343,7 +343,11 @@ def simulate(
         t_read = _sample_times(baro_cfg.true_rate_hz, dur)
         t_baro = t_baro[t_baro >= t_read[0] - 1e-9]
         read = simulate_baro(
-            baro_cfg, baro_cfg.true_rate_hz, np.interp(t_read, tr.t, tr.alt_m), temp_profile(t_read), s_baro
+            baro_cfg,
+            baro_cfg.true_rate_hz,
+            np.interp(t_read - baro_cfg.delay_s, tr.t, tr.alt_m),
+            temp_profile(t_read),
+            s_baro,
         )
         j = np.searchsorted(t_read, t_baro + 1e-9, side="right") - 1
         baro_fresh = np.concatenate([[True], j[1:] != j[:-1]])
@@ -356,12 +360,10 @@ def simulate(
         )
     else:
         alt_baro = np.interp(t_baro, tr.t, tr.alt_m)
-        baro_out = simulate_baro(baro_cfg, baro_rate_hz, alt_baro, temp_profile(t_baro), s_baro)
-        baro_p, baro_temp, baro_p_true = (
-            baro_out.pressure_pa,
-            baro_out.temperature_c,
-            baro_out.pressure_true_pa,
-        )
+        alt_sensed = np.interp(t_baro - baro_cfg.delay_s, tr.t, tr.alt_m) if baro_cfg.delay_s else alt_baro
+        baro_out = simulate_baro(baro_cfg, baro_rate_hz, alt_sensed, temp_profile(t_baro), s_baro)
+        baro_p, baro_temp = baro_out.pressure_pa, baro_out.temperature_c
+        baro_p_true = pressure_from_altitude(alt_baro)  # truth: the height at the timestamp
 
     wind_grid = tr.wind_ned if tr.wind_ned is not None else np.zeros_like(tr.vel_ned)
     tas_grid = np.linalg.norm(tr.vel_ned - wind_grid, axis=1)
@@ -522,6 +524,8 @@ def _new_models(sc: Scenario, mag: MagConfig, baro: BaroConfig, imu: ImuConfig) 
         out.append("mag_motor_current")
     if baro.true_rate_hz > 0.0:
         out.append("baro_held")
+    if baro.delay_s > 0.0:
+        out.append("baro_delay")
     if imu.lpf_hz > 0.0:
         out.append("imu_lpf")
     if sc.vehicle == "handheld":

@@ -359,6 +359,24 @@ def test_held_baro_and_mag_values(tmp_path: Path) -> None:
     assert header == list(TRUTH_COLUMNS + TRUTH_EXTRA_COLUMNS)
 
 
+def test_baro_reads_the_height_of_delay_s_before_its_timestamp() -> None:
+    from sitl.atmosphere import altitude_from_pressure
+
+    for baro in ({"delay_s": 0.1}, {"delay_s": 0.1, "true_rate_hz": 10.0}):
+        run = simulate("held_baro", seed=1, ideal=True, overrides={"baro": baro})
+        b, tr = run.baro, run.truth
+        made = b.sample_t_s if b.sample_t_s is not None else b.t_s
+        sensed = altitude_from_pressure(b.pressure_pa)
+        climbing = np.abs(np.interp(made, tr.t_s, -tr.vel_ned_m_s[:, 2])) > 0.5
+        assert climbing.sum() > 100
+        late = sensed - np.interp(made - 0.1, tr.t_s, tr.alt_m)
+        now = sensed - np.interp(made, tr.t_s, tr.alt_m)
+        assert np.abs(late[climbing]).max() < 0.01  # the height 0.1 s before the reading was made
+        assert np.abs(now[climbing]).min() > 0.04  # not the height at its timestamp (>= 0.5 m/s * 0.1 s)
+        truth_h = altitude_from_pressure(b.pressure_true_pa)  # the truth column: height at the timestamp
+        assert np.abs(truth_h - np.interp(b.t_s, tr.t_s, tr.alt_m)).max() < 0.005
+
+
 # ---------------------------------------------------------------- 7. motor vibration
 def test_motor_vibration_behind_the_20hz_filter_aliases() -> None:
     run = simulate("vibe_motor", seed=1)

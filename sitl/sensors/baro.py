@@ -37,6 +37,9 @@ class BaroConfig:
     # > 0: the sensor makes new readings at this rate and the autopilot repeats the newest at the
     # output rate (ArduPilot SITL baro at 10 Hz, sent at 50 Hz in SCALED_PRESSURE). 0: all fresh.
     true_rate_hz: float = 0.0
+    # The reading describes the height this long before its timestamp: conversion time plus the
+    # autopilot's filtering (ArduPilot EKF3 assumes EK3_HGT_DELAY = 60 ms). 0: none.
+    delay_s: float = 0.0
 
 
 def ideal_baro_config(cfg: BaroConfig) -> BaroConfig:
