@@ -37,7 +37,7 @@ import numpy as np
 
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.io.mavlink_out import (
+from mav_ahrs.io.mavlink.encode import (
     ESTIMATOR_ACCEL_ERROR,
     ESTIMATOR_ATTITUDE,
     ESTIMATOR_POS_VERT_ABS,

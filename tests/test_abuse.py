@@ -307,7 +307,7 @@ def test_a_lost_validity_is_on_the_wire_at_once_not_at_the_next_health_tick() ->
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from mav_ahrs.core.health import HealthFlags
-    from mav_ahrs.io.mavlink_out import ESTIMATOR_ATTITUDE
+    from mav_ahrs.io.mavlink.encode import ESTIMATOR_ATTITUDE
     from sitl import simulate
     from sitl.mavlink_out import encode_run
 

@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 
 from mav_ahrs import Estimator, EstimatorParams, HealthFlags
 from mav_ahrs.config import FACTORY_KEY_ENV, ConfigError, config_to_toml, load_config
-from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder, wire_times
+from mav_ahrs.io.mavlink.encode import NonFiniteOutput, OutputEncoder, wire_times
 
 # ---------------------------------------------------------------------------------------- encoders
 PARAMS = EstimatorParams(latitude_deg=-35.36, longitude_deg=149.17, altitude_m=584.0)

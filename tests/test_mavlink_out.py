@@ -11,7 +11,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
-from mav_ahrs.io.mavlink_out import (
+from mav_ahrs.io.mavlink.encode import (
     SYSTEM_STATUS_FOR,
     NonFiniteOutput,
     OutputEncoder,

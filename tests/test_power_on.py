@@ -40,7 +40,7 @@ from mav_ahrs.core.aid_sources.mag_heading import tilt_compensated_heading
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.wmm import decimal_year, geomagnetic_field
 from mav_ahrs.faultlog import FaultLog
-from mav_ahrs.io.mavlink_out import (
+from mav_ahrs.io.mavlink.encode import (
     SENSOR_3D_ACCEL,
     SENSOR_3D_GYRO,
     SENSOR_3D_MAG,

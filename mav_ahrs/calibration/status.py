@@ -18,7 +18,7 @@ import numpy as np
 
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord
-from mav_ahrs.io.mavlink_out import SENSOR_3D_ACCEL, SENSOR_3D_GYRO, SENSOR_3D_MAG
+from mav_ahrs.io.mavlink.encode import SENSOR_3D_ACCEL, SENSOR_3D_GYRO, SENSOR_3D_MAG
 from mav_ahrs.io.samples import ImuSample, MagSample, Vec3
 
 SENSORS = ("gyro", "accel", "mag")

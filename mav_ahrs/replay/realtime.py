@@ -18,7 +18,7 @@ from typing import Any
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.io.logs import detect_format
 from mav_ahrs.io.logs.records import Item
-from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR, NonFiniteOutput, OutputEncoder
+from mav_ahrs.io.mavlink.encode import SYSTEM_STATUS_FOR, NonFiniteOutput, OutputEncoder
 from mav_ahrs.io.samples import ImuSample
 from mav_ahrs.replay.engine import replay_log
 from mav_ahrs.replay.fleet import Settings

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from mav_ahrs.core.estimator import EstimatorOutput
-from mav_ahrs.io.mavlink_out import NonFiniteOutput, OutputEncoder
+from mav_ahrs.io.mavlink.encode import NonFiniteOutput, OutputEncoder
 
 _AUTOPILOT_INVALID, _GCS = 8, 6
 

@@ -16,7 +16,7 @@ from mav_ahrs.bit import BitMonitor, FaultEvent, Severity
 from mav_ahrs.calibration.status import CalibrationStatus
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
+from mav_ahrs.io.mavlink.encode import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.modes import ModeManager
 from mav_ahrs.selftest import SelfTest
 from mav_ahrs.service.events import FaultEvents

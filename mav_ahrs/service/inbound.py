@@ -198,5 +198,5 @@ class Inbound:
             for msg in self.streams.poll(time.monotonic(), reboot_count(self.ingest.counters)):
                 if enc is None:
                     continue
-                self.tx.send_to_inputs(enc._pack(msg))
+                self.tx.send_to_inputs(enc.pack(msg))
                 self.stats.counters["stream_requests"] += 1

@@ -36,7 +36,7 @@ from mav_ahrs.calibration.magcal_session import (
 )
 from mav_ahrs.calibration.store import CalibrationRecord, save_calibration
 from mav_ahrs.core.params import EstimatorParams
-from mav_ahrs.io.mavlink_out import OutputEncoder
+from mav_ahrs.io.mavlink.encode import OutputEncoder
 from mav_ahrs.io.samples import MagSample
 from mav_ahrs.service.power_on import CalibrationSlot
 

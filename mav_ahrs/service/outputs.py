@@ -21,7 +21,7 @@ from mav_ahrs.bit import BitMonitor
 from mav_ahrs.config import RatesConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.io.mavlink_out import NonFiniteOutput
+from mav_ahrs.io.mavlink.encode import NonFiniteOutput
 from mav_ahrs.pipeline import SampleClock
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts

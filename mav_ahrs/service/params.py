@@ -11,8 +11,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
-
 from mav_ahrs import mavparams
 from mav_ahrs.calibration.store import save_calibration
 from mav_ahrs.config import ServiceConfig
@@ -94,14 +92,7 @@ class ParamProtocol:
         enc = self._encoder()
         assert enc is not None
         spec = mavparams.TABLE[index]
-        m = enc.mav.param_value_encode(
-            spec.name.encode(),
-            self.value(index),
-            mavlink2.MAV_PARAM_TYPE_REAL32,
-            len(mavparams.TABLE),
-            index,
-        )
-        return enc._pack(m)
+        return enc.param_value(spec.name, self.value(index), len(mavparams.TABLE), index)
 
     def on_message(self, msg: Any) -> None:
         c = self._counters

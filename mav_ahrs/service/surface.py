@@ -12,7 +12,7 @@ from mav_ahrs.calibration.status import CalibrationStatus
 from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
-from mav_ahrs.io.mavlink_out import OutputEncoder
+from mav_ahrs.io.mavlink.encode import OutputEncoder
 from mav_ahrs.io.samples import Sample
 from mav_ahrs.io.transports import Link
 from mav_ahrs.pipeline import SamplePipeline

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from mav_ahrs.io.mavlink_out import OutputEncoder
+from mav_ahrs.io.mavlink.encode import OutputEncoder
 from mav_ahrs.io.transports import Link
 from mav_ahrs.service.stats import ServiceStats
 

@@ -222,9 +222,10 @@ class OutputEncoder:
         except NonFiniteOutput:
             self.refused[name] = self.refused.get(name, 0) + 1
             raise
-        return self._pack(msg)
+        return self.pack(msg)
 
-    def _pack(self, msg: object) -> bytes:
+    def pack(self, msg: object) -> bytes:
+        """Any pymavlink message (e.g. a stream request) as our bytes, with our next sequence number."""
         data = bytes(msg.pack(self.mav))  # type: ignore[attr-defined]
         self.mav.seq = (self.mav.seq + 1) % 256  # pack() does not advance it (only MAVLink.send does)
         return data
@@ -376,7 +377,13 @@ class OutputEncoder:
         raw = str(text).encode("utf-8", "replace")[:STATUSTEXT_MAX_BYTES]  # a lone surrogate: '?'
         severity = _clamp(severity, 0, 7)
         raw = raw.decode("utf-8", "ignore").encode("utf-8")  # never cut a character in half
-        return self._pack(self.mav.statustext_encode(severity, raw))
+        return self.pack(self.mav.statustext_encode(severity, raw))
+
+    def param_value(self, name: str, value: float, count: int, index: int) -> bytes:
+        """PARAM_VALUE of one parameter (every one of ours is a REAL32), ``index`` of ``count``."""
+        return self.pack(
+            self.mav.param_value_encode(name.encode(), value, mavlink2.MAV_PARAM_TYPE_REAL32, count, index)
+        )
 
     def command_ack(self, command: int, result: int, target_system: int, target_component: int) -> bytes:
         return self._guard(

@@ -1,0 +1,1 @@
+"""MAVLink at the edge: decoding, encoding, framing, signatures."""
