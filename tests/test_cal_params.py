@@ -13,14 +13,13 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from test_modes import KEY, CaptureLink, _gcs, _power_on, _send
 
-from mav_ahrs import mavparams
 from mav_ahrs.calibration.accel import AccelCalibration
 from mav_ahrs.calibration.mag import MagCalibration
 from mav_ahrs.calibration.store import CalibrationRecord, load_calibration, save_calibration
 from mav_ahrs.calibration.thermal import ThermalBiasModel
 from mav_ahrs.config import load_config
 from mav_ahrs.modes import Mode
-from mav_ahrs.service import Service
+from mav_ahrs.service import Service, param_table
 
 SENSOR = "imu7"
 F32 = {"rel": 1e-6, "abs": 1e-7}  # PARAM_VALUE carries a float32
@@ -74,12 +73,12 @@ def _read(service: Service, capture: CaptureLink, name: str) -> float:
 
 # ---------------------------------------------------------------------------- the table
 def test_table_names_units_and_docs() -> None:
-    names = [p.name for p in mavparams.TABLE]
-    assert len(set(names)) == len(names) == len(mavparams.PARAMS) + len(mavparams.CAL_PARAMS) == 41
-    assert all(len(n) <= mavparams.NAME_MAX for n in names)
-    assert all(p.name.startswith("CAL_") for p in mavparams.CAL_PARAMS)
+    names = [p.name for p in param_table.TABLE]
+    assert len(set(names)) == len(names) == len(param_table.PARAMS) + len(param_table.CAL_PARAMS) == 41
+    assert all(len(n) <= param_table.NAME_MAX for n in names)
+    assert all(p.name.startswith("CAL_") for p in param_table.CAL_PARAMS)
     doc = (Path(__file__).parents[1] / "docs" / "params.md").read_text()
-    for i, p in enumerate(mavparams.CAL_PARAMS, start=len(mavparams.PARAMS)):
+    for i, p in enumerate(param_table.CAL_PARAMS, start=len(param_table.PARAMS)):
         row = next((line for line in doc.splitlines() if line.startswith(f"| {i} | `{p.name}` |")), None)
         assert row is not None, f"{p.name} (index {i}) not in docs/params.md"
         assert f"`{p.field}`" in row and f"| {p.unit} |" in row, row
@@ -87,11 +86,11 @@ def test_table_names_units_and_docs() -> None:
 
 def test_cal_set_round_trips_every_parameter_and_keeps_the_rest() -> None:
     rec = _record()
-    before = mavparams.cal_values(rec)
-    for p in mavparams.CAL_PARAMS:
+    before = param_table.cal_values(rec)
+    for p in param_table.CAL_PARAMS:
         value = before[p.name] + (0.01 if p.hi - before[p.name] > 0.01 else -0.01)
-        out = mavparams.cal_set(rec, p.name, value, sensor_id="other", date="2026-12-13")
-        after = mavparams.cal_values(out)
+        out = param_table.cal_set(rec, p.name, value, sensor_id="other", date="2026-12-13")
+        after = param_table.cal_values(out)
         assert after[p.name] == value
         assert {k: v for k, v in after.items() if k != p.name} == {
             k: v for k, v in before.items() if k != p.name
@@ -103,9 +102,9 @@ def test_cal_set_round_trips_every_parameter_and_keeps_the_rest() -> None:
             rec.metrics,
         )
         assert out.source[p.section] == "MAVLink PARAM_SET"
-    s = mavparams.cal_set(rec, "CAL_MAG_ODI_Z", 0.04, sensor_id="", date="").mag
+    s = param_table.cal_set(rec, "CAL_MAG_ODI_Z", 0.04, sensor_id="", date="").mag
     assert s is not None and s.matrix[1, 2] == s.matrix[2, 1] == 0.04  # S stays symmetric
-    new = mavparams.cal_set(None, "CAL_GYR_OFS_Z", 0.01, sensor_id="imu0", date="2026-12-13")
+    new = param_table.cal_set(None, "CAL_GYR_OFS_Z", 0.01, sensor_id="imu0", date="2026-12-13")
     assert (new.sensor_id, new.gyro_bias_rad_s, new.mag, new.accel) == ("imu0", (0.0, 0.0, 0.01), None, None)
 
 
@@ -118,7 +117,7 @@ def test_list_reports_identity_defaults_when_uncalibrated(tmp_path: Path) -> Non
     values = capture.of_type("PARAM_VALUE")
     assert [(v.param_index, v.param_count) for v in values] == [(i, 41) for i in range(41)]
     cal = {v.param_id: v.param_value for v in values if v.param_id.startswith("CAL_")}
-    assert cal == {p.name: p.default for p in mavparams.CAL_PARAMS}
+    assert cal == {p.name: p.default for p in param_table.CAL_PARAMS}
     assert cal["CAL_MAG_DIA_X"] == cal["CAL_ACC_SCL_Z"] == 1.0 and cal["CAL_ACC_MIS_ZY"] == 0.0
 
 
@@ -131,7 +130,7 @@ def test_read_by_name_and_index_in_normal_mode_from_the_store(tmp_path: Path) ->
     assert _read(service, capture, "CAL_MAG_ODI_Z") == pytest.approx(0.03, **F32)  # S[1][2]
     assert _read(service, capture, "CAL_ACC_MIS_YX") == pytest.approx(0.001, **F32)  # C[1][0]
     assert _read(service, capture, "CAL_GYR_OFS_X") == pytest.approx(0.004, **F32)
-    index = mavparams.INDEX["CAL_ACC_OFS_Z"]
+    index = param_table.INDEX["CAL_ACC_OFS_Z"]
     capture.messages.clear()
     gcs = _gcs()
     _send(service, gcs, gcs.param_request_read_encode(1, 200, b"", index))
@@ -141,7 +140,7 @@ def test_read_by_name_and_index_in_normal_mode_from_the_store(tmp_path: Path) ->
     capture.messages.clear()
     _send(service, gcs, gcs.param_request_list_encode(1, 0))  # broadcast to every component
     listed = {v.param_id: v.param_value for v in capture.of_type("PARAM_VALUE")}
-    for name, value in mavparams.cal_values(_record()).items():
+    for name, value in param_table.cal_values(_record()).items():
         assert listed[name] == pytest.approx(value, **F32), name
 
 
@@ -159,8 +158,8 @@ def test_factory_signed_set_is_persisted_to_the_store_and_applies_at_power_on(tm
     stored = load_calibration(tmp_path / "cal.json", SENSOR)
     assert stored.mag is not None
     assert stored.mag.matrix[0, 1] == stored.mag.matrix[1, 0] == pytest.approx(0.025, **F32)
-    expected = {**mavparams.cal_values(_record()), "CAL_MAG_ODI_X": stored.mag.matrix[0, 1]}
-    assert mavparams.cal_values(stored) == expected
+    expected = {**param_table.cal_values(_record()), "CAL_MAG_ODI_X": stored.mag.matrix[0, 1]}
+    assert param_table.cal_values(stored) == expected
     assert stored.to_content()["gyro_thermal"] == _record().to_content()["gyro_thermal"]  # kept
     assert stored.source["mag"] == "MAVLink PARAM_SET" and stored.sensor_id == SENSOR
     # AND the running service still uses what it loaded; a read reports the value to come
@@ -212,7 +211,7 @@ def test_factory_invalid_values_are_refused_and_the_store_untouched(
     service, capture = _factory(tmp_path)
     _set(service, _gcs(KEY), name, value)
     (pv,) = capture.of_type("PARAM_VALUE")
-    assert pv.param_value == pytest.approx(mavparams.cal_values(_record())[name], **F32)
+    assert pv.param_value == pytest.approx(param_table.cal_values(_record())[name], **F32)
     assert [t.text for t in capture.of_type("STATUSTEXT")] == [f"AHRS: {name} not set"]
     c = service.stats.counters
     assert (c["param_set_invalid"], c["param_set_accepted"]) == (1, 0)

@@ -142,7 +142,7 @@ def test_not_a_calibration_file_and_bad_values_are_refused(tmp_path: Path) -> No
 _WRITER = r"""
 import sys, time
 import numpy as np
-from mav_ahrs.calibration.store import atomic_write_bytes
+from mav_ahrs.io.atomic_file import atomic_write_bytes
 def hook(n):
     if n >= 1 << 16:
         print("PARTIAL", flush=True)

@@ -52,10 +52,10 @@ def test_import_mav_ahrs_loads_no_heavy_module_and_not_even_numpy(env: dict[str,
 
 def test_the_public_api_still_imports_from_the_package(env: dict[str, str]) -> None:
     code = bench.import_code(
-        "from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags, mavparams\n"
+        "from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags, config\n"
         "import mav_ahrs\n"
         "assert mav_ahrs.Estimator is Estimator and Estimator.__module__ == 'mav_ahrs.core.estimator'\n"
-        "assert mav_ahrs.HealthFlags.ATTITUDE_VALID and mav_ahrs.mavparams is mavparams\n"
+        "assert mav_ahrs.HealthFlags.ATTITUDE_VALID and mav_ahrs.config is config\n"
         "assert set(mav_ahrs.__all__) <= set(dir(mav_ahrs))\n"
         "try:\n"
         "    mav_ahrs.no_such_name\n"

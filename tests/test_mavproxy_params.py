@@ -35,9 +35,9 @@ import numpy as np
 import pytest
 from conftest import HOST, ServiceProcess, free_udp_port, start_feeder, stop_process
 
-from mav_ahrs import mavparams
 from mav_ahrs.calibration.mag import MagCalibration
 from mav_ahrs.calibration.store import CalibrationRecord, load_calibration, save_calibration
+from mav_ahrs.service import param_table
 
 MAVPROXY = os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
 pytestmark = [
@@ -134,7 +134,7 @@ def _record() -> CalibrationRecord:
 
 
 def _stored(path: Path) -> dict[str, float]:
-    return mavparams.cal_values(load_calibration(path, SENSOR))
+    return param_table.cal_values(load_calibration(path, SENSOR))
 
 
 @pytest.fixture
@@ -189,8 +189,8 @@ def test_mavproxy_param_fetch_and_show_read_our_params_and_a_signed_set_is_store
     # WHEN MAVProxy fetches our parameter list
     mp.wait_for(r"Received 41 parameters", 10.0, since=mp.cmd("param fetch"))
     # THEN `param show` lists every CAL_* with the stored values (float32 on the wire)
-    shown = mp.show("CAL_*", expected=len(mavparams.CAL_PARAMS))
-    expected = mavparams.cal_values(_record())
+    shown = mp.show("CAL_*", expected=len(param_table.CAL_PARAMS))
+    expected = param_table.cal_values(_record())
     assert shown.keys() == expected.keys()
     for name, value in expected.items():
         assert shown[name] == pytest.approx(value, rel=1e-6, abs=1e-7), name
@@ -241,7 +241,7 @@ def test_mavproxy_signed_param_set_is_refused_in_normal_mode(
         r"Failed to set CAL_GYR_OFS_Z to 0.01 \(invalid returned value (\S+)\)", 10.0, since=since
     )
     assert float(failed[1]) == pytest.approx(0.001, rel=1e-6)
-    assert _stored(tmp_path / "cal.json") == mavparams.cal_values(_record())
+    assert _stored(tmp_path / "cal.json") == param_table.cal_values(_record())
     assert mp.show("CAL_GYR_OFS_Z", expected=1)["CAL_GYR_OFS_Z"] == pytest.approx(0.001, rel=1e-6)
     assert service.stop() == 0
     c = service.final_counters()["counters"]

@@ -11,11 +11,10 @@ import pytest
 from conftest import CaptureLink
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mav_ahrs import mavparams
 from mav_ahrs.config import load_config
 from mav_ahrs.io.samples import ImuSample
 from mav_ahrs.modes import Mode, ModeManager
-from mav_ahrs.service import Service
+from mav_ahrs.service import Service, param_table
 
 KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))
@@ -198,15 +197,15 @@ def test_param_request_list_returns_every_documented_param(tmp_path: Path) -> No
     gcs = _gcs()
     _send(service, gcs, gcs.param_request_list_encode(1, 200))
     values = capture.of_type("PARAM_VALUE")
-    n = len(mavparams.TABLE)  # the estimator tunables first, then the calibration values (test_cal_params)
+    n = len(param_table.TABLE)  # the estimator tunables first, then the calibration values (test_cal_params)
     assert [(v.param_id, v.param_index, v.param_count) for v in values] == [
-        (p.name, i, n) for i, p in enumerate(mavparams.TABLE)
+        (p.name, i, n) for i, p in enumerate(param_table.TABLE)
     ]
-    for v, p in zip(values[: len(mavparams.PARAMS)], mavparams.PARAMS, strict=True):
+    for v, p in zip(values[: len(param_table.PARAMS)], param_table.PARAMS, strict=True):
         assert v.param_type == mavlink2.MAV_PARAM_TYPE_REAL32
         assert v.param_value == pytest.approx(getattr(service.cfg.estimator, p.field), rel=1e-6)
     doc = (Path(__file__).parents[1] / "docs" / "params.md").read_text()
-    for p in mavparams.TABLE:
+    for p in param_table.TABLE:
         assert len(p.name) <= 16
         assert f"`{p.name}`" in doc and f"`{p.field}`" in doc
 
@@ -221,8 +220,8 @@ def test_param_request_read_by_name_and_index(tmp_path: Path) -> None:
     _send(service, gcs, gcs.param_request_read_encode(1, 42, b"AHRS_BARO_GATE", -1))  # another component
     values = capture.of_type("PARAM_VALUE")
     assert [(v.param_id, v.param_index) for v in values] == [
-        ("AHRS_BARO_GATE", mavparams.BY_NAME["AHRS_BARO_GATE"]),
-        (mavparams.PARAMS[0].name, 0),
+        ("AHRS_BARO_GATE", param_table.BY_NAME["AHRS_BARO_GATE"]),
+        (param_table.PARAMS[0].name, 0),
     ]
     assert service.stats.counters["param_unknown"] == 2
 

@@ -16,8 +16,8 @@ from conftest import CaptureLink
 from peers import mav, signing_now
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mav_ahrs import signing
 from mav_ahrs.config import load_config
+from mav_ahrs.io.mavlink import signing
 from mav_ahrs.io.samples import ImuSample
 from mav_ahrs.modes import Mode
 from mav_ahrs.service import Service

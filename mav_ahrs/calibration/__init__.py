@@ -21,7 +21,6 @@ from mav_ahrs.calibration.mag import MagAcceptance, MagCalibration, MagFitReport
 from mav_ahrs.calibration.store import (
     CalibrationError,
     CalibrationRecord,
-    atomic_write_bytes,
     load_calibration,
     save_calibration,
 )
@@ -31,6 +30,7 @@ from mav_ahrs.calibration.thermal import (
     fit_thermal_bias,
     gyro_bias_at_rest,
 )
+from mav_ahrs.io.atomic_file import atomic_write_bytes
 
 __all__ = [
     "AccelCalibration",

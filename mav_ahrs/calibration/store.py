@@ -9,10 +9,10 @@ separators=(",", ":"), ensure_ascii=True, allow_nan=False)``, UTF-8). ``content`
 identity, the calibration date (passed in: nothing here reads a clock), the temperature range, the
 fitted models and their fit metrics.
 
-Writing (:func:`atomic_write_bytes`): a temporary file in the same directory, fsync, ``os.replace``
-over the target, fsync of the directory, so a crash at any point leaves either the old file or the
-new one, never a mix. A crash before the rename can leave a ``.NAME.*.tmp`` file beside it, which
-loading ignores.
+Writing (:func:`mav_ahrs.io.atomic_file.atomic_write_bytes`): a temporary file in the same
+directory, fsync, ``os.replace`` over the target, fsync of the directory, so a crash at any point
+leaves either the old file or the new one, never a mix. A crash before the rename can leave a
+``.NAME.*.tmp`` file beside it, which loading ignores.
 
 Loading (:func:`load_calibration`) refuses, with :class:`CalibrationError` and its ``reason``:
 ``missing`` (no file), ``unreadable`` (I/O error), ``json`` (truncated or corrupted: not valid JSON),
@@ -26,9 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +35,7 @@ import numpy as np
 from mav_ahrs.calibration.accel import AccelCalibration
 from mav_ahrs.calibration.mag import MagCalibration
 from mav_ahrs.calibration.thermal import ThermalBiasModel
+from mav_ahrs.io.atomic_file import atomic_write_bytes
 
 FORMAT = "mav-ahrs-calibration"
 SCHEMA_VERSION = 1
@@ -135,42 +133,6 @@ def encode_calibration(record: CalibrationRecord, schema_version: int = SCHEMA_V
         "content": content,
     }
     return (json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
-
-
-def atomic_write_bytes(
-    path: str | Path,
-    data: bytes,
-    *,
-    chunk_size: int = 1 << 16,
-    on_chunk: Callable[[int], None] | None = None,
-) -> None:
-    """Write ``data`` to ``path`` atomically: temp file in the same directory, fsync, ``os.replace``,
-    fsync of the directory. ``on_chunk(bytes_written)`` is called after each chunk (a test hook)."""
-    target = Path(path)
-    directory = target.parent if str(target.parent) else Path(".")
-    directory.mkdir(parents=True, exist_ok=True)  # a default state directory that does not exist yet
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            for i in range(0, len(data), chunk_size):
-                fh.write(data[i : i + chunk_size])
-                if on_chunk is not None:
-                    fh.flush()
-                    on_chunk(min(i + chunk_size, len(data)))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    dfd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 def save_calibration(path: str | Path, record: CalibrationRecord) -> None:

@@ -25,7 +25,6 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs import mavparams
 from mav_ahrs.calibration.magcal_session import (
     MagCalOptions,
     MagCalResult,
@@ -38,6 +37,7 @@ from mav_ahrs.calibration.store import CalibrationRecord, save_calibration
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.mavlink.encode import OutputEncoder
 from mav_ahrs.io.samples import MagSample
+from mav_ahrs.service import param_table
 from mav_ahrs.service.power_on import CalibrationSlot
 
 log = logging.getLogger("mav_ahrs.magcal")
@@ -220,7 +220,7 @@ class MagCalLink:
         # The store's newest content: pending CAL_* parameter writes stay in it (and stay pending).
         pending: CalibrationRecord | None = slot.pending
         base: CalibrationRecord | None = pending or slot.record
-        sensor_id = base.sensor_id if base is not None else (ports.sensor_id or mavparams.DEFAULT_SENSOR_ID)
+        sensor_id = base.sensor_id if base is not None else (ports.sensor_id or param_table.DEFAULT_SENSOR_ID)
         date = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         record = mag_record(base, result, sensor_id, date)
         try:

@@ -10,8 +10,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs import signing
 from mav_ahrs.core.estimator import Estimator
+from mav_ahrs.io.mavlink import signing
 from mav_ahrs.io.samples import ImuSample
 from mav_ahrs.modes import Mode, ModeChange, ModeManager
 from mav_ahrs.service.events import FaultEvents

@@ -11,10 +11,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from mav_ahrs import mavparams
 from mav_ahrs.calibration.store import save_calibration
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.service import param_table
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.power_on import CalibrationSlot
 from mav_ahrs.service.stats import Counters
@@ -35,9 +35,9 @@ def load_pending(cfg: ServiceConfig) -> tuple[ServiceConfig, dict[str, float], s
     if cfg.params_file is None:
         return cfg, {}, None
     try:
-        pending = mavparams.load(cfg.params_file, cfg.estimator)
-        cfg = dataclasses.replace(cfg, estimator=mavparams.validate(cfg.estimator, pending))
-    except mavparams.ParamStoreError as e:
+        pending = param_table.load(cfg.params_file, cfg.estimator)
+        cfg = dataclasses.replace(cfg, estimator=param_table.validate(cfg.estimator, pending))
+    except param_table.ParamStoreError as e:
         log.error("params file refused, running on the configured values: %s", e)
         return cfg, {}, str(e)
     return cfg, pending, None
@@ -81,9 +81,9 @@ class ParamProtocol:
 
     def value(self, index: int) -> float:
         """The reported value: what will be in effect after the next power-on (pending if written)."""
-        spec = mavparams.TABLE[index]
-        if isinstance(spec, mavparams.CalParamSpec):
-            return mavparams.cal_values(self.slot.newest())[spec.name]
+        spec = param_table.TABLE[index]
+        if isinstance(spec, param_table.CalParamSpec):
+            return param_table.cal_values(self.slot.newest())[spec.name]
         if spec.name in self.pending_params:
             return self.pending_params[spec.name]
         return float(getattr(self.active_estimator_params, spec.field))
@@ -91,8 +91,8 @@ class ParamProtocol:
     def value_bytes(self, index: int) -> bytes:
         enc = self._encoder()
         assert enc is not None
-        spec = mavparams.TABLE[index]
-        return enc.param_value(spec.name, self.value(index), len(mavparams.TABLE), index)
+        spec = param_table.TABLE[index]
+        return enc.param_value(spec.name, self.value(index), len(param_table.TABLE), index)
 
     def on_message(self, msg: Any) -> None:
         c = self._counters
@@ -108,9 +108,9 @@ class ParamProtocol:
             return
         name = param_name(msg.param_id)
         if mtype == "PARAM_REQUEST_READ" and msg.param_index >= 0:
-            index: int | None = msg.param_index if msg.param_index < len(mavparams.TABLE) else None
+            index: int | None = msg.param_index if msg.param_index < len(param_table.TABLE) else None
         else:
-            index = mavparams.INDEX.get(name)
+            index = param_table.INDEX.get(name)
         if index is None:
             c["param_unknown"] += 1  # the protocol's answer to an unknown parameter is silence
             return
@@ -128,24 +128,24 @@ class ParamProtocol:
             return
         self._list_wall = now
         c["param_reads"] += 1
-        n = len(mavparams.TABLE)
+        n = len(param_table.TABLE)
         if self._reply(self.value_bytes(0), "PARAM_VALUE", cost=n):  # the list's budget
             for i in range(1, n):
                 self._send(self.value_bytes(i), "PARAM_VALUE")
 
     def _set(self, msg: Any, index: int) -> None:
         """Apply a PARAM_SET to the pending set if allowed; the caller answers with the PARAM_VALUE."""
-        name = mavparams.TABLE[index].name
+        name = param_table.TABLE[index].name
         if self._write_rejected(msg, "PARAM_SET") is not None:
             return
-        if isinstance(mavparams.TABLE[index], mavparams.CalParamSpec):
+        if isinstance(param_table.TABLE[index], param_table.CalParamSpec):
             self._cal_set(name, float(msg.param_value))
             return
         pending = {**self.pending_params, name: float(msg.param_value)}
         try:
-            mavparams.validate(self.active_estimator_params, pending)
+            param_table.validate(self.active_estimator_params, pending)
             if self.cfg.params_file is not None:
-                mavparams.save(self.cfg.params_file, pending)
+                param_table.save(self.cfg.params_file, pending)
         except (ValueError, OSError) as e:
             self._refused("param_set_invalid", name, str(e), f"AHRS: {name} not set")
             return
@@ -172,10 +172,10 @@ class ParamProtocol:
         if path is None or why is not None:
             self._refused("param_set_no_store", name, why or "", f"AHRS: {name} not set: {why}")
             return
-        sensor_id = self.cfg.sensor_id or mavparams.DEFAULT_SENSOR_ID
+        sensor_id = self.cfg.sensor_id or param_table.DEFAULT_SENSOR_ID
         date = time.strftime("%Y-%m-%d", time.gmtime())
         try:
-            record = mavparams.cal_set(self.slot.newest(), name, value, sensor_id=sensor_id, date=date)
+            record = param_table.cal_set(self.slot.newest(), name, value, sensor_id=sensor_id, date=date)
             save_calibration(path, record)
         except (ValueError, OSError) as e:
             self._refused("param_set_invalid", name, str(e), f"AHRS: {name} not set")

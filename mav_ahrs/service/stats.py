@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from mav_ahrs import signing
+from mav_ahrs.io.mavlink import signing
 
 Counters = dict[str, int]
 

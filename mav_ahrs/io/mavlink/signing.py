@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mav_ahrs.calibration.store import atomic_write_bytes
+from mav_ahrs.io.atomic_file import atomic_write_bytes
 
 log = logging.getLogger("mav_ahrs.signing")
 

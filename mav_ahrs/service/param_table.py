@@ -25,8 +25,9 @@ import numpy as np
 
 from mav_ahrs.calibration.accel import AccelCalibration
 from mav_ahrs.calibration.mag import MagAcceptance, MagCalibration
-from mav_ahrs.calibration.store import CalibrationRecord, atomic_write_bytes
+from mav_ahrs.calibration.store import CalibrationRecord
 from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.io.atomic_file import atomic_write_bytes
 
 SCHEMA_VERSION = 1
 NAME_MAX = 16  # MAVLink param_id is char[16]
