@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.io.connection import ConnectionSpec, parse_connection
-from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.mavlink.decode import IngestConfig
 from mav_ahrs.io.mqtt_url import MqttUrl, parse_mqtt_url
 from mav_ahrs.io.startup import StartupError
 from mav_ahrs.io.stream_requests import StreamsConfig

@@ -20,8 +20,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.io.held import HeldTracker
-from mav_ahrs.io.ingest import Ingest, IngestConfig
 from mav_ahrs.io.logs.tlog import TlogReader, survey_tlog
+from mav_ahrs.io.mavlink.decode import Ingest, IngestConfig
 from mav_ahrs.io.samples import BaroSample, MagSample
 from mav_ahrs.replay.ardupilot import ARDUPILOT_DIR, ardupilot_log
 from mav_ahrs.replay.engine import ReplayOptions, replay_log

@@ -37,7 +37,7 @@ from mav_ahrs.bit import (
 )
 from mav_ahrs.config import load_config, parse_connection
 from mav_ahrs.faultlog import FaultLog
-from mav_ahrs.io.ingest import Ingest
+from mav_ahrs.io.mavlink.decode import Ingest
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample
 from mav_ahrs.io.transports import Link
 from mav_ahrs.service import Service

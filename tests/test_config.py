@@ -21,7 +21,7 @@ from mav_ahrs.config import (
     parse_connection,
     parse_mqtt_url,
 )
-from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.mavlink.decode import IngestConfig
 from mav_ahrs.io.mqtt_url import MqttUrl
 
 

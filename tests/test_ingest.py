@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs.io.ingest import (
+from mav_ahrs.io.mavlink.decode import (
     COUNTER_NAMES,
     Ingest,
     IngestConfig,

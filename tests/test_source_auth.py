@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mav_ahrs.io.ingest import Ingest, IngestConfig
+from mav_ahrs.io.mavlink.decode import Ingest, IngestConfig
 from mav_ahrs.io.samples import ImuSample
 
 

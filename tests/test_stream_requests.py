@@ -26,7 +26,7 @@ from conftest import HOST, ServiceProcess, free_udp_port, stop_process
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mav_ahrs.config import ConfigError, StreamsConfig, load_config
-from mav_ahrs.io.ingest import IngestConfig
+from mav_ahrs.io.mavlink.decode import IngestConfig
 from mav_ahrs.io.stream_requests import StreamRequester, wanted_streams
 
 ID = {name: int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")) for name in (

@@ -72,8 +72,8 @@ def load_log(
     by default instance 0, else the stream with the most samples."""
     from collections import defaultdict
 
-    from mav_ahrs.io.ingest import IngestConfig
     from mav_ahrs.io.logs import detect_format, open_source
+    from mav_ahrs.io.mavlink.decode import IngestConfig
     from mav_ahrs.io.samples import ImuSample, MagSample
 
     fmt = detect_format(path)

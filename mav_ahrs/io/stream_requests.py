@@ -23,7 +23,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs.io.ingest import IMU_MESSAGES, IngestConfig
+from mav_ahrs.io.mavlink.decode import IMU_MESSAGES, IngestConfig
 
 
 @dataclass(frozen=True)

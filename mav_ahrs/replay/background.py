@@ -21,8 +21,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs.records import Item, ReadStats
+from mav_ahrs.io.mavlink.decode import IngestConfig
 
 BATCH_ITEMS = 2048
 

@@ -8,7 +8,7 @@ messages carry the sensors):
    decoded twice.
 2. **Replay**: every sample in time order through the sample pipeline the live service runs
    (:mod:`mav_ahrs.pipeline`: calibration, estimator, the site learned from the fixes as they come,
-   the sample-time clock of the recording; for a .tlog through :class:`~mav_ahrs.io.ingest.Ingest`,
+   the sample-time clock of the recording; for a .tlog through :class:`~mav_ahrs.io.mavlink.decode.Ingest`,
    as the service feeds it), the references kept as they come. A SITL truth file's first row is the
    site from the start when the log has no fix.
 
@@ -44,9 +44,9 @@ from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.wmm import decimal_year
-from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format, open_source
 from mav_ahrs.io.logs.records import Event, Item, ReadStats, RefAltitude, RefAttitude
+from mav_ahrs.io.mavlink.decode import IngestConfig
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position
 from mav_ahrs.pipeline import OutputHandler, SampleClock, SamplePipeline, SiteHooks, Taps
 from mav_ahrs.replay import background

@@ -24,8 +24,8 @@ from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.store import CalibrationRecord
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
-from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.mavlink import signing
+from mav_ahrs.io.mavlink.decode import Ingest
 from mav_ahrs.io.stream_requests import StreamRequester
 from mav_ahrs.io.transports import open_link
 from mav_ahrs.modes import ModeManager, parse_key_hex

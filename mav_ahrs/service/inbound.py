@@ -17,8 +17,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs.io.ingest import Ingest, site_sample
 from mav_ahrs.io.mavlink import signing
+from mav_ahrs.io.mavlink.decode import Ingest, site_sample
 from mav_ahrs.io.stream_requests import StreamRequester, reboot_count
 from mav_ahrs.io.transports import Link
 from mav_ahrs.pipeline import SamplePipeline

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from mav_ahrs.io.logs.records import Event, Item, Position, ReadStats, RefAltitude, RefAttitude
 
 if TYPE_CHECKING:
-    from mav_ahrs.io.ingest import IngestConfig
+    from mav_ahrs.io.mavlink.decode import IngestConfig
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 

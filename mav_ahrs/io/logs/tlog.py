@@ -27,7 +27,6 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs.core.rotation import quat_to_euler
-from mav_ahrs.io.ingest import Ingest, IngestConfig, site_sample
 from mav_ahrs.io.logs.records import (
     Event,
     Item,
@@ -38,6 +37,7 @@ from mav_ahrs.io.logs.records import (
     RefAttitude,
     refill,
 )
+from mav_ahrs.io.mavlink.decode import Ingest, IngestConfig, site_sample
 from mav_ahrs.survey import plausible_position
 
 _V1, _V2 = 0xFE, 0xFD

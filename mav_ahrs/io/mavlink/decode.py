@@ -16,21 +16,27 @@
 * The sensor -> body rotation is one fixed 3x3 matrix, applied to gyro, accel and mag.
 * Assumes all configured streams share one time base (since boot, as ArduPilot and PX4 send).
 
-Pure: no I/O, no clock.
+In parts: ``decode_config`` (:class:`IngestConfig`), ``decode_rotation`` (the mounting matrix),
+``decode_clock`` (the per-stream time checks); this module decodes and keeps the source lock. Pure: no
+I/O, no clock.
 """
 
 from __future__ import annotations
 
-import functools
 import math
-import re
-from dataclasses import dataclass
 from typing import Any
-
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs.core.aid_sources.gnss import GnssFix
 from mav_ahrs.io.held import HeldTracker
+from mav_ahrs.io.mavlink.decode_clock import ClockCheck, StreamState
+from mav_ahrs.io.mavlink.decode_config import (
+    BARO_MESSAGES,
+    G_PER_MG_M_S2,
+    IMU_MESSAGES,
+    INSTANCED_MESSAGES,
+    IngestConfig,
+)
+from mav_ahrs.io.mavlink.decode_rotation import Matrix3, orientation_names, rotate, sensor_rotation_matrix
 from mav_ahrs.io.samples import (
     BaroSample,
     GnssSample,
@@ -40,14 +46,8 @@ from mav_ahrs.io.samples import (
     Sample,
     SiteSample,
     SystemTime,
-    Vec3,
 )
 
-IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
-BARO_MESSAGES = ("SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3", "HIGHRES_IMU")
-_INSTANCED = ("RAW_IMU", "HIGHRES_IMU")  # carry an ``id`` field; SCALED_IMUn are numbered by type
-
-G_PER_MG_M_S2 = 9.80665e-3  # m/s^2 per mg (ArduPilot's GRAVITY_MSS / 1000)
 # HIGHRES_IMU mag: gauss per wire unit by MAV_AUTOPILOT (the spec says gauss; ArduPilot 4.7-dev, 3, sends
 # 1e6x that). Only a tie-break: the magnitude decides (a real field is 0.05..3 gauss anywhere on earth).
 HIGHRES_MAG_UNIT_GAUSS = {3: 1e-6}
@@ -89,220 +89,6 @@ COUNTER_NAMES = (
     "other_autopilot",  # heartbeats of an autopilot that is not the source
     "boot_changes",  # SYSTEM_TIME of the source says it rebooted
 )
-MAX_T_US = 1 << 52  # beyond any boot or UNIX time in microseconds (140 years): never a time base
-
-Matrix3 = tuple[Vec3, Vec3, Vec3]
-
-
-@dataclass(frozen=True)
-class IngestConfig:
-    """Which messages feed which stream, wire scales, mounting and source. Validated on creation."""
-
-    imu_message: str = "RAW_IMU"
-    """RAW_IMU | SCALED_IMU | SCALED_IMU2 | SCALED_IMU3 | HIGHRES_IMU."""
-    imu_instance: int = 0
-    """RAW_IMU.id / HIGHRES_IMU.id of the IMU (and of HIGHRES_IMU baro); ignored for SCALED_IMUn."""
-    mag_message: str | None = None
-    """Message carrying the magnetometer; None: the IMU message. Any IMU message type."""
-    mag_instance: int | None = None
-    """RAW_IMU.id / HIGHRES_IMU.id of the magnetometer; None: imu_instance."""
-    baro_message: str = "SCALED_PRESSURE"
-    """SCALED_PRESSURE | SCALED_PRESSURE2 | SCALED_PRESSURE3 | HIGHRES_IMU."""
-    raw_imu_accel_lsb_m_s2: float = G_PER_MG_M_S2
-    """RAW_IMU is 'sensor units'; ArduPilot sends calibrated mg."""
-    raw_imu_gyro_lsb_rad_s: float = 1e-3
-    """RAW_IMU gyro scale; ArduPilot: mrad/s."""
-    raw_imu_mag_lsb_gauss: float = 1e-3
-    """RAW_IMU mag scale; ArduPilot: mgauss."""
-    sensor_rotation: str = "NONE"
-    """MAV_SENSOR_ORIENTATION name without its prefix (NONE, YAW_90, ROLL_180_YAW_45, ...), or CUSTOM."""
-    sensor_rotation_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """With CUSTOM: the sensor -> body rotation as ZYX roll, pitch, yaw (v_body = Rz Ry Rx v_sensor)."""
-    source_system: int | None = None
-    """Accept sensor messages only from this system id. None: the system of the first HEARTBEAT that
-    names a real autopilot (until one is heard, the first system that sends sensor messages); another
-    autopilot takes over only after the current source has been silent (``source_silent_s``)."""
-    source_component: int | None = None
-    """...and from this component id. None: the component of the source's autopilot HEARTBEAT."""
-    source_silent_s: float = 2.0
-    """An auto-detected source this long silent (wall clock) yields to another autopilot's heartbeats."""
-    require_signed: bool = False
-    """With a signing key configured: sensor data must be signed (unsigned is counted and dropped)."""
-    gcs_systems: tuple[int, ...] = (255, 245)
-    """System ids whose unsigned output-changing commands are obeyed (QGC/Mission Planner 255, MAVSDK
-    245). With a signing key set, those commands must be signed instead."""
-    time_jump_s: float = 0.25
-    """A forward step above max(this, 5 sample intervals) not explained by the wall clock is a jump:
-    rejected (named, counted), unless it becomes a sustained clock of its own (``clock_confirm_n``)."""
-    clock_confirm_n: int = 10
-    """Consistent samples on a new clock, with the old clock silent meanwhile, that make it the time
-    base (a reboot); while the old clock still runs, the new one is a second clock (a fault)."""
-    highres_mag_unit_gauss: float | None = None
-    """Gauss per HIGHRES_IMU mag unit (the spec: 1). None: detected from the first plausible field's
-    magnitude (a power of 1000 off), the source autopilot's known unit breaking a tie (ArduPilot 4.7-dev
-    sends 1e6x the spec value)."""
-    mag_expected_gauss: float = 0.5
-    """A mag norm outside [expected / 4, expected * 4] is a unit error: counted, not emitted."""
-    reboot_threshold_s: float = 1.0
-    """Time going back by more than this is an autopilot reboot (emitted, counted)."""
-
-    def __post_init__(self) -> None:
-        if self.imu_message not in IMU_MESSAGES:
-            raise ValueError(f"imu_message: {self.imu_message!r} is not one of {', '.join(IMU_MESSAGES)}")
-        if self.mag_message is not None and self.mag_message not in IMU_MESSAGES:
-            raise ValueError(f"mag_message: {self.mag_message!r} is not one of {', '.join(IMU_MESSAGES)}")
-        if self.baro_message not in BARO_MESSAGES:
-            raise ValueError(f"baro_message: {self.baro_message!r} is not one of {', '.join(BARO_MESSAGES)}")
-        for name in ("imu_instance", "mag_instance"):
-            v = getattr(self, name)
-            if v is not None and (not _is_int(v) or not 0 <= v <= 255):
-                raise ValueError(f"{name}: {v!r} is not an integer in 0..255")
-        if self.source_system is not None and (
-            not _is_int(self.source_system) or not 1 <= self.source_system <= 255
-        ):
-            raise ValueError(f"source_system: {self.source_system!r} is not an integer in 1..255")
-        if self.source_component is not None and (
-            not _is_int(self.source_component) or not 0 <= self.source_component <= 255
-        ):
-            raise ValueError(f"source_component: {self.source_component!r} is not an integer in 0..255")
-        if not all(_is_int(v) and 1 <= v <= 255 for v in self.gcs_systems):
-            raise ValueError(f"gcs_systems: {self.gcs_systems!r} are not all integers in 1..255")
-        if not _is_int(self.clock_confirm_n) or not 2 <= self.clock_confirm_n <= 1000:
-            raise ValueError(f"clock_confirm_n: {self.clock_confirm_n!r} is not an integer in 2..1000")
-        for name in (
-            "raw_imu_accel_lsb_m_s2",
-            "raw_imu_gyro_lsb_rad_s",
-            "raw_imu_mag_lsb_gauss",
-            "mag_expected_gauss",
-            "reboot_threshold_s",
-            "time_jump_s",
-            "source_silent_s",
-        ):
-            v = getattr(self, name)
-            if not _is_number(v) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name}: {v!r} must be a finite number > 0")
-        rpy = self.sensor_rotation_rpy_deg
-        if len(rpy) != 3 or not all(_is_number(v) and math.isfinite(v) for v in rpy):
-            raise ValueError(f"sensor_rotation_rpy_deg: {rpy!r} is not 3 finite numbers")
-        sensor_rotation_matrix(self.sensor_rotation, rpy)  # raises with the key name
-
-    @property
-    def effective_mag_message(self) -> str:
-        return self.mag_message if self.mag_message is not None else self.imu_message
-
-    @property
-    def effective_mag_instance(self) -> int:
-        return self.mag_instance if self.mag_instance is not None else self.imu_instance
-
-
-def _is_int(v: object) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v: object) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-# ---------------------------------------------------------------------------- rotation
-_TOKEN = re.compile(r"(ROLL|PITCH|YAW)_(\d+)")
-
-
-@functools.cache
-def orientation_names() -> tuple[str, ...]:
-    """The MAV_SENSOR_ORIENTATION names (without prefix) accepted here: multiples of 45 degrees."""
-    names = []
-    for entry in mavlink2.enums["MAV_SENSOR_ORIENTATION"].values():
-        name = entry.name.removeprefix("MAV_SENSOR_ROTATION_")
-        if name == "CUSTOM" or name.startswith("ENUM_END"):
-            continue
-        if _rpy_from_name(name) is not None:
-            names.append(name)
-    return tuple(names)
-
-
-def _rpy_from_name(name: str) -> tuple[float, float, float] | None:
-    """Roll, pitch, yaw in degrees from e.g. ROLL_180_YAW_45; None unless every angle is k*45."""
-    if name == "NONE":
-        return (0.0, 0.0, 0.0)
-    angles = {"ROLL": 0.0, "PITCH": 0.0, "YAW": 0.0}
-    pos = 0
-    for m in _TOKEN.finditer(name):
-        if m.start() != pos:
-            return None
-        angles[m.group(1)] = float(m.group(2))
-        pos = m.end() + 1  # skip the "_" between tokens
-    if pos != len(name) + 1 or any(a % 45.0 for a in angles.values()):
-        return None
-    return (angles["ROLL"], angles["PITCH"], angles["YAW"])
-
-
-def sensor_rotation_matrix(rotation: str, rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Matrix3:
-    """R with v_body = R v_sensor: Rz(yaw) Ry(pitch) Rx(roll), as ArduPilot applies its rotations."""
-    name = rotation.strip().upper().removeprefix("MAV_SENSOR_ROTATION_")
-    if name == "CUSTOM":
-        rpy = rpy_deg
-    else:
-        parsed = _rpy_from_name(name)
-        if parsed is None or name not in orientation_names():
-            raise ValueError(
-                f"sensor_rotation: {rotation!r} is not a 45-degree MAV_SENSOR_ORIENTATION name "
-                "(e.g. NONE, YAW_90, ROLL_180) or CUSTOM"
-            )
-        rpy = parsed
-    cr, sr = _cos_sin(rpy[0])
-    cp, sp = _cos_sin(rpy[1])
-    cy, sy = _cos_sin(rpy[2])
-    return (
-        _row(cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
-        _row(sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
-        _row(-sp, cp * sr, cp * cr),
-    )
-
-
-def _row(a: float, b: float, c: float) -> Vec3:
-    return (_snap(a), _snap(b), _snap(c))
-
-
-def _cos_sin(deg: float) -> tuple[float, float]:
-    # Exact 0 / +-1 for multiples of 90 degrees, so orthogonal mountings are pure axis swaps.
-    a = math.radians(deg)
-    return _snap(math.cos(a)), _snap(math.sin(a))
-
-
-def _snap(v: float) -> float:
-    r = float(round(v))
-    return r + 0.0 if abs(v - r) < 1e-12 else v  # + 0.0: no -0.0
-
-
-def _rotate(m: Matrix3 | None, v: Vec3) -> Vec3:
-    if m is None:
-        return v
-    x, y, z = v
-    r0, r1, r2 = m
-    return (
-        r0[0] * x + r0[1] * y + r0[2] * z,
-        r1[0] * x + r1[1] * y + r1[2] * z,
-        r2[0] * x + r2[1] * y + r2[2] * z,
-    )
-
-
-# ---------------------------------------------------------------------------- ingest
-@dataclass(slots=True)
-class _Stream:
-    last_t_us: int | None = None
-    last_raw: tuple[float, ...] | None = None  # wire values of the last message, for stale repeats
-    last_wall: float | None = None  # arrival (monotonic s) of the last accepted sample
-    step_us: float = 0.0  # typical accepted step (EWMA), scales the jump threshold
-    cand_t_us: int | None = None  # a clock that does not continue ours: its last stamp
-    cand_n: int = 0  # its consistent samples so far
-    est_hits: int = 0  # our clock's samples accepted since the candidate appeared
-    cand_quiet: int = 0  # ...and since the candidate's last sample
-    reorder_score: float = 0.0  # decays per accepted sample: many reorders = someone runs ahead
-    two_clocks: bool = False  # reported for this episode
-    reboot_hint: bool = False  # SYSTEM_TIME said the source rebooted: follow the new clock at once
-    rate: float = 1.0  # stream seconds per wall second (a log fed at 6x real time: 6)
-    win_t_us: int | None = None  # the start of the window that measures ``rate``
-    win_wall: float = 0.0
 
 
 class Ingest:
@@ -323,7 +109,7 @@ class Ingest:
         self._candidate_n = 0
         self._boot_ms: int | None = None
         self.require_signed = False  # set by the service when a key is configured and cfg asks for it
-        self._streams = {s: _Stream() for s in STREAMS}
+        self._streams = {s: StreamState() for s in STREAMS}
         # message type -> [(stream, instance or None)], in emit order imu, mag, baro
         self._roles: dict[str, list[tuple[str, int | None]]] = {}
         wanted = (
@@ -332,13 +118,14 @@ class Ingest:
             ("baro", cfg.baro_message, cfg.imu_instance),
         )
         for stream, mtype, inst in wanted:
-            self._roles.setdefault(mtype, []).append((stream, inst if mtype in _INSTANCED else None))
+            self._roles.setdefault(mtype, []).append((stream, inst if mtype in INSTANCED_MESSAGES else None))
         lo, hi = cfg.mag_expected_gauss / 4.0, cfg.mag_expected_gauss * 4.0
         self._mag_norm_sq_range = (lo * lo, hi * hi)
         self._held = {"mag": HeldTracker(), "baro": HeldTracker()}
         self._hr_mag_scale: float | None = cfg.highres_mag_unit_gauss
         self.autopilot: int | None = None  # MAV_AUTOPILOT of the first real autopilot heartbeat
         self._reboot_us = round(cfg.reboot_threshold_s * 1e6)
+        self._clocks = ClockCheck(cfg, self.counters)
 
     @property
     def locked_system(self) -> int | None:
@@ -448,7 +235,7 @@ class Ingest:
         if self.cfg.source_component is None:
             self._locked_component = src[1]
         self._from_heartbeat = True
-        self._streams = {s: _Stream() for s in STREAMS}  # its clock starts fresh
+        self._streams = {s: StreamState() for s in STREAMS}  # its clock starts fresh
         self._boot_ms = None
         self._source_heard(now)
 
@@ -476,92 +263,10 @@ class Ingest:
             for st in self._streams.values():
                 st.reboot_hint = True
 
-    def _clock(self, stream: str, t_us: int, now: float | None = None) -> bool:
-        """Per-stream time check against the stream's own clock; False drops the sample (counted)."""
-        st = self._streams[stream]
-        c = self.counters
-        if not 0 <= t_us < MAX_T_US:
-            c[f"{stream}_time_invalid"] += 1
-            return False
-        last = st.last_t_us
-        if last is None:
-            return self._accept(st, t_us, now)
-        d = t_us - last
-        if d == 0:
-            c[f"{stream}_duplicates"] += 1
-            return False
-        jump_us = max(self.cfg.time_jump_s * 1e6, 5.0 * st.step_us)
-        if 0 < d <= jump_us:
-            if st.cand_t_us is not None:
-                st.est_hits += 1
-                st.cand_quiet += 1
-                if st.cand_quiet > 4 * self.cfg.clock_confirm_n:
-                    st.cand_t_us, st.cand_n, st.two_clocks = None, 0, False  # the other clock stopped
-            return self._accept(st, t_us, now)
-        if d < 0 and -d <= self._reboot_us:
-            c[f"{stream}_reordered"] += 1
-            st.reorder_score += 1.0
-            if st.reorder_score > 10.0 and not st.two_clocks:
-                # Interleaved stamps that keep going back: a second sender slightly ahead of ours.
-                st.two_clocks = True
-                c[f"{stream}_two_clocks"] += 1
-            return False
-        if now is None:
-            # Replay: a log's gap is a gap and time going back far is a reboot (no wall clock to ask).
-            if d < 0:
-                c[f"{stream}_reboots"] += 1
-                st.last_raw = None
-            return self._accept(st, t_us, now)
-        if d > 0 and st.last_wall is not None and d <= (now - st.last_wall) * 1.5e6 * st.rate + 50_000:
-            c[f"{stream}_gaps"] += 1  # as much wall time passed (at the stream's pace): an outage
-            return self._accept(st, t_us, now)
-        return self._candidate_clock(stream, st, t_us, now, back=d < 0)
-
-    def _candidate_clock(self, stream: str, st: _Stream, t_us: int, now: float, back: bool) -> bool:
-        """A stamp that does not continue our clock: a jump, unless a new clock takes over by itself."""
-        c = self.counters
-        cfg = self.cfg
-        cand = st.cand_t_us
-        if cand is not None and 0 < t_us - cand <= max(cfg.time_jump_s * 1e6, 5.0 * st.step_us):
-            st.cand_n += 1
-        else:
-            st.cand_n, st.est_hits = 1, 0
-        st.cand_t_us, st.cand_quiet = t_us, 0
-        if (back and st.reboot_hint) or (st.cand_n >= cfg.clock_confirm_n and st.est_hits == 0):
-            # Our clock went silent and the new one is consistent: a reboot (or a restarted feeder).
-            c[f"{stream}_reboots" if back else f"{stream}_clock_changes"] += 1
-            st.reboot_hint = False
-            st.last_raw = None  # a new boot: nothing to be a stale repeat of
-            st.cand_t_us, st.cand_n, st.two_clocks, st.step_us = None, 0, False, 0.0
-            return self._accept(st, t_us, now)
-        c[f"{stream}_time_back" if back else f"{stream}_time_jump"] += 1
-        if st.cand_n >= 3 and st.est_hits >= 3 and not st.two_clocks:
-            st.two_clocks = True  # both clocks run: keep ours, say so
-            c[f"{stream}_two_clocks"] += 1
-        return False
-
-    def _accept(self, st: _Stream, t_us: int, now: float | None) -> bool:
-        if st.last_t_us is not None and t_us > st.last_t_us:
-            step = t_us - st.last_t_us
-            st.step_us = float(step) if st.step_us == 0.0 else st.step_us + 0.05 * (step - st.step_us)
-        st.reorder_score *= 0.99
-        st.last_t_us = t_us
-        st.last_wall = now
-        if now is not None:
-            # The stream's pace over >= 2 s windows of accepted samples (a stream fed faster than real
-            # time has longer honest steps after a loss); clamped, so that no pace excuses an hour.
-            if st.win_t_us is None or t_us < st.win_t_us:
-                st.win_t_us, st.win_wall = t_us, now
-            elif now - st.win_wall >= 2.0:
-                pace = (t_us - st.win_t_us) * 1e-6 / (now - st.win_wall)
-                st.rate = min(max(pace, 1.0), 50.0)
-                st.win_t_us, st.win_wall = t_us, now
-        return True
-
     def _decode(self, stream: str, mtype: str, msg: Any, now: float | None = None) -> Sample | None:
         highres = mtype == "HIGHRES_IMU"
         t_us = int(msg.time_usec) if highres or mtype == "RAW_IMU" else int(msg.time_boot_ms) * 1000
-        if not self._clock(stream, t_us, now):
+        if not self._clocks.check(stream, self._streams[stream], t_us, now):
             return None
         t_s = t_us * 1e-6
         if stream == "imu":
@@ -591,7 +296,7 @@ class Ingest:
         if not _finite(*acc, *gyro) or (temp_c is not None and not math.isfinite(temp_c)):
             self.counters["imu_nonfinite"] += 1
             return None
-        return ImuSample(t_s, _rotate(self._rot, gyro), _rotate(self._rot, acc), temp_c, _label(mtype, msg))
+        return ImuSample(t_s, rotate(self._rot, gyro), rotate(self._rot, acc), temp_c, _label(mtype, msg))
 
     def _mag(self, mtype: str, msg: Any, t_s: float) -> MagSample | None:
         raw = (msg.xmag, msg.ymag, msg.zmag)
@@ -623,7 +328,7 @@ class Ingest:
             self.counters["mag_held"] += 1
         if scale != 1.0 and mtype == "HIGHRES_IMU":
             self.counters["mag_unit_rescaled"] += 1
-        return MagSample(t_s, _rotate(self._rot, m), _label(mtype, msg), held, tracker.rate_hz)
+        return MagSample(t_s, rotate(self._rot, m), _label(mtype, msg), held, tracker.rate_hz)
 
     def _highres_mag_scale(self, raw: tuple[float, float, float]) -> float:
         """Gauss per HIGHRES_IMU mag unit: configured, or detected once from a plausible magnitude."""
@@ -706,7 +411,7 @@ def _finite(*values: float) -> bool:
 
 
 def _label(mtype: str, msg: Any) -> str:
-    return f"{mtype}[{msg.id}]" if mtype in _INSTANCED else mtype
+    return f"{mtype}[{msg.id}]" if mtype in INSTANCED_MESSAGES else mtype
 
 
 __all__ = [
@@ -715,6 +420,7 @@ __all__ = [
     "IMU_MESSAGES",
     "Ingest",
     "IngestConfig",
+    "gnss_fix_from_gps_raw_int",
     "orientation_names",
     "sensor_rotation_matrix",
     "site_sample",
