@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 
 from mav_ahrs.io.mavlink import signing
 from mav_ahrs.io.mavlink.decode import Ingest, site_sample
+from mav_ahrs.io.mavlink.framing import LinkParsers
 from mav_ahrs.io.stream_requests import StreamRequester, reboot_count
 from mav_ahrs.io.transports import Link
 from mav_ahrs.pipeline import SamplePipeline
@@ -39,14 +40,6 @@ class Handlers:
     param: Handler
     source_heartbeat: Callable[[Any, bool], None]
     frame: Callable[[bytes], None] | None = None  # every received input frame (the recording)
-
-
-def reset_parser(parser: Any) -> None:
-    """Drop any partial frame (pymavlink's own start-of-stream state)."""
-    parser.buf = bytearray()
-    parser.buf_index = 0
-    parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
-    parser.have_prefix_error = False
 
 
 def msg_time_s(msg: Any) -> float:
@@ -81,9 +74,7 @@ class Inbound:
         self.handlers = handlers
         self._events = events
         self.stats = stats
-        # One parser per link: a stream link (serial, TCP) delivers frames in pieces, and a shared parser
-        # would splice another link's datagram into the middle of a half-received frame.
-        self._parsers: dict[Link | None, Any] = {}
+        self._parsers = LinkParsers()
         self._last_seq: dict[tuple[int, int], int] = {}
 
     async def receive(self, link: Link) -> None:
@@ -93,10 +84,7 @@ class Inbound:
     def feed_bytes(self, chunk: bytes, link: Link | None = None) -> None:
         """Parse one received chunk and run everything it makes due. Never raises on bad bytes."""
         try:
-            parser = self._parser_for(link)
-            if link is not None and link.datagrams:
-                reset_parser(parser)  # a datagram holds whole frames: damage cannot spill into the next
-            messages = parser.parse_buffer(chunk) or []
+            messages = self._parsers.parse(link, chunk, whole_frames=link is not None and link.datagrams)
         except Exception:  # pymavlink raises on some corrupt frames even when robust
             self.stats.counters["rx_bad_data"] += 1
             return
@@ -110,14 +98,6 @@ class Inbound:
             except Exception as e:
                 # One bad message must never take the service down: count it, log it, carry on.
                 self._events.unexpected(f"handling {msg.get_type()}", e)
-
-    def _parser_for(self, link: Link | None) -> Any:
-        parser = self._parsers.get(link)
-        if parser is None:
-            parser = self._parsers[link] = mavlink2.MAVLink(None)
-            parser.robust_parsing = True
-            # No key on the parser: signatures are checked once, by self.signing, for every link.
-        return parser
 
     def _verdict(self, msg: Any) -> str:
         c = self.stats.counters
