@@ -38,6 +38,7 @@ from conftest import (
 )
 
 from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
+from mav_ahrs.config import load_config
 from mav_ahrs.io.mqtt import (
     MqttPublisher,
     altitude_payload,
@@ -122,6 +123,10 @@ def test_url_parsing_defaults_and_errors() -> None:
     # one prefix rule for the config and the publisher: no path publishes under mav-ahrs/, not the root
     assert MqttPublisher("mqtt://h").topic("attitude") == "mav-ahrs/attitude"
     assert MqttPublisher("mqtt://h/").topic("attitude") == "mav-ahrs/attitude"
+    for url in ("mqtt://user:pass@h", "mqtt://user:pass@h/", "mqtt://user:pass@h:1884/x/y"):
+        endpoint = load_config(None, [f"mqtt.url={url}"]).mqtt.endpoint
+        assert endpoint is not None and (endpoint.username, endpoint.password) == ("user", "pass")
+        assert endpoint.prefix == MqttPublisher(url).prefix, url
     for bad in (
         "tcp://h:1883/x",
         "mqtt:///x",
@@ -488,6 +493,13 @@ def test_username_password(make_broker: Callable[..., Broker], tmp_path: Path) -
                 good.publish_nowait("health", {"ok": True})
                 await sub.wait_for(lambda: bool(sub.on("health")), 5, "an authenticated message")
             assert good.counters["connects"] == 1 and good.counters["errors"] == 0
+
+            # The same credentials in the URL only (mqtt://user:pass@host/x, as docs/mqtt.md has it)
+            in_url = broker.url("auth").replace("mqtt://", "mqtt://pilot:s3cret@", 1)
+            async with MqttPublisher(in_url, reconnect_min_s=0.05) as from_url:
+                from_url.publish_nowait("altitude", {"ok": True})
+                await sub.wait_for(lambda: bool(sub.on("altitude")), 5, "a message authenticated by the URL")
+            assert from_url.counters["connects"] == 1 and from_url.counters["errors"] == 0
 
             # Wrong credentials (and none at all): refused, counted, retried with back-off, no crash
             for user, password in (("pilot", "wrong"), (None, None)):
