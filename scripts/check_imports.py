@@ -61,7 +61,7 @@ def _type_checking_nodes(tree: ast.AST) -> set[int]:
 
 def imports_of(path: Path, modules: set[str], runtime_only: bool = False) -> set[str]:
     """The mav_ahrs modules a file imports (a name imported from a package that is a module counts
-    as that module: ``from mav_ahrs.io import ingest``). ``runtime_only``: without the imports
+    as that module: ``from mav_ahrs.io.mavlink import signing``). ``runtime_only``: without the imports
     under ``if TYPE_CHECKING:``, which are never executed and so cannot make an import cycle."""
     name = module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
@@ -86,7 +86,8 @@ def imports_of(path: Path, modules: set[str], runtime_only: bool = False) -> set
                 target = target.rpartition(".")[0]
             if target and target != name and target.startswith("mav_ahrs"):
                 found.add(target)
-    # "from mav_ahrs.io import ingest" adds both mav_ahrs.io.ingest and mav_ahrs.io: keep the deepest.
+    # "from mav_ahrs.io.mavlink import signing" adds both mav_ahrs.io.mavlink.signing and mav_ahrs.io.mavlink:
+    # keep the deepest.
     return {m for m in found if not any(o != m and o.startswith(m + ".") for o in found)}
 
 
