@@ -32,7 +32,8 @@ from mav_ahrs.config.schema import (
 )
 from mav_ahrs.config.toml_out import config_to_toml
 from mav_ahrs.io.connection import ConnectionSpec, parse_connection
-from mav_ahrs.io.mqtt_url import parse_mqtt_url
+from mav_ahrs.io.mavlink.decode_config import IngestConfig
+from mav_ahrs.io.mqtt_url import MqttUrl, parse_mqtt_url
 from mav_ahrs.io.startup import StartupError
 from mav_ahrs.io.stream_requests import StreamsConfig
 
@@ -43,7 +44,9 @@ __all__ = [
     "ConfigError",
     "ConnectionSpec",
     "FaultsConfig",
+    "IngestConfig",
     "MqttConfig",
+    "MqttUrl",
     "RatesConfig",
     "SelftestConfig",
     "ServiceConfig",
