@@ -186,7 +186,7 @@ def _traceback_if(verbose: bool) -> None:
 def _faults(argv: list[str]) -> int:
     """``mav-ahrs faults [--db PATH] [--since ISO|SECONDS] [--name N] [--limit N] [--json] [--export F]``."""
     from mav_ahrs.config import FaultsConfig
-    from mav_ahrs.faultlog import FaultLog, parse_since, rows_to_csv, rows_to_json
+    from mav_ahrs.health.faultlog import FaultLog, parse_since, rows_to_csv, rows_to_json
 
     p = argparse.ArgumentParser(prog="mav-ahrs faults", description="query the built-in-test fault log")
     p.add_argument("--db", default=FaultsConfig().db, help="fault-log database (default %(default)s)")

@@ -26,18 +26,16 @@ import pytest
 from conftest import site_overrides
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped]
 
-from mav_ahrs.bit import (
-    CHECK_BY_NAME,
-    CHECKS,
-    MAG,
+from mav_ahrs.config import load_config, parse_connection
+from mav_ahrs.health.bit import CHECK_BY_NAME, CHECKS, MAG, BitMonitor
+from mav_ahrs.health.faultlog import FaultLog
+from mav_ahrs.io.ingest import Ingest
+from mav_ahrs.io.mavlink.health_bits import (
     SCOPE_ESTIMATOR_CLEAR,
     SCOPE_ESTIMATOR_SET,
     SCOPE_SYS_STATUS,
-    BitMonitor,
+    fault_bits,
 )
-from mav_ahrs.config import load_config, parse_connection
-from mav_ahrs.faultlog import FaultLog
-from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Sample
 from mav_ahrs.io.transports import Link
 from mav_ahrs.service import Service
@@ -474,7 +472,8 @@ def test_debounce_sets_after_n_failing_and_clears_after_m_passing() -> None:
     assert [(e.name, e.event) for e in events] == [("mag_magnitude", "set")]
     assert f.active and f.times_set == 1 and f.first_seen_t_s == pytest.approx(0.02)
     assert f.last_seen_t_s == pytest.approx(t) and f.last_seen_wall_s == pytest.approx(now[0])
-    assert bit.sys_status_clear & SCOPE_SYS_STATUS[MAG] and bit.mag_ratio_floor == 1.0
+    bits = fault_bits(bit.active_scopes)
+    assert bits.sys_status_clear & SCOPE_SYS_STATUS[MAG] and bits.mag_ratio_floor == 1.0
     # clear_after - 1 passing samples keep it set; one more clears it
     for _ in range(spec.clear_after - 1):
         t += 0.02
@@ -483,7 +482,8 @@ def test_debounce_sets_after_n_failing_and_clears_after_m_passing() -> None:
     t += 0.02
     bit.mag(MagSample(t, (0.2, 0.1, 0.4)))
     assert [(e.name, e.event) for e in bit.drain()] == [("mag_magnitude", "cleared")]
-    assert not f.active and bit.sys_status_clear == 0 and bit.mag_ratio_floor == 0.0
+    bits = fault_bits(bit.active_scopes)
+    assert not f.active and bits.sys_status_clear == 0 and bits.mag_ratio_floor == 0.0
 
 
 def test_an_active_fault_logs_occurrences_at_most_every_interval() -> None:

@@ -33,8 +33,9 @@ from conftest import (
     stop_process,
 )
 
-from mav_ahrs.bit import SCOPE_SYS_STATUS, FaultEvent
-from mav_ahrs.faultlog import FaultLog, parse_since, rows_to_csv, rows_to_json
+from mav_ahrs.health.bit import FaultEvent
+from mav_ahrs.health.faultlog import FaultLog, parse_since, rows_to_csv, rows_to_json
+from mav_ahrs.io.mavlink.health_bits import SCOPE_SYS_STATUS
 from sitl.scenario import load_scenario
 
 

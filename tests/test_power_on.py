@@ -32,14 +32,16 @@ from conftest import (
 )
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mav_ahrs.bit import BitLimits
 from mav_ahrs.calibration import AccelCalibration, CalibrationRecord, MagCalibration
 from mav_ahrs.calibration.store import save_calibration
 from mav_ahrs.config import SelftestConfig, load_config
 from mav_ahrs.core.aid_sources.mag_heading import tilt_compensated_heading
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.wmm import decimal_year, geomagnetic_field
-from mav_ahrs.faultlog import FaultLog
+from mav_ahrs.health.bit import BitLimits
+from mav_ahrs.health.faultlog import FaultLog
+from mav_ahrs.health.selftest import SelfTest
+from mav_ahrs.io.mavlink.health_bits import uncalibrated_bits
 from mav_ahrs.io.mavlink_out import (
     SENSOR_3D_ACCEL,
     SENSOR_3D_GYRO,
@@ -47,7 +49,6 @@ from mav_ahrs.io.mavlink_out import (
     SENSOR_ABSOLUTE_PRESSURE,
 )
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
-from mav_ahrs.selftest import SelfTest
 from mav_ahrs.service import Service
 from sitl import simulate
 
@@ -251,7 +252,7 @@ def test_mav_ahrs_run_applies_the_compass_calibration(
 
 def test_the_fast_per_sample_correction_is_the_correctors_own() -> None:
     from mav_ahrs.calibration import Corrector, ThermalBiasModel
-    from mav_ahrs.calibration.status import corrected_imu, corrected_mag
+    from mav_ahrs.calibration.correction import corrected_imu, corrected_mag
 
     rng = np.random.default_rng(5)
     c = Corrector(
@@ -357,7 +358,11 @@ def test_require_calibration_without_a_file_is_a_config_error() -> None:
 def test_no_calibration_file_is_flagged_not_silent(tmp_path: Path) -> None:
     service = _service(tmp_path)
     st = service.calibration_state
-    assert (st.ok, st.reason, st.sys_status_clear) == (False, "not_configured", IMU_BITS | SENSOR_3D_MAG)
+    assert (st.ok, st.reason, uncalibrated_bits(st.uncalibrated)) == (
+        False,
+        "not_configured",
+        IMU_BITS | SENSOR_3D_MAG,
+    )
     assert service.stats.counters["uncalibrated"] == 1
     assert [e.name for e in service.take_fault_batch()] == ["uncalibrated"]
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from conftest import HOST, Gcs, free_udp_port, start_feeder, stop_process
 
-from mav_ahrs.faultlog import FaultLog
+from mav_ahrs.health.faultlog import FaultLog
 from mav_ahrs.io.samples import ImuSample
 from mav_ahrs.recorder import TlogRecorder
 from mav_ahrs.replay.engine import iter_items

@@ -170,7 +170,7 @@ def health_payload(
     selftest: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """``health``: service mode, flag names, counters as given, each aid source's gate result, the
-    built-in test's active faults (``mav_ahrs.bit.BitMonitor.active_summary``), and when given the
+    built-in test's active faults (``mav_ahrs.health.bit.BitMonitor.active_summary``), and when given the
     calibration in use (``ok``, ``reason``, ...) and the power-on self-test's result."""
     aid: dict[str, Any] = {}
     for name, status in out.aid_status.items():

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mav_ahrs.calibration.apply import Corrector
-from mav_ahrs.calibration.status import corrected_imu, corrected_mag, corrects_imu
+from mav_ahrs.calibration.correction import corrected_imu, corrected_mag, corrects_imu
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.io.samples import (
     BaroSample,

@@ -193,7 +193,7 @@ def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) 
 
 
 def write_faults(result: ReplayResult, out_dir: Path) -> Path | None:
-    """The replay's sensor faults as fault-log entries (faults.sqlite, mav_ahrs.faultlog's schema)."""
+    """The replay's sensor faults as fault-log entries (faults.sqlite, mav_ahrs.health.faultlog's schema)."""
     path = out_dir / "faults.sqlite"
     for p in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
         p.unlink(missing_ok=True)
@@ -201,8 +201,8 @@ def write_faults(result: ReplayResult, out_dir: Path) -> Path | None:
         return None
     import time
 
-    from mav_ahrs.bit import FaultEvent
-    from mav_ahrs.faultlog import FaultLog
+    from mav_ahrs.health.bit import FaultEvent
+    from mav_ahrs.health.faultlog import FaultLog
 
     now = time.time()
     events = [

@@ -20,18 +20,18 @@ from collections.abc import Callable
 from typing import Any
 
 from mav_ahrs import signing
-from mav_ahrs.bit import BitLimits, BitMonitor
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.store import CalibrationRecord
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
+from mav_ahrs.health.bit import BitLimits, BitMonitor
+from mav_ahrs.health.selftest import SelfTest
 from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.stream_requests import StreamRequester
 from mav_ahrs.io.transports import open_link
 from mav_ahrs.modes import ModeManager, parse_key_hex
 from mav_ahrs.pipeline import SamplePipeline, SiteHooks
 from mav_ahrs.recorder import TlogRecorder
-from mav_ahrs.selftest import SelfTest
 from mav_ahrs.service.commands import Commands
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.faults import FaultRouting
@@ -302,7 +302,7 @@ class Service(ServiceSurface):
         """The fault log, the recording's stop, the links and MQTT, each closed by ``stack``."""
         cfg = self.cfg
         if cfg.faults.db is not None:
-            from mav_ahrs.faultlog import FaultLog
+            from mav_ahrs.health.faultlog import FaultLog
 
             try:
                 self.events.faultlog = FaultLog(cfg.faults.db, cfg.faults.max_rows)

@@ -1,4 +1,4 @@
-"""Fault events: the batch written to the fault log (mav_ahrs/faultlog.py) with the BIT's.
+"""Fault events: the batch written to the fault log (mav_ahrs/health/faultlog.py) with the BIT's.
 
 Every part reports here: ``occurrence`` (a lockout, a refusal; with the mode it happened in),
 ``report_once`` (at most once per REPORT_INTERVAL_S per name), ``unexpected`` (an exception nobody
@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from mav_ahrs.bit import FaultEvent, Severity
+from mav_ahrs.health.bit import FaultEvent, Severity
 from mav_ahrs.service.stats import Counters
 
 log = logging.getLogger("mav_ahrs.service")
@@ -27,7 +27,7 @@ class FaultEvents:
         self._counters = counters
         self._mode_label = mode_label
         self.batch: list[FaultEvent] = []
-        self.faultlog: Any = None  # mav_ahrs.faultlog.FaultLog, opened by the app's run()
+        self.faultlog: Any = None  # mav_ahrs.health.faultlog.FaultLog, opened by the app's run()
         self._reported: dict[str, tuple[int, float]] = {}  # name -> (value, wall) last logged
         self._unexpected_kinds: dict[str, int] = {}
 

@@ -9,8 +9,8 @@ import time
 from collections.abc import Callable
 
 from mav_ahrs import signing
-from mav_ahrs.bit import BitMonitor, FaultEvent, Severity
 from mav_ahrs.core.estimator import Estimator
+from mav_ahrs.health.bit import BitMonitor, FaultEvent, Severity
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts

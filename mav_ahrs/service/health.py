@@ -12,13 +12,14 @@ import dataclasses
 import time
 from collections.abc import Callable
 
-from mav_ahrs.bit import BitMonitor, FaultEvent, Severity
 from mav_ahrs.calibration.status import CalibrationStatus
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.health.bit import BitMonitor, FaultEvent, Severity
+from mav_ahrs.health.selftest import SelfTest
+from mav_ahrs.io.mavlink.health_bits import fault_bits, uncalibrated_bits
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
 from mav_ahrs.modes import ModeManager
-from mav_ahrs.selftest import SelfTest
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.outputs import MSG_SYS_STATUS, WALL_CLOCKED, Outputs
 from mav_ahrs.service.stats import Counters
@@ -78,7 +79,8 @@ class SysStatusFields:
 
     def __call__(self) -> tuple[int, int, int]:
         c = self.counters
-        clear = self.bit.sys_status_clear | self.calibration().sys_status_clear
+        clear = fault_bits(self.bit.active_scopes).sys_status_clear
+        clear |= uncalibrated_bits(self.calibration().uncalibrated)
         return drop_rate_centi_percent(c, self.input_dropped()), c["rx_bad_data"], clear
 
 

@@ -17,10 +17,11 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
-from mav_ahrs.bit import BitMonitor
 from mav_ahrs.config import RatesConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
+from mav_ahrs.health.bit import BitMonitor
+from mav_ahrs.io.mavlink.health_bits import fault_bits
 from mav_ahrs.io.mavlink_out import NonFiniteOutput
 from mav_ahrs.pipeline import SampleClock
 from mav_ahrs.service.stats import Counters
@@ -148,9 +149,9 @@ class Outputs:
                 drop, bad, clear = self._sys_status()
                 data, name = enc.sys_status(out, 0, drop, bad, health_clear=clear), "SYS_STATUS"
             elif msg_id == MSG_ESTIMATOR_STATUS:
-                bit = self._bit
+                bits = fault_bits(self._bit.active_scopes)
                 data = enc.estimator_status(
-                    out, t_us, bit.estimator_set, bit.estimator_clear, bit.mag_ratio_floor
+                    out, t_us, bits.estimator_set, bits.estimator_clear, bits.mag_ratio_floor
                 )
                 name = "ESTIMATOR_STATUS"
             else:

@@ -11,15 +11,16 @@ import logging
 import time
 from dataclasses import dataclass
 
-from mav_ahrs.bit import FaultEvent, Severity
 from mav_ahrs.calibration.status import NOT_CONFIGURED, CalibrationStatus, calibration_status
 from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord, load_calibration
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator
 from mav_ahrs.core.wmm import geomagnetic_field
+from mav_ahrs.health.bit import FaultEvent, Severity
+from mav_ahrs.health.selftest import SEVERITY as SELFTEST_SEVERITY
+from mav_ahrs.health.selftest import ItemResult, SelfTest
+from mav_ahrs.io.mavlink.health_bits import calibration_statustext
 from mav_ahrs.io.samples import Position
-from mav_ahrs.selftest import SEVERITY as SELFTEST_SEVERITY
-from mav_ahrs.selftest import ItemResult, SelfTest
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts
@@ -84,7 +85,7 @@ class PowerOn:
     def announce_calibration(self) -> None:
         st = self.slot.status()
         c = self._counters
-        self._texts.queue(*st.statustext())
+        self._texts.queue(*calibration_statustext(st.configured, st.ok, st.reason, st.uncalibrated))
         if st.uncalibrated:
             c["uncalibrated"] += 1
         if not st.ok and st.reason != NOT_CONFIGURED:

@@ -10,7 +10,7 @@ import logging
 import math
 import time
 
-from mav_ahrs.bit import FaultEvent, Severity
+from mav_ahrs.health.bit import FaultEvent, Severity
 from mav_ahrs.modes import Mode, ModeManager
 from mav_ahrs.recorder import TlogRecorder
 from mav_ahrs.service.events import FaultEvents

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from mav_ahrs.bit import FaultEvent
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.status import CalibrationStatus
 from mav_ahrs.calibration.store import CalibrationError, CalibrationRecord
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
+from mav_ahrs.health.bit import FaultEvent
 from mav_ahrs.io.mavlink_out import OutputEncoder
 from mav_ahrs.io.samples import Sample
 from mav_ahrs.io.transports import Link

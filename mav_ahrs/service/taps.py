@@ -5,10 +5,10 @@ may end. The estimator gets the sample calibrated, from the pipeline."""
 
 from __future__ import annotations
 
-from mav_ahrs.bit import BitMonitor
+from mav_ahrs.health.bit import BitMonitor
+from mav_ahrs.health.selftest import SelfTest
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 from mav_ahrs.pipeline import Taps
-from mav_ahrs.selftest import SelfTest
 from mav_ahrs.service.health import Liveness
 from mav_ahrs.service.magcal import MagCalLink
 from mav_ahrs.service.modes import ModeControl

@@ -25,7 +25,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, TextIO
 
-from mav_ahrs.bit import FaultEvent
+from mav_ahrs.health.bit import FaultEvent
 
 __all__ = ["COLUMNS", "FaultLog", "parse_since", "rows_to_csv", "rows_to_json"]
 

@@ -16,42 +16,56 @@ Two evaluation rates:
   covariance (symmetric, Cholesky positive definite, diagonal within bounds), persistently high
   innovation test ratios, bias estimates, and the solution itself.
 
-One health model, four places (the mapping lives here, applied at the edges by the service):
-each fault has a *scope*; :data:`SCOPE_SYS_STATUS` says which SYS_STATUS health bits it clears,
-:data:`SCOPE_ESTIMATOR_SET` / :data:`SCOPE_ESTIMATOR_CLEAR` which ESTIMATOR_STATUS flags it sets or
-clears (a mag fault, for which ESTIMATOR_STATUS has no flag, raises ``mag_ratio`` to at least 1.0,
-the rejection limit); STATUSTEXT names the fault, and the MQTT health payload lists active faults.
+One health model, four places: each fault has a *scope*, and the monitor keeps the scopes of the
+active faults (:attr:`BitMonitor.active_scopes`). mav_ahrs/io/mavlink/health_bits.py maps them to
+the SYS_STATUS health bits cleared and the ESTIMATOR_STATUS flags set or cleared (a mag fault, for
+which ESTIMATOR_STATUS has no flag, raises ``mag_ratio`` to at least 1.0, the rejection limit);
+STATUSTEXT names the fault, and the MQTT health payload lists active faults. The checks themselves
+are in mav_ahrs/health/checks.py.
 """
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
-from mav_ahrs.io.mavlink_out import (
-    ESTIMATOR_ACCEL_ERROR,
-    ESTIMATOR_ATTITUDE,
-    ESTIMATOR_POS_VERT_ABS,
-    ESTIMATOR_VELOCITY_VERT,
-    SENSOR_3D_ACCEL,
-    SENSOR_3D_GYRO,
-    SENSOR_3D_MAG,
-    SENSOR_ABSOLUTE_PRESSURE,
-    SENSOR_AHRS,
+from mav_ahrs.health.checks import (
+    ACCEL,
+    AHRS,
+    BARO,
+    CHECK_BY_NAME,
+    CHECKS,
+    GYRO,
+    IMU,
+    MAG,
+    RATIO_CHECKS,
+    VERTICAL,
+    BitLimits,
+    CheckSpec,
+    Fault,
+    FaultEvent,
+    Severity,
+    wall_iso,
 )
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
-__all__ = [
+__all__ = [  # the checks' names are re-exported: mav_ahrs.health.bit is the BIT's one import
+    "ACCEL",
+    "AHRS",
+    "BARO",
     "CHECKS",
+    "CHECK_BY_NAME",
+    "GYRO",
+    "IMU",
+    "MAG",
+    "RATIO_CHECKS",
+    "VERTICAL",
     "BitLimits",
     "BitMonitor",
     "CheckSpec",
@@ -61,223 +75,7 @@ __all__ = [
     "wall_iso",
 ]
 
-G = 9.80665
 
-
-class Severity(enum.IntEnum):
-    """MAV_SEVERITY (0 = most severe)."""
-
-    EMERGENCY = 0
-    ALERT = 1
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
-    DEBUG = 7
-
-
-# Scopes: what a fault makes untrustworthy.
-GYRO, ACCEL, IMU, MAG, BARO, AHRS, VERTICAL = "gyro", "accel", "imu", "mag", "baro", "ahrs", "vertical"
-
-SCOPE_SYS_STATUS: dict[str, int] = {
-    GYRO: SENSOR_3D_GYRO,
-    ACCEL: SENSOR_3D_ACCEL,
-    IMU: SENSOR_3D_GYRO | SENSOR_3D_ACCEL,
-    MAG: SENSOR_3D_MAG,
-    BARO: SENSOR_ABSOLUTE_PRESSURE,
-    AHRS: SENSOR_AHRS,
-    VERTICAL: SENSOR_AHRS,
-}
-"""SYS_STATUS onboard_control_sensors_health bits cleared while a fault of the scope is active."""
-SCOPE_ESTIMATOR_SET: dict[str, int] = {
-    GYRO: ESTIMATOR_ACCEL_ERROR,
-    ACCEL: ESTIMATOR_ACCEL_ERROR,
-    IMU: ESTIMATOR_ACCEL_ERROR,
-}
-"""ESTIMATOR_STATUS flags set (ACCEL_ERROR, "bad IMU data", as for IMU_CLIPPING)."""
-SCOPE_ESTIMATOR_CLEAR: dict[str, int] = {
-    BARO: ESTIMATOR_VELOCITY_VERT | ESTIMATOR_POS_VERT_ABS,
-    VERTICAL: ESTIMATOR_VELOCITY_VERT | ESTIMATOR_POS_VERT_ABS,
-    AHRS: ESTIMATOR_ATTITUDE,
-}
-"""ESTIMATOR_STATUS flags cleared (the vertical solution / the attitude is not trusted)."""
-MAG_RATIO_FLOOR = 1.0
-"""ESTIMATOR_STATUS mag_ratio sent while a mag fault is active (1.0 = the rejection limit)."""
-
-
-@dataclass(frozen=True, slots=True)
-class CheckSpec:
-    name: str
-    severity: Severity
-    scope: str
-    set_after: int
-    """Consecutive failing evaluations before the fault is set."""
-    clear_after: int
-    """Consecutive passing evaluations before it is cleared."""
-    description: str
-
-
-def _c(name: str, sev: Severity, scope: str, n: int, m: int, text: str) -> CheckSpec:
-    return CheckSpec(name, sev, scope, n, m, text)
-
-
-W, E, C, N = Severity.WARNING, Severity.ERROR, Severity.CRITICAL, Severity.NOTICE
-# Per-sample checks clear after about a second of good samples (IMU 200, mag 50, baro 25 Hz);
-# tick checks (5 Hz) after one to two seconds.
-CHECKS: tuple[CheckSpec, ...] = (
-    # --- inputs, per IMU sample
-    _c("gyro_magnitude", E, GYRO, 3, 200, "|gyro| non-finite or above limits.gyro_max_rad_s"),
-    _c("accel_magnitude", E, ACCEL, 3, 200, "|accel| non-finite or outside limits.accel_min/max"),
-    _c("gyro_saturation", W, GYRO, 1, 200, "a gyro axis at >= limits.saturation_frac of full scale"),
-    _c("accel_saturation", W, ACCEL, 1, 200, "an accel axis at >= limits.saturation_frac of full scale"),
-    _c("gyro_stuck", E, GYRO, 1, 200, "limits.imu_stuck_n identical gyro samples in a row"),
-    _c("accel_stuck", E, ACCEL, 1, 200, "limits.imu_stuck_n identical accel samples in a row"),
-    _c("imu_temperature", W, IMU, 5, 200, "IMU temperature outside limits.temperature_min/max_c"),
-    _c("imu_dropout", W, IMU, 1, 200, "IMU interval above limits.dropout_factor x the mean interval"),
-    _c("imu_jitter", N, IMU, 1, 200, "IMU interval mean deviation above limits.jitter_frac x mean"),
-    _c("imu_time_jump", E, IMU, 1, 200, "IMU time backwards or forward by more than limits.time_jump_s"),
-    _c("imu_timeout", C, IMU, 1, 1, "no IMU sample for limits.imu_timeout_s of wall clock (tick)"),
-    # --- inputs, per mag sample
-    _c("mag_magnitude", W, MAG, 3, 50, "|mag| non-finite or outside limits.mag_min/max_gauss"),
-    _c("mag_stuck", E, MAG, 1, 50, "limits.mag_stuck_n identical (non-stale) mag samples in a row"),
-    _c("mag_dropout", W, MAG, 1, 50, "mag interval above limits.dropout_factor x the mean interval"),
-    # --- inputs, per baro sample
-    _c("baro_pressure", E, BARO, 2, 25, "pressure non-finite or outside limits.pressure_min/max_pa"),
-    _c("baro_temperature", W, BARO, 5, 25, "baro temperature outside limits.temperature_min/max_c"),
-    _c("baro_stuck", W, BARO, 1, 25, "limits.baro_stuck_n identical (non-stale) pressures in a row"),
-    _c("baro_glitch", W, BARO, 1, 25, "|dp/dt| above limits.pressure_rate_max_pa_s (a baro glitch)"),
-    _c("baro_dropout", W, BARO, 1, 25, "baro interval above limits.dropout_factor x the mean interval"),
-    # --- the estimator's own rejects (tick)
-    _c("est_imu_rejected", W, IMU, 1, 5, "the estimator rejected IMU samples (non-finite, range, time)"),
-    _c("est_mag_rejected", W, MAG, 1, 5, "the estimator rejected mag samples (non-finite, range, time)"),
-    _c("est_baro_rejected", W, BARO, 1, 5, "the estimator rejected baro samples (non-finite, range, time)"),
-    _c("est_time_jump", W, IMU, 1, 5, "the estimator saw an IMU time jump or reset"),
-    _c("est_imu_clipping", W, IMU, 1, 5, "the estimator counted clipped IMU samples"),
-    _c("est_mag_disturbed", W, MAG, 2, 5, "the estimator rejects the magnetometer (MAG_DISTURBED)"),
-    _c("est_covariance_reset", E, AHRS, 1, 5, "the estimator rebuilt its covariance"),
-    # --- intermediate values (tick)
-    _c("covariance_asymmetric", E, AHRS, 1, 5, "|P - P^T| above limits.cov_asym_tol (relative)"),
-    _c("covariance_not_pd", C, AHRS, 1, 5, "P not positive definite (Cholesky fails)"),
-    _c("covariance_bounds", E, AHRS, 1, 5, "a P diagonal element non-finite, <= 0 or above limits.cov_max"),
-    _c("ratio_gravity", N, ACCEL, 600, 5, "gravity ratio > 1 for 120 s (turns reject it for long)"),
-    _c("ratio_mag_heading", W, MAG, 10, 5, "mag heading test ratio > 1 for 2 s"),
-    _c("ratio_baro_height", W, BARO, 10, 5, "baro height test ratio > 1 for 2 s"),
-    _c("gyro_bias_limit", E, GYRO, 2, 5, "|gyro bias estimate| above limits.gyro_bias_max_rad_s"),
-    _c("accel_bias_limit", E, ACCEL, 2, 5, "|accel bias estimate| above limits.accel_bias_max_m_s2"),
-    _c("mag_bias_limit", W, MAG, 2, 5, "|mag bias estimate| above limits.mag_bias_max_gauss"),
-    # --- outputs (tick)
-    _c("output_nonfinite", C, AHRS, 1, 5, "a solution value is NaN or infinite"),
-    _c("quaternion_norm", C, AHRS, 1, 5, "| |q| - 1 | above limits.quat_norm_tol"),
-    _c("altitude_range", E, VERTICAL, 1, 5, "altitude AMSL outside limits.altitude_min/max_m"),
-    _c("climb_rate_range", E, VERTICAL, 1, 5, "|climb rate| above limits.climb_rate_max_m_s"),
-)
-CHECK_BY_NAME: dict[str, CheckSpec] = {c.name: c for c in CHECKS}
-# The horizontal constraint (a weak zero-velocity pseudo-measurement) is rejected whenever the vehicle
-# translates, by design: its ratio is not a fault and is not checked.
-RATIO_CHECKS: dict[str, str] = {
-    "gravity": "ratio_gravity",
-    "mag_heading": "ratio_mag_heading",
-    "baro_height": "ratio_baro_height",
-}
-
-
-@dataclass(frozen=True)
-class BitLimits:
-    """Thresholds of the checks (SI units; full scales default to the estimator's)."""
-
-    gyro_full_scale_rad_s: float = math.radians(2000.0)
-    accel_full_scale_m_s2: float = 16.0 * G
-    saturation_frac: float = 0.98
-    gyro_max_rad_s: float = math.radians(1500.0)
-    accel_min_m_s2: float = 0.0
-    accel_max_m_s2: float = 10.0 * G
-    mag_min_gauss: float = 0.1
-    mag_max_gauss: float = 1.5
-    pressure_min_pa: float = 10000.0
-    pressure_max_pa: float = 110000.0
-    pressure_rate_max_pa_s: float = 2000.0
-    """About 170 m/s of vertical speed near sea level."""
-    temperature_min_c: float = -40.0
-    temperature_max_c: float = 85.0
-    imu_stuck_n: int = 50
-    mag_stuck_n: int = 20
-    baro_stuck_n: int = 20
-    dropout_factor: float = 4.0
-    jitter_frac: float = 0.2
-    jitter_time_constant_n: float = 50.0
-    """EWMA length (samples) of the interval mean and mean absolute deviation."""
-    time_jump_s: float = 0.1
-    """Matches the estimator's imu_max_dt_s."""
-    imu_timeout_s: float = 1.0
-    """Wall-clock silence of the IMU stream (after its first sample) that is a fault."""
-    cov_asym_tol: float = 1e-6
-    cov_max: float = 1e8
-    gyro_bias_max_rad_s: float = math.radians(10.0)
-    accel_bias_max_m_s2: float = 1.5
-    mag_bias_max_gauss: float = 2.0
-    quat_norm_tol: float = 1e-3
-    altitude_min_m: float = -500.0
-    altitude_max_m: float = 12000.0
-    climb_rate_max_m_s: float = 60.0
-    occurrence_interval_s: float = 10.0
-    """Wall seconds between 'occurrence' events of a fault that stays active."""
-
-
-def wall_iso(wall_s: float) -> str:
-    return datetime.fromtimestamp(wall_s, UTC).isoformat(timespec="milliseconds")
-
-
-@dataclass(frozen=True, slots=True)
-class FaultEvent:
-    name: str
-    severity: int
-    event: str  # "set" | "cleared" | "occurrence"
-    t_s: float
-    wall_s: float
-    count: int
-    detail: dict[str, Any]
-
-    @property
-    def wall_iso(self) -> str:
-        return wall_iso(self.wall_s)
-
-
-@dataclass(slots=True, eq=False)  # identity: faults live in sets
-class Fault:
-    spec: CheckSpec
-    active: bool = False
-    fails: int = 0
-    """Current run of consecutive failing evaluations."""
-    passes: int = 0
-    count: int = 0
-    """Failing evaluations in total."""
-    times_set: int = 0
-    first_seen_t_s: float | None = None
-    first_seen_wall_s: float | None = None
-    last_seen_t_s: float | None = None
-    last_seen_wall_s: float | None = None
-    set_t_s: float | None = None
-    last_event_wall_s: float = -math.inf
-    detail: dict[str, Any] = field(default_factory=dict)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.spec.name,
-            "severity": int(self.spec.severity),
-            "scope": self.spec.scope,
-            "active": self.active,
-            "count": self.count,
-            "times_set": self.times_set,
-            "first_seen_t_s": self.first_seen_t_s,
-            "first_seen_wall": wall_iso(self.first_seen_wall_s) if self.first_seen_wall_s else None,
-            "last_seen_t_s": self.last_seen_t_s,
-            "last_seen_wall": wall_iso(self.last_seen_wall_s) if self.last_seen_wall_s else None,
-            "detail": self.detail,
-        }
-
-
-# Bit positions of the per-sample checks inside each stream's mask.
 _IMU_ORDER = (
     "gyro_magnitude",
     "accel_magnitude",
@@ -346,10 +144,8 @@ class BitMonitor:
         self.imu_samples = 0
         self._imu_samples_at_tick = 0
         self._imu_seen_wall: float | None = None
-        self.sys_status_clear = 0
-        self.estimator_set = 0
-        self.estimator_clear = 0
-        self.mag_ratio_floor = 0.0
+        self.active_scopes: frozenset[str] = frozenset()
+        """The scopes of the active faults (mav_ahrs.io.mavlink.health_bits maps them to bits)."""
 
     # ------------------------------------------------------------------ debounce
     def _fail(self, f: Fault, t: float, detail: dict[str, Any] | None, wall: float | None = None) -> None:
@@ -394,17 +190,7 @@ class BitMonitor:
         )
 
     def _remask(self) -> None:
-        clear = est_set = est_clear = 0
-        mag = False
-        for f in self.faults.values():
-            if f.active:
-                scope = f.spec.scope
-                clear |= SCOPE_SYS_STATUS[scope]
-                est_set |= SCOPE_ESTIMATOR_SET.get(scope, 0)
-                est_clear |= SCOPE_ESTIMATOR_CLEAR.get(scope, 0)
-                mag = mag or scope == MAG
-        self.sys_status_clear, self.estimator_set, self.estimator_clear = clear, est_set, est_clear
-        self.mag_ratio_floor = MAG_RATIO_FLOOR if mag else 0.0
+        self.active_scopes = frozenset(f.spec.scope for f in self.faults.values() if f.active)
 
     def _update(
         self, order: list[Fault], watch: set[Fault], bad: int, t: float, detail: dict[str, Any] | None
@@ -563,39 +349,48 @@ class BitMonitor:
         wall: float | None = None,
     ) -> None:
         """Estimator, intermediate and output checks, once (call at 1-5 Hz)."""
-        lim = self.limits
         t = out.time_s
-        ev = self.evaluate
-        now = self.clock() if wall is None else wall
-        # IMU silence, on the wall clock (sample time stands still when nothing arrives).
+        self._tick_imu_silence(t, self.clock() if wall is None else wall)
+        self._tick_estimator_rejects(t, counters)
+        self.evaluate("est_mag_disturbed", bool(out.flags & HealthFlags.MAG_DISTURBED), t)
+        if out.flags & HealthFlags.ALIGNING:
+            return  # no covariance before alignment, nor a solution to judge
+        self._tick_covariance(t, covariance)
+        self._tick_solution(out)
+
+    def _tick_imu_silence(self, t: float, now: float) -> None:
+        # On the wall clock: sample time stands still when nothing arrives.
         if self.imu_samples != self._imu_samples_at_tick:
             self._imu_samples_at_tick = self.imu_samples
             self._imu_seen_wall = now
         if self._imu_seen_wall is not None:
             silent_s = now - self._imu_seen_wall
-            ev("imu_timeout", silent_s > lim.imu_timeout_s, t, {"silent_s": silent_s})
-        # The estimator's own rejects, from its counters since the last tick and its flags.
+            self.evaluate("imu_timeout", silent_s > self.limits.imu_timeout_s, t, {"silent_s": silent_s})
+
+    def _tick_estimator_rejects(self, t: float, counters: Mapping[str, int]) -> None:
+        """The estimator's own rejects, from its counters since the last tick."""
+        ev = self.evaluate
         last = self._last_counters
         self._last_counters = dict(counters)
-        if last is not None:
-
-            def delta(*names: str) -> int:
-                return sum(int(counters.get(n, 0)) - int(last.get(n, 0)) for n in names)
-
-            for sensor in ("imu", "mag", "baro"):
-                rejected = delta(*(n for n in counters if n.startswith(f"{sensor}_rejected_")))
-                ev(f"est_{sensor}_rejected", rejected > 0, t, {"rejected": rejected})
-            jumps = delta("imu_time_jumps", "imu_time_resets")
-            ev("est_time_jump", jumps > 0, t, {"jumps": jumps})
-            clipped = delta("imu_clipped")
-            ev("est_imu_clipping", clipped > 0, t, {"clipped": clipped})
-            resets = delta("covariance_resets")
-            ev("est_covariance_reset", resets > 0, t, {"resets": resets})
-        ev("est_mag_disturbed", bool(out.flags & HealthFlags.MAG_DISTURBED), t)
-        aligning = bool(out.flags & HealthFlags.ALIGNING)
-        # Covariance (none before alignment).
-        if aligning:
+        if last is None:
             return
+
+        def delta(*names: str) -> int:
+            return sum(int(counters.get(n, 0)) - int(last.get(n, 0)) for n in names)
+
+        for sensor in ("imu", "mag", "baro"):
+            rejected = delta(*(n for n in counters if n.startswith(f"{sensor}_rejected_")))
+            ev(f"est_{sensor}_rejected", rejected > 0, t, {"rejected": rejected})
+        jumps = delta("imu_time_jumps", "imu_time_resets")
+        ev("est_time_jump", jumps > 0, t, {"jumps": jumps})
+        clipped = delta("imu_clipped")
+        ev("est_imu_clipping", clipped > 0, t, {"clipped": clipped})
+        resets = delta("covariance_resets")
+        ev("est_covariance_reset", resets > 0, t, {"resets": resets})
+
+    def _tick_covariance(self, t: float, covariance: np.ndarray[Any, Any]) -> None:
+        lim = self.limits
+        ev = self.evaluate
         p = np.asarray(covariance, dtype=float)
         finite = bool(np.all(np.isfinite(p)))
         diag = np.diag(p)
@@ -612,12 +407,16 @@ class BitMonitor:
         ev("covariance_not_pd", not pd, t)
         in_bounds = finite and bool(np.all(diag > 0.0)) and bool(np.all(diag <= lim.cov_max))
         ev("covariance_bounds", not in_bounds, t, {"max_diag": float(np.max(diag)) if finite else None})
-        # Innovation test ratios, persistently high.
+
+    def _tick_solution(self, out: EstimatorOutput) -> None:
+        """Innovation test ratios (persistently high), bias estimates and the outputs, once aligned."""
+        lim = self.limits
+        t = out.time_s
+        ev = self.evaluate
         for aid, name in RATIO_CHECKS.items():
             st = out.aid_status.get(aid)
             ratio = float(st.test_ratio) if st is not None else 0.0
-            ev(name, not aligning and not ratio <= 1.0, t, {"test_ratio": ratio})
-        # Bias estimates.
+            ev(name, not ratio <= 1.0, t, {"test_ratio": ratio})
         for name, vec, limit in (
             ("gyro_bias_limit", out.gyro_bias_rad_s, lim.gyro_bias_max_rad_s),
             ("accel_bias_limit", out.accel_bias_m_s2, lim.accel_bias_max_m_s2),
@@ -625,7 +424,6 @@ class BitMonitor:
         ):
             norm = math.sqrt(sum(v * v for v in vec))
             ev(name, not norm <= limit, t, {"norm": norm})
-        # Outputs.
         values = (
             *out.quaternion_wxyz,
             *out.euler_rad,
@@ -637,12 +435,8 @@ class BitMonitor:
         qn = math.sqrt(sum(q * q for q in out.quaternion_wxyz))
         ev("quaternion_norm", not abs(qn - 1.0) <= lim.quat_norm_tol, t, {"norm": qn})
         alt = out.altitude_amsl_m
-        ev(
-            "altitude_range",
-            not aligning and not lim.altitude_min_m <= alt <= lim.altitude_max_m,
-            t,
-            {"altitude_amsl_m": alt},
-        )
+        altitude_ok = lim.altitude_min_m <= alt <= lim.altitude_max_m
+        ev("altitude_range", not altitude_ok, t, {"altitude_amsl_m": alt})
         climb = out.climb_rate_m_s
         ev("climb_rate_range", not abs(climb) <= lim.climb_rate_max_m_s, t, {"climb_rate_m_s": climb})
 

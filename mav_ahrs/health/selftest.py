@@ -5,7 +5,7 @@ the alignment (it never delays or blocks mode entry, which stays with mav_ahrs/m
 
 * ``imu``, ``mag``, ``baro``: the stream is present at its expected rate (distinct samples per second
   of *sample* time, so a feeder at 10x real time is judged as at 1x) and at most
-  ``max_out_of_range`` of its samples are outside the built-in test's limits (mav_ahrs/bit.py).
+  ``max_out_of_range`` of its samples are outside the built-in test's limits (mav_ahrs/health/bit.py).
 * ``calibration``: the calibration file was loaded (skipped when none is configured: that case is
   reported as "uncalibrated" by the service, not as a self-test failure).
 * ``faultlog``: the fault log is open and has had no write error (skipped when disabled).
@@ -24,8 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from mav_ahrs.bit import BitLimits, Severity
 from mav_ahrs.config import SelftestConfig
+from mav_ahrs.health.bit import BitLimits, Severity
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
 ITEMS = ("imu", "mag", "baro", "calibration", "faultlog")

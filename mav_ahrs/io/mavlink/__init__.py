@@ -1,0 +1,1 @@
+"""MAVLink on the wire: decoding, encoding, framing, health bitmasks."""
