@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "run":
         return _run_service(args)
     if args.command == "demo":
-        from mav_ahrs.demo import run_demo
+        from mav_ahrs.demo.run import run_demo
 
         if not args.speed > 0:
             parser.error("demo --speed must be > 0 (the feeder paces real UDP; e.g. --speed 50 to hurry)")
@@ -91,11 +91,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     if args.command == "evaluate":
-        from mav_ahrs.evaluation import evaluate, format_table
+        from mav_ahrs.replay.sitl_eval import evaluate, format_table
         from sitl import scenario_names
 
         rows = []
-        from mav_ahrs.evaluation import CALIBRATION_SCENARIOS
+        from mav_ahrs.replay.sitl_eval import CALIBRATION_SCENARIOS
 
         for name in args.scenarios or [n for n in scenario_names() if n not in CALIBRATION_SCENARIOS]:
             rows.append(evaluate(name, seed=args.seed)[0])

@@ -326,7 +326,7 @@ def fuzz_frames(rng: random.Random, real: bytes | None) -> list[bytes]:
 
 
 async def phase_a(work: Path, rows: list[CaseStats]) -> None:
-    from mav_ahrs.live import Truth
+    from mav_ahrs.demo.live import Truth
     from sitl import simulate
 
     run = simulate(SCENARIO, seed=SEED)

@@ -353,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     sec, est = best_of(args.repeats, lambda: loop_ours(data, site, args.filter_rate))
     counters = est.counters
     add("mav_ahrs (ours)", "push_imu/mag/baro + output", sec, None,
-        "ours: accuracy is scored by mav_ahrs.evaluation, not here")
+        "ours: accuracy is scored by mav_ahrs.replay.sitl_eval, not here")
     for name, api, fn in (
         ("imufusion", "Ahrs.update[_no_magnetometer]", loop_imufusion),
         ("vqf", "VQF.update (per sample)", loop_vqf),

@@ -17,7 +17,7 @@ import argparse
 import json
 from concurrent.futures import ProcessPoolExecutor
 
-from mav_ahrs.evaluation import CALIBRATION_SCENARIOS, TARGETS, Metrics, evaluate, format_table
+from mav_ahrs.replay.sitl_eval import CALIBRATION_SCENARIOS, TARGETS, Metrics, evaluate, format_table
 from sitl import scenario_names
 
 

@@ -4,7 +4,7 @@
 The paper shows that a pure strapdown INS (SINS) built from MEMS sensors drifts (fig. 6:
 position/height, fig. 7: attitude) and that the aided AHRS keeps the attitude bounded (fig. 8).
 Here both solutions come from our estimator on the same simulated flight:
-``mav_ahrs.evaluation.evaluate(scenario, seed, pure_sins=True)`` (all aids off after the
+``mav_ahrs.replay.sitl_eval.evaluate(scenario, seed, pure_sins=True)`` (all aids off after the
 power-on alignment) and ``evaluate(scenario, seed)`` (gravity, magnetic heading, baro height and
 horizontal constraint on). The estimator outputs no horizontal position, so fig. 6 shows the
 height channel, the one that diverges fastest (the vertical channel of an INS is unstable).
@@ -41,7 +41,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mav_ahrs import HealthFlags  # noqa: E402
-from mav_ahrs.evaluation import evaluate  # noqa: E402
+from mav_ahrs.replay.sitl_eval import evaluate  # noqa: E402
 
 PAPER = "Liu & Wu, Design of AHRS based on MEMS sensor"
 AXES = ("roll", "pitch", "yaw")

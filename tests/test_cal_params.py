@@ -19,8 +19,8 @@ from mav_ahrs.calibration.mag import MagCalibration
 from mav_ahrs.calibration.store import CalibrationRecord, load_calibration, save_calibration
 from mav_ahrs.calibration.thermal import ThermalBiasModel
 from mav_ahrs.config import load_config
-from mav_ahrs.modes import Mode
 from mav_ahrs.service import Service
+from mav_ahrs.service.mode_machine import Mode
 
 SENSOR = "imu7"
 F32 = {"rel": 1e-6, "abs": 1e-7}  # PARAM_VALUE carries a float32

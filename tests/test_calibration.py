@@ -123,7 +123,7 @@ def test_coverage_counts_equal_area_sectors() -> None:
 def test_calibrated_heading_is_much_better_on_maneuver(magcal_run: Any) -> None:
     # GIVEN the magcal compass (its hard + soft iron) mounted on the `maneuver` vehicle: the maneuver
     # run's true body field through the magcal sensor's errors, with the maneuver run's own noise
-    from mav_ahrs.evaluation import params_for_site, run_scenario, score
+    from mav_ahrs.replay.sitl_eval import params_for_site, run_scenario, score
 
     h_true = magcal_run.truth.mag_hard_iron_gauss
     S_true = magcal_run.truth.mag_soft_iron

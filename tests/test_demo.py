@@ -13,9 +13,9 @@ import numpy as np
 from rich.console import Console
 
 from mav_ahrs.core.estimator import Estimator
-from mav_ahrs.demo import run_demo
-from mav_ahrs.evaluation import params_for_site
-from mav_ahrs.live import LiveInfo, LiveView, OutputLog, RateMeter, Truth
+from mav_ahrs.demo.live import LiveInfo, LiveView, OutputLog, RateMeter, Truth
+from mav_ahrs.demo.run import run_demo
+from mav_ahrs.replay.sitl_eval import params_for_site
 from sitl import simulate
 
 

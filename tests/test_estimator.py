@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from mav_ahrs import Estimator, EstimatorParams, HealthFlags
-from mav_ahrs.evaluation import params_for_site, pure_sins_params, run_scenario, score
 from mav_ahrs.pipeline.batch import BatchResult, run_batch
+from mav_ahrs.replay.sitl_eval import params_for_site, pure_sins_params, run_scenario, score
 from sitl import simulate
 
 

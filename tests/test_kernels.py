@@ -83,7 +83,7 @@ def test_bad_backend_name_is_a_clear_error() -> None:
 _RUN = """
 import json, sys
 from mav_ahrs.core import kernels
-from mav_ahrs.evaluation import evaluate
+from mav_ahrs.replay.sitl_eval import evaluate
 m, _, result = evaluate("maneuver", seed=1)
 print(json.dumps({"backend": kernels.load(), "rp": m.roll_pitch_rmse_deg, "hdg": m.heading_rmse_deg,
                   "alt": m.altitude_rmse_m, "q_end": list(result.quat_wxyz[-1])}))

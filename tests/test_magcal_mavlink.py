@@ -28,8 +28,8 @@ from mav_ahrs.calibration.magcal_session import (
 from mav_ahrs.calibration.store import CalibrationRecord, load_calibration, save_calibration
 from mav_ahrs.config import load_config
 from mav_ahrs.io.samples import ImuSample, MagSample
-from mav_ahrs.modes import Mode
 from mav_ahrs.service import Service
+from mav_ahrs.service.mode_machine import Mode
 from sitl.mavlink_out import encode_run
 from sitl.runner import UdpSender
 

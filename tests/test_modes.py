@@ -14,8 +14,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from mav_ahrs import mavparams
 from mav_ahrs.config import load_config
 from mav_ahrs.io.samples import ImuSample
-from mav_ahrs.modes import Mode, ModeManager
 from mav_ahrs.service import Service
+from mav_ahrs.service.mode_machine import Mode, ModeManager
 
 KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))

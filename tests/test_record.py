@@ -16,8 +16,8 @@ from conftest import HOST, Gcs, free_udp_port, start_feeder, stop_process
 
 from mav_ahrs.health.faultlog import FaultLog
 from mav_ahrs.io.samples import ImuSample
-from mav_ahrs.recorder import TlogRecorder
 from mav_ahrs.replay.engine import iter_items
+from mav_ahrs.service.tlog_recorder import TlogRecorder
 
 KEY_HEX = bytes(range(32)).hex()
 DURATION_S = 7.0  # all on the ground: a short SITL run arms only in its last HEARTBEAT (t = duration)

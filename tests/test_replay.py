@@ -143,7 +143,7 @@ def test_ardusub_bin_imu_frame_matches_xkq_and_trim_is_explained() -> None:
 
 
 def test_sitl_tlog_replays_to_the_offline_evaluation_figures(tmp_path: Path) -> None:
-    from mav_ahrs.evaluation import params_for_site, run_scenario, score
+    from mav_ahrs.replay.sitl_eval import params_for_site, run_scenario, score
     from sitl import simulate
 
     # GIVEN a SITL-written tlog with its truth file

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mav_ahrs.evaluation import params_for_site, run_scenario
+from mav_ahrs.replay.sitl_eval import params_for_site, run_scenario
 from sitl import simulate
 
 BIN = os.path.join(os.path.dirname(sys.executable), "mav-ahrs")

@@ -19,8 +19,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from mav_ahrs import signing
 from mav_ahrs.config import load_config
 from mav_ahrs.io.samples import ImuSample
-from mav_ahrs.modes import Mode
 from mav_ahrs.service import Service
+from mav_ahrs.service.mode_machine import Mode
 
 KEY = bytes(range(32))
 WRONG = bytes(range(1, 33))

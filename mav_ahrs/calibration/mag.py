@@ -25,7 +25,7 @@ fit is slightly biased by noise; ArduPilot likewise refines with Levenberg-Marqu
 An ellipsoid fixes S^T S only, so S is unique only up to a rotation and a scale. We take the
 symmetric square root (the rotation-free choice: a symmetric soft iron is recovered exactly) and
 normalise the scale so that |S (u - h)| = B, the expected field strength (the WMM strength at the
-site, a survey parameter). Without B, the scale keeps det S = 1 (the volume of the cloud).
+site, a site parameter). Without B, the scale keeps det S = 1 (the volume of the cloud).
 
 Acceptance, as ArduPilot's compass calibrator (``AP_Compass/CompassCalibrator``) decides it:
 at least 300 samples (its COMPASS_CAL_NUM_SAMPLES), an RMS residual ("fitness") below a tolerance

@@ -1,7 +1,7 @@
 """Power-on self-test: the first seconds of input judged once, each failed item a named fault event.
 
 The paper's power-on is self-test, then alignment, then normal or factory. The self-test runs beside
-the alignment (it never delays or blocks mode entry, which stays with mav_ahrs/modes.py):
+the alignment (it never delays or blocks mode entry, which stays with mav_ahrs/service/mode_machine.py):
 
 * ``imu``, ``mag``, ``baro``: the stream is present at its expected rate (distinct samples per second
   of *sample* time, so a feeder at 10x real time is judged as at 1x) and at most

@@ -6,6 +6,7 @@ body FRD after the configured sensor -> body rotation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from mav_ahrs.core.aid_sources.gnss import GnssFix
@@ -72,7 +73,8 @@ class GnssSample:
 @dataclass(frozen=True, slots=True)
 class Position:
     """A position fix (a 3-D GNSS fix, or the autopilot's own position solution): the site for
-    gravity, earth rate and declination (mav_ahrs.survey.SiteLearner), never fused. Degrees, m AMSL."""
+    gravity, earth rate and declination (mav_ahrs.pipeline.site.SiteLearner), never fused.
+    Degrees, m AMSL."""
 
     t_s: float
     source: str
@@ -93,3 +95,14 @@ class SystemTime:
 
 Sample = ImuSample | MagSample | BaroSample | GnssSample
 SiteSample = Position | SystemTime
+
+NULL_ISLAND_DEG = 0.01  # an autopilot without a fix sends 0, 0 (ArduPlane: 0.00000, 0.00012)
+
+
+def plausible_position(lat_deg: float, lon_deg: float) -> bool:
+    """A real position: finite, in range, and not the (0, 0) an autopilot sends before its first fix."""
+    if not (math.isfinite(lat_deg) and math.isfinite(lon_deg)):
+        return False
+    if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
+        return False
+    return not (abs(lat_deg) < NULL_ISLAND_DEG and abs(lon_deg) < NULL_ISLAND_DEG)

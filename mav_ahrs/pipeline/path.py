@@ -2,7 +2,7 @@
 
     sample -> taps (raw: BIT, self-test, compass calibration) -> calibration correction
            -> taps (corrected) -> estimator -> sample-time output clock -> outputs
-    position / UNIX time -> site learning (one rule: mav_ahrs.survey.SiteLearner) -> estimator
+    position / UNIX time -> site learning (one rule: mav_ahrs.pipeline.site.SiteLearner) -> estimator
 
 The live service, the replay and the batch helper each build one :class:`SamplePipeline` and push
 every sample through it, so that the same samples give the same outputs everywhere (a recorded live
@@ -33,7 +33,7 @@ from mav_ahrs.io.samples import (
     Vec3,
 )
 from mav_ahrs.pipeline.clock import SampleClock
-from mav_ahrs.survey import Site, SiteLearner
+from mav_ahrs.pipeline.site import Site, SiteLearner
 
 
 def _no_clock() -> float | None:

@@ -47,11 +47,11 @@ from mav_ahrs.core.wmm import decimal_year
 from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format, open_source
 from mav_ahrs.io.logs.records import Event, Item, ReadStats, RefAltitude, RefAttitude
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position
+from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position, plausible_position
 from mav_ahrs.pipeline import OutputHandler, SampleClock, SamplePipeline, SiteHooks, Taps
+from mav_ahrs.pipeline.site import RELEARN_KM, Site, SiteLearner
 from mav_ahrs.replay import background
 from mav_ahrs.replay.timing import StreamTiming
-from mav_ahrs.survey import RELEARN_KM, Site, SiteLearner, plausible_position
 
 MIN_IMU_RATE_HZ = 20.0
 SURVEY_MAX_BYTES = 64 << 20

@@ -264,14 +264,14 @@ def format_table(rows: list[Row], phases_too: bool = True) -> str:
 
 
 def sitl_metrics(result: ReplayResult, truth_csv: str | Path) -> Any:
-    """The offline evaluation's own figures (``mav_ahrs.evaluation.score``) for a replayed SITL tlog.
+    """The offline evaluation's own figures (``mav_ahrs.replay.sitl_eval.score``) for a replayed SITL tlog.
 
     Needs a replay recorded after every IMU sample (``rate_hz=0``): the truth file is at the IMU
     sample times, and ``score`` pairs them sample by sample, exactly as it does offline.
     """
     from types import SimpleNamespace
 
-    from mav_ahrs.evaluation import score
+    from mav_ahrs.replay.sitl_eval import score
 
     with open(truth_csv) as fh:
         header = fh.readline().strip().split(",")

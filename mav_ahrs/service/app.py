@@ -29,9 +29,8 @@ from mav_ahrs.health.selftest import SelfTest
 from mav_ahrs.io.ingest import Ingest
 from mav_ahrs.io.stream_requests import StreamRequester
 from mav_ahrs.io.transports import open_link
-from mav_ahrs.modes import ModeManager, parse_key_hex
 from mav_ahrs.pipeline import SamplePipeline, SiteHooks
-from mav_ahrs.recorder import TlogRecorder
+from mav_ahrs.pipeline.site import SiteLearner
 from mav_ahrs.service.commands import Commands
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.faults import FaultRouting
@@ -39,6 +38,7 @@ from mav_ahrs.service.health import Health, HealthSources, Liveness, SysStatusFi
 from mav_ahrs.service.inbound import Handlers, Inbound
 from mav_ahrs.service.magcal import COUNTERS as MAGCAL_COUNTERS
 from mav_ahrs.service.magcal import MagCalLink, MagCalPorts
+from mav_ahrs.service.mode_machine import ModeManager, parse_key_hex
 from mav_ahrs.service.modes import ModeControl
 from mav_ahrs.service.outputs import Outputs
 from mav_ahrs.service.params import ParamProtocol, load_pending
@@ -48,8 +48,8 @@ from mav_ahrs.service.stats import SERVICE_COUNTERS, ServiceStats
 from mav_ahrs.service.surface import ServiceSurface
 from mav_ahrs.service.taps import service_taps
 from mav_ahrs.service.texts import StatusTexts
+from mav_ahrs.service.tlog_recorder import TlogRecorder
 from mav_ahrs.service.tx import Transmitter
-from mav_ahrs.survey import SiteLearner
 
 log = logging.getLogger("mav_ahrs.service")
 

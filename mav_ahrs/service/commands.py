@@ -11,8 +11,8 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from mav_ahrs import signing
-from mav_ahrs.modes import Mode, ModeManager
 from mav_ahrs.service.events import FaultEvents
+from mav_ahrs.service.mode_machine import Mode, ModeManager
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.tx import EncoderRef, Reply
 

@@ -19,8 +19,8 @@ from mav_ahrs.health.bit import BitMonitor, FaultEvent, Severity
 from mav_ahrs.health.selftest import SelfTest
 from mav_ahrs.io.mavlink.health_bits import fault_bits, uncalibrated_bits
 from mav_ahrs.io.mavlink_out import SYSTEM_STATUS_FOR as system_status_for
-from mav_ahrs.modes import ModeManager
 from mav_ahrs.service.events import FaultEvents
+from mav_ahrs.service.mode_machine import ModeManager
 from mav_ahrs.service.outputs import MSG_SYS_STATUS, WALL_CLOCKED, Outputs
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts

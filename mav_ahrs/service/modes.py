@@ -1,4 +1,4 @@
-"""Modes (mav_ahrs/modes.py: power-on, normal, factory) as the service lives them: the source's
+"""Modes (mav_ahrs/service/mode_machine.py: power-on, normal, factory) as the service lives them: the source's
 arming state, the end of power-on, what a mode change says and does, and the write lockout that
 every parameter and calibration write passes (docs/params.md)."""
 
@@ -13,8 +13,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 from mav_ahrs import signing
 from mav_ahrs.core.estimator import Estimator
 from mav_ahrs.io.samples import ImuSample
-from mav_ahrs.modes import Mode, ModeChange, ModeManager
 from mav_ahrs.service.events import FaultEvents
+from mav_ahrs.service.mode_machine import Mode, ModeChange, ModeManager
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts
 

@@ -21,10 +21,10 @@ from mav_ahrs.health.selftest import SEVERITY as SELFTEST_SEVERITY
 from mav_ahrs.health.selftest import ItemResult, SelfTest
 from mav_ahrs.io.mavlink.health_bits import calibration_statustext
 from mav_ahrs.io.samples import Position
+from mav_ahrs.pipeline.site import Site
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts
-from mav_ahrs.survey import Site
 
 log = logging.getLogger("mav_ahrs.service")
 
@@ -140,7 +140,8 @@ class PowerOn:
 
     # ------------------------------------------------------------------ the site (pipeline hooks)
     def site_learned(self, site: Site, fix: Position) -> None:
-        """The pipeline took a site from the autopilot's GPS (mav_ahrs/survey.py): counted, logged, texted."""
+        """The pipeline took a site from the autopilot's GPS (mav_ahrs/pipeline/site.py): counted, logged,
+        texted."""
         self._counters["site_learned"] += 1
         decl = self._estimator.params.declination_deg
         if decl is None:  # the same WMM call as set_site's, for the text and the log

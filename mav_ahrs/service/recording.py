@@ -1,4 +1,5 @@
-"""Factory recording (mav_ahrs/recorder.py): every received frame to a tlog, in factory mode only.
+"""Factory recording (mav_ahrs/service/tlog_recorder.py): every received frame to a tlog, in factory
+mode only.
 
 A recording waits for the mode decision: factory mode starts it (with what power-on held), any other
 mode refuses it, and leaving factory mode ends it. I/O errors stop it, counted and fault-logged once.
@@ -11,11 +12,11 @@ import math
 import time
 
 from mav_ahrs.health.bit import FaultEvent, Severity
-from mav_ahrs.modes import Mode, ModeManager
-from mav_ahrs.recorder import TlogRecorder
 from mav_ahrs.service.events import FaultEvents
+from mav_ahrs.service.mode_machine import Mode, ModeManager
 from mav_ahrs.service.stats import Counters
 from mav_ahrs.service.texts import StatusTexts
+from mav_ahrs.service.tlog_recorder import TlogRecorder
 
 log = logging.getLogger("mav_ahrs.service")
 

@@ -16,7 +16,6 @@ from mav_ahrs.io.mavlink_out import OutputEncoder
 from mav_ahrs.io.samples import Sample
 from mav_ahrs.io.transports import Link
 from mav_ahrs.pipeline import SamplePipeline
-from mav_ahrs.recorder import TlogRecorder
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.faults import FaultRouting
 from mav_ahrs.service.health import Health, Liveness
@@ -27,6 +26,7 @@ from mav_ahrs.service.params import ParamProtocol
 from mav_ahrs.service.power_on import CalibrationSlot
 from mav_ahrs.service.recording import Recording
 from mav_ahrs.service.texts import StatusTexts
+from mav_ahrs.service.tlog_recorder import TlogRecorder
 from mav_ahrs.service.tx import Transmitter
 
 

@@ -38,7 +38,7 @@ from mav_ahrs.io.logs.records import (
     RefAttitude,
     refill,
 )
-from mav_ahrs.survey import plausible_position
+from mav_ahrs.io.samples import plausible_position
 
 _V1, _V2 = 0xFE, 0xFD
 _PLAUSIBLE_STEP_US = 86_400 * 1_000_000  # a resync candidate's timestamp within a day of the last good one

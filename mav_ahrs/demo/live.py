@@ -5,7 +5,7 @@ Three pieces, kept apart so each can be tested and reused:
 
 * :class:`OutputLog`: the ``Service(on_output=...)`` callback. It keeps every output, looks the SITL
   truth up by the output's *sample* time, and keeps running error statistics; at the end it scores the
-  run with :func:`mav_ahrs.evaluation.score` (so the closing table means what the offline table means).
+  run with :func:`mav_ahrs.replay.sitl_eval.score` (so the closing table means what the offline table means).
 * :class:`RateMeter`: per-message rates from the service's growing counters, over a sliding window.
 * :class:`LiveView`: draws a rich renderable for a terminal, or one plain line for a log.
 """
@@ -22,8 +22,8 @@ import numpy as np
 
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.health import HealthFlags, flag_names
-from mav_ahrs.evaluation import Metrics, score
 from mav_ahrs.pipeline.batch import BatchResult
+from mav_ahrs.replay.sitl_eval import Metrics, score
 
 # How each health flag is drawn: the good, the informative and the bad.
 GOOD_FLAGS = HealthFlags.ATTITUDE_VALID | HealthFlags.HEADING_VALID | HealthFlags.ALTITUDE_VALID

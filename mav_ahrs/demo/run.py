@@ -1,7 +1,7 @@
 """The demo, over real UDP: the SITL feeder (a subprocess, ``python -m sitl`` = ``mav-ahrs sitl``) flies a
 scenario and streams it as an autopilot would; the AHRS service (:class:`mav_ahrs.service.Service`, in
 this process) listens on a free loopback port, fuses, and sends its MAVLink outputs to a ground-station
-socket on another free port. A live view (``mav_ahrs.live``) shows the solution against the SITL truth,
+socket on another free port. A live view (``mav_ahrs.demo.live``) shows the solution against the SITL truth,
 the health flags and the message rates; the accuracy table ends it (also on Ctrl-C)."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import sys
 import time
 from typing import Any, TextIO
 
-from mav_ahrs.evaluation import SCENARIO_PARAMS, Metrics, format_table
+from mav_ahrs.replay.sitl_eval import SCENARIO_PARAMS, Metrics, format_table
 
 PLAIN_LINE_EVERY_S = 5.0  # flight time between two lines of the plain (non-terminal) log
 REFRESH_S = 0.25  # the live view's refresh period (4 Hz)
@@ -104,7 +104,7 @@ async def _demo(
     run: Any, scenario: str, speed: float, out: TextIO, use_rich: bool, duration_s: float | None
 ) -> Metrics | None:
     from mav_ahrs.config import load_config
-    from mav_ahrs.live import LiveInfo, LiveView, OutputLog, Truth
+    from mav_ahrs.demo.live import LiveInfo, LiveView, OutputLog, Truth
     from mav_ahrs.service import Service
 
     loop = asyncio.get_running_loop()

@@ -1,4 +1,4 @@
-"""Survey parameters learned from the autopilot's GPS: the site (and so the WMM declination) when
+"""Site parameters learned from the autopilot's GPS: the site (and so the WMM declination) when
 none is configured.
 
 The service hands over the autopilot's GLOBAL_POSITION_INT (lat/lon not both 0) and GPS_RAW_INT
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.wmm import decimal_year
+from mav_ahrs.io.samples import plausible_position
 
 RELEARN_KM = 50.0
 EARTH_RADIUS_KM = 6371.0
@@ -37,18 +38,6 @@ def distance_km(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     dp, dl = p2 - p1, math.radians(lon2 - lon1)
     a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
     return 2.0 * EARTH_RADIUS_KM * math.asin(min(1.0, math.sqrt(a)))
-
-
-NULL_ISLAND_DEG = 0.01  # an autopilot without a fix sends 0, 0 (ArduPlane: 0.00000, 0.00012)
-
-
-def plausible_position(lat_deg: float, lon_deg: float) -> bool:
-    """A real position: finite, in range, and not the (0, 0) an autopilot sends before its first fix."""
-    if not (math.isfinite(lat_deg) and math.isfinite(lon_deg)):
-        return False
-    if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
-        return False
-    return not (abs(lat_deg) < NULL_ISLAND_DEG and abs(lon_deg) < NULL_ISLAND_DEG)
 
 
 class SiteLearner:
