@@ -141,7 +141,7 @@ def test_replay_fast_on_a_short_log_keeps_numpy_and_never_imports_numba() -> Non
 
 
 def test_auto_picks_numba_on_a_long_log_and_the_estimate_extrapolates_the_survey() -> None:
-    from mav_ahrs.replay.engine import FAST_MIN_IMU_SAMPLES, Survey, _auto_kernels, estimated_imu_samples
+    from mav_ahrs.replay.log_survey import FAST_MIN_IMU_SAMPLES, Survey, auto_kernels, estimated_imu_samples
 
     sv = Survey()
     sv.imu_times["IMU[0]"] = [0.005 * k for k in range(12_000)]  # the survey's minute at 200 Hz
@@ -150,12 +150,12 @@ def test_auto_picks_numba_on_a_long_log_and_the_estimate_extrapolates_the_survey
     assert estimated_imu_samples(sv, 500_000) == 12_000  # a survey never reads more than the file
     before = kernels.load()
     try:
-        note = _auto_kernels(sv, 30_000_000)
+        note = auto_kernels(sv, 30_000_000)
         if kernels.numba_installed():
             assert note.startswith("kernels: numba") and kernels.load() == "numba"
         else:
             assert "not installed" in note and kernels.load() == "numpy"
         assert 360_000 >= FAST_MIN_IMU_SAMPLES
-        assert _auto_kernels(sv, 1_000_000).startswith("kernels: numpy") and kernels.load() == "numpy"
+        assert auto_kernels(sv, 1_000_000).startswith("kernels: numpy") and kernels.load() == "numpy"
     finally:
         kernels.select(before)

@@ -551,11 +551,11 @@ def test_recorder_thins_in_place_to_every_other_row() -> None:
 
     from mav_ahrs.core.estimator import Estimator
     from mav_ahrs.core.params import EstimatorParams
-    from mav_ahrs.replay.engine import _Recorder
+    from mav_ahrs.replay.series import SolutionRecorder
 
     # GIVEN a recorder bounded to 1000 rows, fed 3001 outputs (after every sample: rate 0)
     base = Estimator(EstimatorParams()).output()
-    rec = _Recorder(0.0, max_rows=1000)
+    rec = SolutionRecorder(0.0, max_rows=1000)
     expected: list[float] = []
     for i in range(3001):
         t = i * 0.01

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from mav_ahrs.replay import engine
+from mav_ahrs.replay import series
 from mav_ahrs.replay.engine import ReplayOptions, replay_log
 from mav_ahrs.replay.metrics import find_row, summary_rows
 
@@ -26,7 +26,7 @@ def test_kept_solution_is_thinned_past_the_cap_and_metrics_still_hold(
     )  # fmt: skip
     full = replay_log(tlog, ReplayOptions())
     # WHEN the cap is far below the log's length
-    monkeypatch.setattr(engine, "MAX_RECORDED_ROWS", 400)
+    monkeypatch.setattr(series, "MAX_RECORDED_ROWS", 400)
     capped = replay_log(tlog, ReplayOptions())
     # THEN no more than the cap is kept, the thinning is reported, and the truth figures barely move
     assert full.solution.t_s.size > 2500

@@ -21,6 +21,10 @@ a time jump that the estimator refuses to integrate: the attitude could not foll
 any figure would describe the power-on alignment, not the flight. The estimator is then **not run**;
 the verdict is printed and written in the report, and the references and input rates are still
 reported (see docs/replay.md).
+
+The parts: results.py (options and results), log_survey.py (the survey and the set-up from it),
+replay_pass.py (the pass), series.py (the kept solution and references); their public names are
+importable from here too.
 """
 
 from __future__ import annotations
@@ -29,432 +33,68 @@ import dataclasses
 import itertools
 import math
 import time
-from array import array
-from collections import defaultdict
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.store import CalibrationError, load_calibration
 from mav_ahrs.core import kernels
-from mav_ahrs.core.estimator import Estimator, EstimatorOutput
+from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.wmm import decimal_year
 from mav_ahrs.io.ingest import IngestConfig
 from mav_ahrs.io.logs import detect_format, open_source
-from mav_ahrs.io.logs.records import Event, Item, ReadStats, RefAltitude, RefAttitude
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position, plausible_position
-from mav_ahrs.pipeline import OutputHandler, SampleClock, SamplePipeline, SiteHooks, Taps
-from mav_ahrs.pipeline.site import RELEARN_KM, Site, SiteLearner
+from mav_ahrs.io.logs.records import Item
 from mav_ahrs.replay import background
-from mav_ahrs.replay.timing import StreamTiming
+from mav_ahrs.replay.log_survey import (
+    FAST_MIN_IMU_SAMPLES,
+    SURVEY_IMU_SPAN_S,
+    SURVEY_MAX_BYTES,
+    SURVEY_MAX_ITEMS,
+    ReplaySetup,
+    Survey,
+    auto_kernels,
+    configs_from_overrides,
+    estimated_imu_samples,
+    setup_from_survey,
+    survey,
+)
+from mav_ahrs.replay.replay_pass import ReplayPass
+from mav_ahrs.replay.results import (
+    AID_NAMES,
+    MIN_IMU_RATE_HZ,
+    ReplayOptions,
+    ReplayResult,
+    Series,
+    Solution,
+    StreamRates,
+    Verdict,
+    imu_verdict,
+)
+from mav_ahrs.replay.series import load_truth, truth_path_for
 
-MIN_IMU_RATE_HZ = 20.0
-SURVEY_MAX_BYTES = 64 << 20
-SURVEY_IMU_SPAN_S = 60.0  # and twice that without a 3-D fix
-SURVEY_MAX_ITEMS = 250_000  # items kept from the survey for the replay (~50 MB at most)
-AID_NAMES = ("gravity", "mag_heading", "baro_height")
-FloatArray = np.ndarray
-
-
-# ---------------------------------------------------------------------------- options
-@dataclass(frozen=True)
-class ReplayOptions:
-    """How to replay. ``estimator`` / ``ingest`` are ``key=value`` overrides as ``mav-ahrs run --set``."""
-
-    rate_hz: float = 50.0
-    """Solution recording rate in sample time; 0 records after every IMU sample."""
-    min_imu_rate_hz: float = MIN_IMU_RATE_HZ
-    """Below this IMU rate the input is too sparse for inertial propagation (the estimator is not run)."""
-    imu: str | None = None
-    """IMU stream by its source label, e.g. ``IMU[1]`` (.bin); None: instance 0 / the survey's choice."""
-    mag: str | None = None
-    baro: str | None = None
-    window_s: tuple[float, float] | None = None
-    """Metrics over this span of seconds from the first IMU sample (plots show the whole log)."""
-    overrides: tuple[str, ...] = ()
-    """``estimator.key=value`` and ``ingest.key=value`` (TOML values), as in the service config."""
-    truth: bool = True
-    """Use ``NAME.truth.csv`` beside a SITL ``NAME.tlog`` as a reference (and its site)."""
-    progress: Callable[[float], None] | None = None
-    """Called with the fraction of the file read, now and then."""
-    calibration: str | None = None
-    """A calibration store file (docs/calibration.md) applied to the samples exactly as the live service
-    applies it (gyro/accel with the IMU temperature, hard/soft iron): replay a raw factory recording."""
-    background: bool | None = None
-    """Decode in a second process while this one fuses (mav_ahrs.replay.background). None: when there
-    are two cores, no per-message hook, and this is not a daemonic worker (a fleet's)."""
-    compare: tuple[str, ...] = ()
-    """Open filters run on the same samples beside ours (mav_ahrs.replay.compare): "vqf", "fusion"."""
-    kernels: str | None = None
-    """The filter's kernels: "numpy" (the reference), "numba" (compiled, the ``fast`` extra), "auto"
-    (numba when the log is long enough to pay back their load time, FAST_MIN_IMU_SAMPLES, and numba
-    is installed; else numpy), or None: as this process already chose (mav_ahrs.core.kernels.load)."""
-
-
-# ---------------------------------------------------------------------------- results
-@dataclass
-class StreamRates:
-    """Sample timing of one input stream (times from the autopilot's clock)."""
-
-    name: str
-    source: str
-    count: int
-    median_dt_s: float
-    rate_hz: float
-    p99_dt_s: float
-    max_gap_s: float
-    gaps: int  # intervals longer than the gap threshold
-    gap_threshold_s: float
-    gap_time_s: float
-
-    @staticmethod
-    def of(name: str, source: str, timing: StreamTiming) -> StreamRates:
-        thr = timing.gap_threshold_s
-        if timing.intervals == 0:
-            return StreamRates(name, source, timing.count, math.nan, 0.0, math.nan, math.nan, 0, thr, 0.0)
-        med = timing.percentile_dt_s(50.0)
-        return StreamRates(
-            name, source, timing.count, med, 1.0 / med, timing.percentile_dt_s(99.0), timing.max_dt_s,
-            timing.gaps, thr, timing.gap_time_s,
-        )  # fmt: skip
-
-
-@dataclass
-class Verdict:
-    """Whether the inertial solution could be computed, and why not."""
-
-    ok: bool
-    reason: str  # "" when ok
-    imu_source: str
-    imu_rate_hz: float
-    median_dt_s: float
-
-
-@dataclass
-class Series:
-    """A reference time series. ``kind``: attitude (roll, pitch, yaw rad) or altitude (m)."""
-
-    name: str
-    kind: str
-    t_s: FloatArray
-    values: FloatArray  # (N, 3) attitude or (N,) altitude
-    absolute: bool = True  # altitude: AMSL (else relative to its own zero)
-    truth: bool = False
-
-
-@dataclass
-class Solution:
-    """Our solution at the recorded instants."""
-
-    t_s: FloatArray
-    quat_wxyz: FloatArray  # (N, 4)
-    euler_rad: FloatArray  # (N, 3)
-    altitude_amsl_m: FloatArray
-    altitude_relative_m: FloatArray
-    climb_rate_m_s: FloatArray
-    sigma_rpy_rad: FloatArray  # (N, 3)
-    sigma_altitude_m: FloatArray
-    gyro_bias_rad_s: FloatArray  # (N, 3)
-    flags: FloatArray  # (N,) int64
-    test_ratio: FloatArray  # (N, 3) gravity, mag_heading, baro_height (NaN: not active)
-    fused: FloatArray  # (N, 3) bool: that aid fused at its latest observation
-
-    @staticmethod
-    def empty() -> Solution:
-        z = np.zeros(0)
-        z3 = np.zeros((0, 3))
-        return Solution(
-            z, np.zeros((0, 4)), z3, z, z, z, z3, z, z3, np.zeros(0, np.int64), z3, np.zeros((0, 3), bool)
-        )
-
-
-@dataclass
-class ReplayResult:
-    path: Path
-    format: str
-    stats: ReadStats
-    reader_counters: dict[str, int]
-    estimator_counters: dict[str, int]
-    params: EstimatorParams | None
-    site: str  # where the site came from
-    date: str  # where the date came from
-    verdict: Verdict
-    rates: list[StreamRates]
-    solution: Solution
-    references: list[Series]
-    events: list[Event]
-    t0_s: float  # first IMU sample time (window origin)
-    t_end_s: float
-    timing: dict[str, StreamTiming]  # imu / mag / baro: rates, gaps, per-second counts (bounded)
-    notes: list[str] = field(default_factory=list)
-    streams: dict[str, str] = field(default_factory=dict)  # imu/mag/baro -> source label
-    warnings: list[str] = field(default_factory=list)  # loud: printed, in summary.json, in faults.sqlite
-    sensor_faults: dict[str, int] = field(default_factory=dict)  # e.g. MAG_ALL_REJECTED -> rejections
-    sensor_rates: dict[str, float] = field(default_factory=dict)  # mag/baro true rate from value changes
-    peers: dict[str, Any] = field(default_factory=dict)  # --compare: name -> compare.PeerSeries
-    cpu_s: float = 0.0
-    wall_s: float = 0.0
-
-
-# ---------------------------------------------------------------------------- sources
-@dataclass
-class Survey:
-    imu_times: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
-    mag_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    baro_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    position: Position | None = None
-    unix_time_s: float | None = None
-    notes: list[str] = field(default_factory=list)
-    kept_at: array[int] = field(default_factory=lambda: array("q"))
-    """With ``keep``: the source's byte position after each kept item (the replay's progress)."""
-    bytes_read: int = 0
-    """The source's byte position where the survey stopped."""
-
-
-def survey(
-    items: Iterator[Item],
-    bytes_consumed: Callable[[], int],
-    keep: list[Item] | None = None,
-    max_bytes: int = SURVEY_MAX_BYTES,
-    imu_span_s: float = SURVEY_IMU_SPAN_S,
-    max_items: int = SURVEY_MAX_ITEMS,
-) -> Survey:
-    """Survey the start of a log's item stream. With ``keep``, the items read are appended to it, so
-    that the replay goes on from the same iterator without decoding them twice."""
-    sv = Survey()
-    t_first: float | None = None
-    t_last = 0.0
-    for item in items:
-        if keep is not None:
-            keep.append(item)
-            sv.kept_at.append(bytes_consumed())
-            if len(keep) >= max_items:
-                break
-        if isinstance(item, ImuSample):
-            sv.imu_times[item.source].append(item.t_s)
-            t_first = item.t_s if t_first is None else t_first
-            t_last = item.t_s
-        elif isinstance(item, MagSample):
-            sv.mag_sources[item.source] += 1
-        elif isinstance(item, BaroSample):
-            sv.baro_sources[item.source] += 1
-        elif (
-            isinstance(item, Position)
-            and item.fix_3d
-            and sv.position is None
-            and plausible_position(item.lat_deg, item.lon_deg)
-        ):
-            sv.position = item
-            if item.unix_time_s is not None:
-                sv.unix_time_s = item.unix_time_s - item.t_s
-        span = t_last - t_first if t_first is not None else 0.0
-        if span >= imu_span_s:
-            break
-        if bytes_consumed() > max_bytes:
-            break
-    sv.bytes_read = bytes_consumed()
-    return sv
-
-
-FAST_MIN_IMU_SAMPLES = 200_000
-"""``kernels="auto"``: below this many IMU samples (estimated from the survey) the compiled kernels'
-load time (~0.5 s with the cache warm, numba's 120-150 MB) is not paid back by their ~5 us per sample
-(measured with scripts/bench_replay.py: slower on the 12-16 k-sample real logs, faster on 360 k)."""
-
-
-def estimated_imu_samples(sv: Survey, file_bytes: int) -> int:
-    """The log's IMU samples, extrapolated from the survey's share of the file."""
-    n = max((len(t) for t in sv.imu_times.values()), default=0)
-    if sv.bytes_read <= 0:
-        return n
-    return int(n * max(file_bytes, sv.bytes_read) / sv.bytes_read)
-
-
-def _auto_kernels(sv: Survey, file_bytes: int) -> str:
-    """Choose and select the kernels for ``kernels="auto"``; the note says which and why."""
-    n = estimated_imu_samples(sv, file_bytes)
-    if n < FAST_MIN_IMU_SAMPLES:
-        kernels.select("numpy")
-        return f"kernels: numpy (about {n} IMU samples: too few for the compiled kernels to pay back)"
-    if not kernels.numba_installed():
-        kernels.select("numpy")
-        return 'kernels: numpy (numba is not installed: pip install "mav-ahrs[fast]")'
-    kernels.select("numba")
-    return f"kernels: numba (about {n} IMU samples)"
-
-
-def _pick(label: str | None, available: Iterable[str], what: str) -> str | None:
-    names = sorted(available)
-    if label is not None:
-        if label not in names:
-            raise ValueError(f"{what} {label!r} is not in the log (it has {', '.join(names) or 'none'})")
-        return label
-    if not names:
-        return None
-    return next((n for n in names if n.endswith("[0]")), names[0])
-
-
-def _split_overrides(overrides: Iterable[str]) -> tuple[list[str], set[str]]:
-    keys = set()
-    for text in overrides:
-        key, sep, _ = text.partition("=")
-        if not sep or not key.strip().startswith(("estimator.", "ingest.")):
-            raise ValueError(f"--set {text!r}: expected estimator.KEY=VALUE or ingest.KEY=VALUE")
-        keys.add(key.strip())
-    return list(overrides), keys
-
-
-def _configs(overrides: Iterable[str]) -> tuple[EstimatorParams, IngestConfig, set[str]]:
-    from mav_ahrs.config import load_config
-
-    sets, keys = _split_overrides(overrides)
-    cfg = load_config(None, sets)
-    return cfg.estimator, cfg.ingest, keys
-
-
-# ---------------------------------------------------------------------------- truth file
-def truth_path_for(path: Path) -> Path | None:
-    p = path.with_name(path.stem + ".truth.csv")
-    return p if p.exists() else None
-
-
-def load_truth(path: Path) -> tuple[Series, Series, tuple[float, float, float]]:
-    """Our SITL's truth CSV: attitude and AMSL height at the IMU times, and the site (first row)."""
-    with open(path) as fh:
-        header = fh.readline().strip().split(",")
-    col = {name: i for i, name in enumerate(header)}
-    need = ("t_s", "roll_rad", "pitch_rad", "yaw_rad", "lat_rad", "lon_rad", "alt_m")
-    missing = [n for n in need if n not in col]
-    if missing:
-        raise ValueError(f"{path}: truth file lacks columns {missing}")
-    data = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[col[n] for n in need], ndmin=2)
-    t = data[:, 0]
-    att = Series("truth", "attitude", t, data[:, 1:4], truth=True)
-    alt = Series("truth.alt_m", "altitude", t, data[:, 6], absolute=True, truth=True)
-    site = (math.degrees(data[0, 4]), math.degrees(data[0, 5]), float(data[0, 6]))
-    return att, alt, site
-
-
-# ---------------------------------------------------------------------------- recorder
-# t, q(4), euler(3), alt amsl, alt rel, climb, sigma rpy(3), sigma alt, bias(3), flags, ratio(3), fused(3)
-_WIDTH = 25
-
-
-# The kept solution is bounded: past this many rows every other row is dropped and the recording
-# interval doubles, so a day-long log costs the same memory as a three-hour one (~100 MB).
-MAX_RECORDED_ROWS = 500_000
-
-
-class _Recorder:
-    """The kept solution, clocked by the pipeline's sample-time clock (the live service's schedule)."""
-
-    def __init__(self, rate_hz: float, max_rows: int | None = None) -> None:
-        interval = 1.0 / rate_hz if rate_hz > 0 else 0.0
-        self.clock: SampleClock[str] = SampleClock({"record": interval}, ("record",))
-        self.rows = array("d")  # _WIDTH doubles per recorded output: 200 bytes, no per-row objects
-        self.max_rows = MAX_RECORDED_ROWS if max_rows is None else max_rows
-        self.decimations = 0
-
-    @property
-    def interval(self) -> float:
-        return self.clock.intervals["record"] or 0.0
-
-    def on_output(self, out: EstimatorOutput, due: list[Any]) -> None:
-        del due  # the recording is the clock's only output
-        self.record(out)
-
-    def record(self, out: EstimatorOutput) -> None:
-        st = out.aid_status
-        ratios = []
-        fused = []
-        for name in AID_NAMES:
-            s = st.get(name)
-            ratios.append(s.test_ratio if s is not None and s.active else math.nan)
-            fused.append(1.0 if s is not None and s.fused else 0.0)
-        self.rows.extend(
-            (
-                out.time_s, *out.quaternion_wxyz, *out.euler_rad, out.altitude_amsl_m,
-                out.altitude_relative_m,
-                out.climb_rate_m_s, out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad,
-                out.sigma_altitude_m, *out.gyro_bias_rad_s, float(int(out.flags)), *ratios, *fused,
-            )
-        )  # fmt: skip
-        if len(self.rows) > self.max_rows * _WIDTH:
-            self._decimate()
-
-    def _decimate(self) -> None:
-        """Keep every other row, compacted in place a block at a time: no second copy of the rows."""
-        view = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH)
-        keep = (view.shape[0] + 1) // 2
-        block = 8192
-        for start in range(0, keep, block):
-            stop = min(start + block, keep)
-            # Sources (rows 2*start ...) lie at or beyond every row written so far.
-            view[start:stop] = view[2 * start : 2 * stop : 2]
-        t = view[:keep, 0].copy()
-        del view  # an array.array cannot shrink while numpy looks at its buffer
-        del self.rows[keep * _WIDTH :]
-        self.decimations += 1
-        if self.interval > 0.0:
-            self.clock.intervals["record"] = self.interval * 2.0
-        else:  # every sample until now: from here on, clocked at the kept rows' median interval
-            self.clock.intervals["record"] = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-            self.clock.restart("record")
-
-    def solution(self) -> Solution:
-        if not self.rows:
-            return Solution.empty()
-        # A view, not a copy: the recorder is done, and a day-long log keeps ~100 MB of rows.
-        a = np.frombuffer(self.rows, dtype=float).reshape(-1, _WIDTH)
-        return Solution(
-            t_s=a[:, 0], quat_wxyz=a[:, 1:5], euler_rad=a[:, 5:8], altitude_amsl_m=a[:, 8],
-            altitude_relative_m=a[:, 9], climb_rate_m_s=a[:, 10], sigma_rpy_rad=a[:, 11:14],
-            sigma_altitude_m=a[:, 14], gyro_bias_rad_s=a[:, 15:18], flags=a[:, 18].astype(np.int64),
-            test_ratio=a[:, 19:22], fused=a[:, 22:25] > 0.5,
-        )  # fmt: skip
-
-
-TRUTH_SOURCES = ("SIMSTATE", "SIM_STATE", "SIM", "groundtruth")  # simulator truth in the logs
-
-
-class _SeriesBuilder:
-    def __init__(self) -> None:
-        self.att: dict[str, array[float]] = defaultdict(lambda: array("d"))  # t, roll, pitch, yaw
-        self.alt: dict[str, array[float]] = defaultdict(lambda: array("d"))  # t, alt
-        self.alt_absolute: dict[str, bool] = {}
-
-    def add(self, item: RefAttitude | RefAltitude) -> None:
-        if isinstance(item, RefAttitude):
-            self.att[item.source].extend((item.t_s, item.roll_rad, item.pitch_rad, item.yaw_rad))
-        else:
-            self.alt[item.source].extend((item.t_s, item.alt_m))
-            self.alt_absolute[item.source] = item.absolute
-
-    def series(self) -> list[Series]:
-        out = []
-        for name, rows in self.att.items():
-            a = _time_sorted(np.frombuffer(rows, dtype=float).reshape(-1, 4))
-            out.append(
-                Series(name, "attitude", a[:, 0], a[:, 1:4], truth=name in TRUTH_SOURCES)
-            )
-        for name, alt_rows in self.alt.items():
-            a = _time_sorted(np.frombuffer(alt_rows, dtype=float).reshape(-1, 2))
-            truth = name.split(".")[0] in TRUTH_SOURCES
-            absolute = self.alt_absolute[name]
-            out.append(Series(name, "altitude", a[:, 0], a[:, 1], absolute=absolute, truth=truth))
-        return out
-
-
-def _time_sorted(a: FloatArray) -> FloatArray:
-    out: FloatArray = a[np.all(np.isfinite(a), axis=1)]
-    if out.size and np.any(np.diff(out[:, 0]) < 0):
-        out = out[np.argsort(out[:, 0], kind="stable")]
-    return out
+__all__ = [
+    "AID_NAMES",
+    "FAST_MIN_IMU_SAMPLES",
+    "MIN_IMU_RATE_HZ",
+    "SURVEY_IMU_SPAN_S",
+    "SURVEY_MAX_BYTES",
+    "SURVEY_MAX_ITEMS",
+    "ReplayOptions",
+    "ReplayResult",
+    "Series",
+    "Solution",
+    "StreamRates",
+    "Survey",
+    "Verdict",
+    "estimated_imu_samples",
+    "iter_items",
+    "load_truth",
+    "replay_log",
+    "survey",
+    "truth_path_for",
+]
 
 
 # ---------------------------------------------------------------------------- replay
@@ -474,7 +114,7 @@ def replay_log(
     path = Path(path)
     wall0, cpu0 = time.perf_counter(), _cpu_s()
     fmt = detect_format(path)
-    _, user_ingest, user_keys = _configs(opts.overrides)
+    _, user_ingest, user_keys = configs_from_overrides(opts.overrides)
 
     ingest_cfg: IngestConfig | None = None
     tlog_unix: float | None = None
@@ -576,81 +216,6 @@ def _cpu_s() -> float:
     return time.process_time() + child.ru_utime + child.ru_stime
 
 
-@dataclass
-class _Setup:
-    """What the survey decided: streams, the estimator's params, where the site and date come from."""
-
-    imu: str | None
-    mag: str | None
-    baro: str | None
-    params: EstimatorParams
-    site_note: str
-    date_note: str
-    unix_s: float | None  # the recording's UNIX time (for the date of a learned site), if known
-    truth: list[Series]
-    verdict: Verdict
-    median_imu_dt_s: float
-
-
-def _setup(
-    path: Path, fmt: str, opts: ReplayOptions, sv: Survey, tlog_unix: float | None
-) -> _Setup:
-    """Streams, site and date from the survey. A site comes from the configuration (``--set``) or a
-    SITL truth file; otherwise it is learned from the fixes as they come, by the live service's rule
-    (mav_ahrs.pipeline), so that a log replays as it was flown."""
-    user_params, _, user_keys = _configs(opts.overrides)
-    truth_file = truth_path_for(path) if opts.truth and fmt == "tlog" else None
-    truth_series: list[Series] = []
-    site_note = "unknown (no GNSS fix in the log): no earth rate, normal gravity at 45 deg, magnetic heading"
-    site: tuple[float, float, float] | None = None
-    if truth_file is not None and sv.position is None:
-        att, alt, site = load_truth(truth_file)
-        truth_series = [att, alt]
-        site_note = f"{site[0]:.5f}, {site[1]:.5f}, {site[2]:.0f} m from the truth file {truth_file.name}"
-    elif truth_file is not None:
-        att, alt, _ = load_truth(truth_file)
-        truth_series = [att, alt]
-    unix = sv.unix_time_s if sv.unix_time_s is not None else tlog_unix
-    year = decimal_year(unix) if unix is not None else None
-    date_note = "unknown: the magnetic model's default date" if year is None else f"{year:.2f}"
-    if year is not None:
-        date_note += " (GNSS time)" if sv.unix_time_s is not None else " (ground-station clock of the tlog)"
-    base: dict[str, Any] = {}
-    if site is not None:
-        base.update(latitude_deg=site[0], longitude_deg=site[1], altitude_m=site[2])
-    if year is not None:
-        base["decimal_year"] = year
-    base = {k: v for k, v in base.items() if f"estimator.{k}" not in user_keys}
-    params = dataclasses.replace(user_params, **base)
-    if any(k in user_keys for k in ("estimator.latitude_deg", "estimator.longitude_deg")):
-        site_note = "from --set"
-    imu_label = _pick(opts.imu, sv.imu_times, "IMU")
-    # Sparse verdict from the survey.
-    t_imu = np.asarray(sv.imu_times.get(imu_label, []) if imu_label else [], dtype=float)
-    dt_imu = np.diff(t_imu)
-    dt_imu = dt_imu[dt_imu > 0]
-    med_imu = float(np.median(dt_imu)) if dt_imu.size else math.inf
-    verdict = _verdict(imu_label, int(t_imu.size), med_imu, params, opts.min_imu_rate_hz)
-    p = sv.position
-    if not verdict.ok and p is not None and not params.site_known:  # no estimator: the site as reported
-        params = dataclasses.replace(
-            params, latitude_deg=p.lat_deg, longitude_deg=p.lon_deg, altitude_m=p.alt_m
-        )
-        site_note = f"{p.lat_deg:.5f}, {p.lon_deg:.5f}, {p.alt_m:.0f} m from the first 3-D fix ({p.source})"
-    return _Setup(
-        imu=imu_label,
-        mag=_pick(opts.mag, sv.mag_sources, "magnetometer"),
-        baro=_pick(opts.baro, sv.baro_sources, "barometer"),
-        params=params,
-        site_note=site_note,
-        date_note=date_note,
-        unix_s=unix if year is not None else None,
-        truth=truth_series,
-        verdict=verdict,
-        median_imu_dt_s=med_imu,
-    )
-
-
 def _open(
     path: Path, fmt: str, on_message: Callable[[int, Any], None] | None,
     ingest_cfg: IngestConfig | None, replay_source: Any,
@@ -670,125 +235,6 @@ def _open(
         stream = iter(source)
         sv = survey(stream, lambda: source.bytes_consumed, keep=kept)
     return source, stream, kept, sv
-
-
-class _Pass:
-    """The replay pass: every item of the chosen streams through the sample pipeline (when the
-    estimator runs), the stream timing, references and events kept as they come."""
-
-    def __init__(
-        self, setup: _Setup, opts: ReplayOptions, cal: Corrector,
-        on_output: Callable[[EstimatorOutput], None] | None,
-    ) -> None:  # fmt: skip
-        params = setup.params
-        self.setup = setup
-        self.notes: list[str] = []
-        self.site_note = setup.site_note
-        self.sites_learned = 0
-        self.rec = _Recorder(opts.rate_hz)
-        self.refs = _SeriesBuilder()
-        self.events: list[Event] = []
-        # Bounded: per-stream interval tables and per-second bins, never every stamp.
-        self.imu_t = StreamTiming(params.imu_max_dt_s)
-        self.mag_t = StreamTiming(1.0)
-        self.baro_t = StreamTiming(params.baro_timeout_s)
-        self.t_first_imu: float | None = None
-        self.t_last_imu = 0.0
-        self.held_n = {"mag": 0, "baro": 0}  # unchanged values emitted as genuine readings (io.held)
-        self.sensor_rates: dict[str, float] = {}
-        self.est: Estimator | None = None
-        self.pipe: SamplePipeline | None = None
-        self.peers: Any = None
-        if not setup.verdict.ok:
-            return
-        if opts.compare:
-            from mav_ahrs.replay.compare import Peers
-
-            self.peers = Peers(opts.compare, setup.median_imu_dt_s, opts.rate_hz)
-        self.est = Estimator(params)
-        self.pipe = SamplePipeline(
-            self.est, cal,
-            taps=self._peer_taps(),
-            clock=self.rec.clock,
-            on_output=self._recorded if on_output is None else self._recorded_and(on_output),
-            site=SiteLearner(params),
-            site_hooks=SiteHooks(learned=self._site_learned, refused=self._site_refused),
-            wall_clock=lambda: setup.unix_s,
-        )  # fmt: skip
-
-    def _peer_taps(self) -> Taps:
-        peers = self.peers
-        if peers is None:
-            return Taps()
-        return Taps(imu_corrected=peers.imu, mag_corrected=lambda t_s, field: peers.mag(field))
-
-    def _recorded(self, out: EstimatorOutput, due: list[Any]) -> None:
-        self.rec.on_output(out, due)
-
-    def _recorded_and(self, hook: Callable[[EstimatorOutput], None]) -> OutputHandler:
-        def both(out: EstimatorOutput, due: list[Any]) -> None:
-            self.rec.on_output(out, due)
-            hook(out)
-
-        return both
-
-    def _site_learned(self, site: Site, fix: Position) -> None:
-        self.sites_learned += 1
-        if self.sites_learned > 1:  # a fix past RELEARN_KM from the site in use
-            moved = f"the fix moved more than {RELEARN_KM:g} km"
-            self.notes.append(f"site re-learned at {fix.t_s:.1f} s: {moved}")
-        self.site_note = (
-            f"{site.latitude_deg:.5f}, {site.longitude_deg:.5f}, {site.altitude_m:.0f} m from the 3-D fix "
-            f"({fix.source}) learned at {fix.t_s:.1f} s, as the live service learns it (before it, heading "
-            "magnetic and no earth rate)"
-        )
-
-    def _site_refused(self, site: Site, exc: ValueError) -> None:
-        del site
-        self.notes.append(f"a fix was not usable as the site: {exc}")
-
-    def item(self, item: Item) -> None:
-        """One item of the log, in its order."""
-        s = self.setup
-        pipe = self.pipe
-        if isinstance(item, ImuSample):
-            if item.source != s.imu:
-                return
-            self.imu_t.add(item.t_s)
-            if self.t_first_imu is None:
-                self.t_first_imu = self.mag_t.t0_s = self.baro_t.t0_s = self.imu_t.t0_s = item.t_s
-            self.t_last_imu = item.t_s
-            if pipe is not None:
-                pipe.push_imu(item)
-        elif isinstance(item, MagSample):
-            if item.source != s.mag:
-                return
-            self.mag_t.add(item.t_s)
-            self.held_n["mag"] += item.held
-            if item.rate_hz:
-                self.sensor_rates["mag"] = item.rate_hz
-            if pipe is not None:
-                pipe.push_mag(item)
-        elif isinstance(item, BaroSample):
-            if item.source != s.baro:
-                return
-            self.baro_t.add(item.t_s)
-            self.held_n["baro"] += item.held
-            if item.rate_hz:
-                self.sensor_rates["baro"] = item.rate_hz
-            if pipe is not None:
-                pipe.push_baro(item)
-        elif isinstance(item, RefAttitude | RefAltitude):
-            self.refs.add(item)
-        elif isinstance(item, Event) and item.kind == "vehicle":
-            if self.est is not None:  # the vehicle-model aid, picked as the live service picks it
-                self.est.set_vehicle_type(int(item.value))
-        elif isinstance(item, Event):
-            self.events.append(item)
-            if self.est is not None and item.kind in ("armed", "disarmed"):
-                self.est.set_armed(item.kind == "armed")
-        elif pipe is not None:
-            pipe.push(item)  # GNSS, position fixes and UNIX time
 
 
 def _replay(
@@ -812,9 +258,9 @@ def _replay(
         notes.append(f"calibration {opts.calibration} applied to the samples (as the live service does)")
     source, stream, kept, sv = _open(path, fmt, on_message, ingest_cfg, replay_source)
     if opts.kernels == "auto":
-        notes.append(_auto_kernels(sv, path.stat().st_size))
-    setup = _setup(path, fmt, opts, sv, tlog_unix)
-    run = _Pass(setup, opts, cal, on_output)
+        notes.append(auto_kernels(sv, path.stat().st_size))
+    setup = setup_from_survey(path, fmt, opts, sv, tlog_unix)
+    run = ReplayPass(setup, opts, cal, on_output)
     items = itertools.chain(kept, stream)
     if opts.progress is None:
         for item in items:
@@ -855,8 +301,9 @@ def _progress_ticker(show: Callable[[float], None], total: int) -> Callable[[int
 
 
 def _result(
-    path: Path, fmt: str, opts: ReplayOptions, source: Any, setup: _Setup, run: _Pass, notes: list[str]
-) -> ReplayResult:
+    path: Path, fmt: str, opts: ReplayOptions, source: Any, setup: ReplaySetup, run: ReplayPass,
+    notes: list[str],
+) -> ReplayResult:  # fmt: skip
     """The replay's result, with the verdict over the whole log and the notes on what it saw."""
     est = run.est
     params = est.params if est is not None else setup.params  # with a site learned on the way
@@ -872,7 +319,7 @@ def _result(
         )
     # The verdict again over the whole log (the survey saw only its start).
     verdict = setup.verdict
-    full = _verdict(
+    full = imu_verdict(
         setup.imu, imu_t.count, imu_t.percentile_dt_s(50.0) if imu_t.intervals else math.inf, params,
         opts.min_imu_rate_hz,
     )  # fmt: skip
@@ -907,7 +354,7 @@ def _result(
 
 
 def _log_notes(
-    fmt: str, opts: ReplayOptions, source: Any, params: EstimatorParams, baro_label: str, run: _Pass
+    fmt: str, opts: ReplayOptions, source: Any, params: EstimatorParams, baro_label: str, run: ReplayPass
 ) -> list[str]:
     notes = []
     if fmt == "bin" and getattr(source, "params", {}).get("BARO_PRIMARY") and opts.baro is None:
@@ -956,28 +403,6 @@ def _declination_rad(params: EstimatorParams) -> float:
         params.latitude_deg, params.longitude_deg, params.altitude_m or 0.0, params.decimal_year
     )
     return math.radians(f.declination_deg)
-
-
-def _verdict(
-    label: str | None, count: int, med: float, params: EstimatorParams, min_rate_hz: float
-) -> Verdict:
-    """``med``: the IMU stream's median interval (inf: none)."""
-    if label is None or count < 10:
-        return Verdict(False, "no IMU stream in the log: nothing to propagate", label or "-", 0.0, math.nan)
-    rate = 1.0 / med if med > 0 else 0.0
-    if med > params.imu_max_dt_s or rate < min_rate_hz:
-        reason = (
-            f"insufficient IMU rate: {label} arrives at {rate:.1f} Hz (median interval {med:.2f} s). "
-            f"Inertial propagation needs at least {min_rate_hz:.0f} Hz, and the estimator integrates no "
-            f"interval longer than imu_max_dt_s = {params.imu_max_dt_s:g} s: at this rate every interval "
-            "is a time jump, the rotation between samples is unobserved, and any attitude shown would "
-            "be the power-on alignment, not the flight. The estimator was not run; the autopilot's "
-            "references and the input rates are reported. (Ground-station tlogs carry raw sensors at "
-            "the telemetry stream rate, often 1-4 Hz: replay the on-board log, or raise the RAW_SENSORS "
-            "stream rate to 50 Hz or more when recording.)"
-        )
-        return Verdict(False, reason, label, rate, med)
-    return Verdict(True, "", label, rate, med)
 
 
 def iter_items(path: str | Path) -> Iterator[Item]:
