@@ -307,9 +307,28 @@ class LiveView:
 
     # -------------------------------------------------------------- rich
     def render(self) -> Any:
-        from rich import box
         from rich.console import Group
         from rich.panel import Panel
+        from rich.text import Text
+
+        info = self.info
+        head, sol, flags, rates = self._head(), self._solution(), self._flags(), self._rates()
+        parts: list[Any] = [head, Text(""), sol, flags]
+        if self._service_status is not None:
+            parts.append(Text.assemble(("service ", "bold"), self._service_status()))
+        parts += [Text(""), rates]
+        if self._counters is not None:
+            c = {k: v for k, v in self._counters().items() if v}
+            if c:
+                parts.append(
+                    Text("counted  " + "  ".join(f"{k}={v}" for k, v in sorted(c.items())), style="dim")
+                )
+        parts.append(Text("Ctrl-C stops the run and prints the accuracy table", style="dim italic"))
+        title = f"mav-ahrs live · SITL '{info.scenario}' seed {info.seed}"
+        return Panel(Group(*parts), title=title, title_align="left", border_style="blue", expand=False)
+
+
+    def _head(self) -> Any:
         from rich.progress_bar import ProgressBar
         from rich.table import Table
         from rich.text import Text
@@ -330,7 +349,14 @@ class LiveView:
         head.add_row(
             ProgressBar(total=max(info.duration_s, 1e-9), completed=min(t_flight, info.duration_s), width=50)
         )
+        return head
 
+    def _solution(self) -> Any:
+        from rich import box
+        from rich.table import Table
+        from rich.text import Text
+
+        cur = self.log.current
         sol = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, title_justify="left")
         sol.title = Text("solution vs SITL truth", style="bold")
         sol.add_column("", no_wrap=True, min_width=13)
@@ -358,7 +384,12 @@ class LiveView:
                 f"{rmse[k]:.2f}" if scored else "—",
                 f"{mx[k]:.2f}" if scored else "—",
             )
+        return sol
 
+    def _flags(self) -> Any:
+        from rich.text import Text
+
+        cur = self.log.current
         flags = Text("health  ", style="bold")
         if cur is None:
             flags.append(self.status, style="dim")
@@ -372,7 +403,14 @@ class LiveView:
             missing = [n for n in ("ATTITUDE_VALID", "HEADING_VALID", "ALTITUDE_VALID") if n not in names]
             if missing:
                 flags.append("not " + ", ".join(m.split("_")[0].lower() for m in missing) + " valid", "red")
+        return flags
 
+    def _rates(self) -> Any:
+        from rich import box
+        from rich.table import Table
+        from rich.text import Text
+
+        info = self.info
         rates = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, title_justify="left")
         note = "" if info.speed == 1 else f" ({info.speed:g}x the flight-time rates)"
         rates.title = Text.assemble(("service messages, per second of wall clock", "bold"), (note, "dim"))
@@ -403,17 +441,4 @@ class LiveView:
             rates.add_row(*row, "", f"{tot_out[n]}", style="cyan")
         if not inputs and not outputs:
             rates.add_row("(nothing yet)", "", "", *([""] if has_gcs else []), "", "")
-
-        parts: list[Any] = [head, Text(""), sol, flags]
-        if self._service_status is not None:
-            parts.append(Text.assemble(("service ", "bold"), self._service_status()))
-        parts += [Text(""), rates]
-        if self._counters is not None:
-            c = {k: v for k, v in self._counters().items() if v}
-            if c:
-                parts.append(
-                    Text("counted  " + "  ".join(f"{k}={v}" for k, v in sorted(c.items())), style="dim")
-                )
-        parts.append(Text("Ctrl-C stops the run and prints the accuracy table", style="dim italic"))
-        title = f"mav-ahrs live · SITL '{info.scenario}' seed {info.seed}"
-        return Panel(Group(*parts), title=title, title_align="left", border_style="blue", expand=False)
+        return rates

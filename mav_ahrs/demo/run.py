@@ -13,9 +13,12 @@ import signal
 import socket
 import sys
 import time
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from mav_ahrs.replay.sitl_eval import SCENARIO_PARAMS, Metrics, format_table
+
+if TYPE_CHECKING:  # the live view is imported when the demo runs
+    from mav_ahrs.demo.live import OutputLog
 
 PLAIN_LINE_EVERY_S = 5.0  # flight time between two lines of the plain (non-terminal) log
 REFRESH_S = 0.25  # the live view's refresh period (4 Hz)
@@ -104,7 +107,7 @@ async def _demo(
     run: Any, scenario: str, speed: float, out: TextIO, use_rich: bool, duration_s: float | None
 ) -> Metrics | None:
     from mav_ahrs.config import load_config
-    from mav_ahrs.demo.live import LiveInfo, LiveView, OutputLog, Truth
+    from mav_ahrs.demo.live import OutputLog, Truth
     from mav_ahrs.service import Service
 
     loop = asyncio.get_running_loop()
@@ -121,24 +124,7 @@ async def _demo(
     if duration_s is not None:
         feeder_cmd += ["--duration", repr(float(duration_s))]
     route = f"SITL feeder -> udp 127.0.0.1:{port_in} -> service -> udp :{port_out} -> GCS socket"
-    info = LiveInfo(run.scenario, run.seed, speed, run.duration_s, route)
-    view = LiveView(
-        info,
-        log,
-        rx_counts=lambda: service.stats.rx_by_type,
-        tx_counts=lambda: service.stats.tx_by_type,
-        gcs_counts=lambda: gcs.counts,
-        counters=lambda: {
-            k: v
-            for k, v in {
-                **service.stats.counters,
-                **service.ingest.counters,
-                **service.estimator.counters,
-            }.items()
-            if k not in _THROUGHPUT
-        },
-        service_status=lambda: service_status_line(service),
-    )
+    view = _live_view(run, speed, route, log, service, gcs)
     out.write(
         f"mav-ahrs demo: SITL scenario '{run.scenario}' (seed {run.seed}, {run.duration_s:.0f} s at "
         f"{speed:g}x) over loopback UDP, site {run.site.latitude_deg:.4f}, {run.site.longitude_deg:.4f}\n"
@@ -160,7 +146,6 @@ async def _demo(
     service_task = asyncio.create_task(service.run(stop_service), name="service")
     feeder: asyncio.subprocess.Process | None = None
     live_cm: Any = None
-    console: Any = None
     t0 = time.monotonic()
     try:
         await asyncio.sleep(0.2)  # the service binds its port
@@ -181,30 +166,7 @@ async def _demo(
             console = Console(file=out, force_terminal=True)
             live_cm = Live(view.render(), console=console, auto_refresh=False, transient=False)
             live_cm.start()
-        view.status = "SITL feeder starting"
-        next_line = PLAIN_LINE_EVERY_S
-        quiet_since: float | None = None
-        last_n = -1
-        while not interrupted.is_set():
-            now = time.monotonic()
-            view.sample(now - t0)
-            if live_cm is not None:
-                live_cm.update(view.render(), refresh=True)
-            elif log.current is not None and log.current.out.time_s >= next_line:
-                out.write(view.line() + "\n")
-                out.flush()
-                next_line = (log.current.out.time_s // PLAIN_LINE_EVERY_S + 1) * PLAIN_LINE_EVERY_S
-            if service_task.done():
-                break
-            if feeder_done.done():
-                view.status = "SITL feeder finished"
-                view.freeze_rates()  # the rates while it streamed, not their decay
-                if len(log) != last_n:
-                    last_n, quiet_since = len(log), now
-                elif quiet_since is not None and now - quiet_since >= DRAIN_S:
-                    break
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(interrupted.wait(), REFRESH_S)
+        await _watch(view, log, out, live_cm, service_task, feeder_done, interrupted, t0)
     finally:
         if feeder is not None and feeder.returncode is None:
             with contextlib.suppress(ProcessLookupError):
@@ -220,12 +182,72 @@ async def _demo(
         gcs_transport.close()
         for sig in installed:
             loop.remove_signal_handler(sig)
+    return await _closing_table(run, out, log, service, gcs, feeder, interrupted.is_set())
 
-    if feeder is not None and feeder.returncode not in (0, None) and not interrupted.is_set():
+
+def _live_view(run: Any, speed: float, route: str, log: OutputLog, service: Any, gcs: _GcsCounter) -> Any:
+    from mav_ahrs.demo.live import LiveInfo, LiveView
+
+    info = LiveInfo(run.scenario, run.seed, speed, run.duration_s, route)
+    return LiveView(
+        info,
+        log,
+        rx_counts=lambda: service.stats.rx_by_type,
+        tx_counts=lambda: service.stats.tx_by_type,
+        gcs_counts=lambda: gcs.counts,
+        counters=lambda: {
+            k: v
+            for k, v in {
+                **service.stats.counters,
+                **service.ingest.counters,
+                **service.estimator.counters,
+            }.items()
+            if k not in _THROUGHPUT
+        },
+        service_status=lambda: service_status_line(service),
+    )
+
+
+async def _watch(
+    view: Any, log: OutputLog, out: TextIO, live_cm: Any, service_task: asyncio.Task[Any],
+    feeder_done: asyncio.Task[Any], interrupted: asyncio.Event, t0: float,
+) -> None:  # fmt: skip
+    """Refresh the view until Ctrl-C, the service stops, or the feeder is done and the outputs drained."""
+    view.status = "SITL feeder starting"
+    next_line = PLAIN_LINE_EVERY_S
+    quiet_since: float | None = None
+    last_n = -1
+    while not interrupted.is_set():
+        now = time.monotonic()
+        view.sample(now - t0)
+        if live_cm is not None:
+            live_cm.update(view.render(), refresh=True)
+        elif log.current is not None and log.current.out.time_s >= next_line:
+            out.write(view.line() + "\n")
+            out.flush()
+            next_line = (log.current.out.time_s // PLAIN_LINE_EVERY_S + 1) * PLAIN_LINE_EVERY_S
+        if service_task.done():
+            break
+        if feeder_done.done():
+            view.status = "SITL feeder finished"
+            view.freeze_rates()  # the rates while it streamed, not their decay
+            if len(log) != last_n:
+                last_n, quiet_since = len(log), now
+            elif quiet_since is not None and now - quiet_since >= DRAIN_S:
+                break
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(interrupted.wait(), REFRESH_S)
+
+
+async def _closing_table(
+    run: Any, out: TextIO, log: OutputLog, service: Any, gcs: _GcsCounter,
+    feeder: asyncio.subprocess.Process | None, interrupted: bool,
+) -> Metrics | None:  # fmt: skip
+    if feeder is not None and feeder.returncode not in (0, None) and not interrupted:
         err = (await feeder.stderr.read()).decode(errors="replace") if feeder.stderr else ""
         out.write(f"\nSITL feeder exited with {feeder.returncode}:\n{err}\n")
     t_end = log.current.out.time_s if log.current is not None else 0.0
-    if interrupted.is_set():
+    if interrupted:
         out.write(f"\ninterrupted at {t_end:.1f} s of {run.duration_s:.0f} s flight time\n")
     metrics = log.metrics(run.scenario, run.seed)
     if metrics is None:
