@@ -22,6 +22,36 @@ def main(argv: list[str] | None = None) -> int:
         return cal_main(args_in[1:])
     if args_in and args_in[0] == "faults":
         return _faults(args_in[1:])
+    parser = _parser()
+    args = parser.parse_args(args_in)
+    if args.command == "run":
+        return _run_service(args)
+    if args.command == "demo":
+        from mav_ahrs.demo.run import run_demo
+
+        if not args.speed > 0:
+            parser.error("demo --speed must be > 0 (the feeder paces real UDP; e.g. --speed 50 to hurry)")
+        try:
+            run_demo(args.scenario, args.seed, args.speed, duration_s=args.duration)
+        except (ValueError, KeyError) as exc:
+            print(f"mav-ahrs demo: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+            return 2
+        return 0
+    if args.command == "evaluate":
+        from mav_ahrs.replay.sitl_eval import evaluate, format_table
+        from sitl import scenario_names
+
+        rows = []
+        from mav_ahrs.replay.sitl_eval import CALIBRATION_SCENARIOS
+
+        for name in args.scenarios or [n for n in scenario_names() if n not in CALIBRATION_SCENARIOS]:
+            rows.append(evaluate(name, seed=args.seed)[0])
+        print(format_table(rows))
+        return 0
+    return 2
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mav-ahrs", description="Error-state Kalman AHRS for MAVLink")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(
@@ -35,7 +65,16 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("replay", help="replay .tlog / .bin / .ulg logs through the estimator (docs/replay.md)")
     sub.add_parser("calibrate", help="mag / accel / thermal / gyro calibration (see docs/calibration.md)")
     sub.add_parser("faults", help="query the built-in-test fault log (see docs/bit.md)")
-    run = sub.add_parser("run", help="run the AHRS service: autopilot MAVLink in, attitude/altitude out")
+    _add_run_arguments(
+        sub.add_parser("run", help="run the AHRS service: autopilot MAVLink in, attitude/altitude out")
+    )
+    ev = sub.add_parser("evaluate", help="accuracy table over SITL scenarios (scripts/evaluate.py)")
+    ev.add_argument("scenarios", nargs="*")
+    ev.add_argument("--seed", type=int, default=1)
+    return parser
+
+
+def _add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--config", help="TOML config file")
     run.add_argument(
         "--set",
@@ -73,35 +112,6 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "-v", "--verbose", action="store_true", help="debug logging; a start-up error shows its traceback"
     )
-    ev = sub.add_parser("evaluate", help="accuracy table over SITL scenarios (scripts/evaluate.py)")
-    ev.add_argument("scenarios", nargs="*")
-    ev.add_argument("--seed", type=int, default=1)
-    args = parser.parse_args(args_in)
-    if args.command == "run":
-        return _run_service(args)
-    if args.command == "demo":
-        from mav_ahrs.demo.run import run_demo
-
-        if not args.speed > 0:
-            parser.error("demo --speed must be > 0 (the feeder paces real UDP; e.g. --speed 50 to hurry)")
-        try:
-            run_demo(args.scenario, args.seed, args.speed, duration_s=args.duration)
-        except (ValueError, KeyError) as exc:
-            print(f"mav-ahrs demo: {exc.args[0] if exc.args else exc}", file=sys.stderr)
-            return 2
-        return 0
-    if args.command == "evaluate":
-        from mav_ahrs.replay.sitl_eval import evaluate, format_table
-        from sitl import scenario_names
-
-        rows = []
-        from mav_ahrs.replay.sitl_eval import CALIBRATION_SCENARIOS
-
-        for name in args.scenarios or [n for n in scenario_names() if n not in CALIBRATION_SCENARIOS]:
-            rows.append(evaluate(name, seed=args.seed)[0])
-        print(format_table(rows))
-        return 0
-    return 2
 
 
 def _run_service(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ import math
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -174,15 +175,7 @@ def _merge_range(a: tuple[float, float] | None, b: tuple[float, float] | None) -
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.what == "show":
-        try:
-            rec = load_calibration(args.file, expected_sensor_id=args.sensor_id)
-        except CalibrationError as exc:
-            print(f"REFUSED ({exc.reason}): {exc}", file=sys.stderr)
-            return 2
-        import json
-
-        print(json.dumps(rec.to_content(), indent=2, sort_keys=True))
-        return 0
+        return _show(args)
     try:
         if args.sitl or (args.source and args.source.startswith("sitl:")):
             data = load_sitl(args.sitl or args.source[5:], args.seed, args.duration)
@@ -209,92 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"source: {data.label}")
     metrics = dict(record.metrics)
     source = dict(record.source)
-    passed: bool
-    if args.what == "mag":
-        if len(data.mag_gauss) == 0:
-            print("no magnetometer samples in the source", file=sys.stderr)
-            return 2
-        B = args.field_gauss
-        if B is None and args.location:
-            B = _field_from_location(args.location)
-        if B is None:
-            B = data.field_strength_gauss
-        if B is None:
-            print(
-                "note: no expected field strength (--field-gauss / --location): scale normalised to det S = 1"
-            )
-        rep = fit_mag(data.mag_gauss, B)
-        print(rep.text())
-        passed = rep.passed and rep.calibration is not None
-        if rep.calibration is not None:
-            record = replace(record, mag=rep.calibration)
-        metrics["mag"] = rep.metrics()
-        source["mag"] = data.label
-    elif args.what == "accel":
-        g = args.gravity or data.gravity_m_s2 or STANDARD_GRAVITY
-        windows = find_static_windows(data.imu_t_s, data.gyro_rad_s, data.accel_m_s2, data.temperature_c)
-        arep = fit_six_position(windows, g)
-        print(arep.text())
-        passed = arep.passed and arep.calibration is not None
-        if arep.calibration is not None:
-            record = replace(record, accel=arep.calibration)
-        temps = [w.mean_temperature_c for w in arep.poses.values()]
-        metrics["accel"] = {**arep.metrics(), "temperature_c": float(np.mean(temps)) if temps else math.nan}
-        source["accel"] = data.label
-        record = replace(
-            record, temperature_range_c=_merge_range(record.temperature_range_c, _range(np.array(temps)))
-        )
-    elif args.what == "gyro":
-        windows = find_static_windows(data.imu_t_s, data.gyro_rad_s, data.accel_m_s2, data.temperature_c)
-        if not windows:
-            print(
-                "no stationary stretch found (gyro below 3 deg/s, accel spread below 0.15 m/s^2)",
-                file=sys.stderr,
-            )
-            return 2
-        w = max(windows, key=lambda x: x.end_s - x.start_s)
-        sel = (data.imu_t_s >= w.start_s) & (data.imu_t_s <= w.end_s)
-        ref = None if data.gyro_reference_rad_s is None else data.gyro_reference_rad_s[sel]
-        b = gyro_bias_at_rest(data.gyro_rad_s[sel], ref)
-        print(
-            f"gyro bias at rest over {w.start_s:.1f}-{w.end_s:.1f} s (deg/s): "
-            + " ".join(f"{math.degrees(x):+.4f}" for x in b)
-        )
-        print("  result               PASS")
-        passed = True
-        record = replace(record, gyro_bias_rad_s=(float(b[0]), float(b[1]), float(b[2])))
-        metrics["gyro"] = {"duration_s": w.end_s - w.start_s}
-        source["gyro"] = data.label
-    else:  # thermal
-        if not np.all(np.isfinite(data.temperature_c)):
-            print("the IMU stream has no temperature", file=sys.stderr)
-            return 2
-        g_ref = data.gyro_reference_rad_s
-        a_ref = data.accel_reference_m_s2
-        if a_ref is None:  # stationary: the true specific force is constant, of magnitude g
-            mean = data.accel_m_s2.mean(axis=0)
-            a_ref = mean / np.linalg.norm(mean) * (data.gravity_m_s2 or STANDARD_GRAVITY)
-            print(
-                "note: no reference input: earth rate ignored (<= 15 deg/h); accel reference g along the mean"
-            )
-        grep = fit_thermal_bias(data.imu_t_s, data.gyro_rad_s, data.temperature_c, g_ref, order=args.order)
-        arep2 = fit_thermal_bias(data.imu_t_s, data.accel_m_s2, data.temperature_c, a_ref, order=args.order)
-        tr = (grep.model.t_min_c, grep.model.t_max_c)
-        print(f"thermal bias fit, order {args.order}, {tr[0]:.1f}..{tr[1]:.1f} degC")
-        print(f"  gyro residual (1 s means, RMS)   {math.degrees(grep.residual_rms):.5f} deg/s")
-        print(f"  accel residual (1 s means, RMS)  {arep2.residual_rms / 9.80665e-3:.3f} mg")
-        passed = grep.passed and arep2.passed
-        print(f"  result               {'PASS' if passed else 'FAIL'}")
-        for r in (*grep.reasons, *arep2.reasons):
-            print(f"    - {r}")
-        record = replace(
-            record,
-            gyro_thermal=grep.model,
-            accel_thermal=arep2.model,
-            temperature_range_c=_merge_range(record.temperature_range_c, tr),
-        )
-        metrics["thermal"] = {**grep.metrics("gyro"), **arep2.metrics("accel")}
-        source["thermal"] = data.label
+    fit = {"mag": _fit_mag, "accel": _fit_accel, "gyro": _fit_gyro}.get(args.what, _fit_thermal)
+    fitted = fit(args, data, record, metrics, source)
+    if fitted is None:
+        return 2
+    record, passed = fitted
     record = replace(record, metrics=metrics, source=source)
     if not passed and not args.force:
         print(f"not written: the fit failed (use --force to write it anyway); {out} unchanged")
@@ -302,6 +214,135 @@ def main(argv: list[str] | None = None) -> int:
     save_calibration(out, record)
     print(f"written: {out} (sensor {record.sensor_id}, {record.date})")
     return 0 if passed else 1
+
+
+def _show(args: argparse.Namespace) -> int:
+    try:
+        rec = load_calibration(args.file, expected_sensor_id=args.sensor_id)
+    except CalibrationError as exc:
+        print(f"REFUSED ({exc.reason}): {exc}", file=sys.stderr)
+        return 2
+    import json
+
+    print(json.dumps(rec.to_content(), indent=2, sort_keys=True))
+    return 0
+
+
+def _fit_mag(
+    args: argparse.Namespace, data: SensorData, record: CalibrationRecord,
+    metrics: dict[str, Any], source: dict[str, Any],
+) -> tuple[CalibrationRecord, bool] | None:  # fmt: skip
+    """Hard and soft iron.
+
+    Fills ``metrics`` and ``source``; None: nothing to fit (said on stderr)."""
+    if len(data.mag_gauss) == 0:
+        print("no magnetometer samples in the source", file=sys.stderr)
+        return None
+    B = args.field_gauss
+    if B is None and args.location:
+        B = _field_from_location(args.location)
+    if B is None:
+        B = data.field_strength_gauss
+    if B is None:
+        print("note: no expected field strength (--field-gauss / --location): scale normalised to det S = 1")
+    rep = fit_mag(data.mag_gauss, B)
+    print(rep.text())
+    passed = rep.passed and rep.calibration is not None
+    if rep.calibration is not None:
+        record = replace(record, mag=rep.calibration)
+    metrics["mag"] = rep.metrics()
+    source["mag"] = data.label
+    return record, passed
+
+
+def _fit_accel(
+    args: argparse.Namespace, data: SensorData, record: CalibrationRecord,
+    metrics: dict[str, Any], source: dict[str, Any],
+) -> tuple[CalibrationRecord, bool] | None:  # fmt: skip
+    """The six-position fit.
+
+    Fills ``metrics`` and ``source``; None: nothing to fit (said on stderr)."""
+    g = args.gravity or data.gravity_m_s2 or STANDARD_GRAVITY
+    windows = find_static_windows(data.imu_t_s, data.gyro_rad_s, data.accel_m_s2, data.temperature_c)
+    arep = fit_six_position(windows, g)
+    print(arep.text())
+    passed = arep.passed and arep.calibration is not None
+    if arep.calibration is not None:
+        record = replace(record, accel=arep.calibration)
+    temps = [w.mean_temperature_c for w in arep.poses.values()]
+    metrics["accel"] = {**arep.metrics(), "temperature_c": float(np.mean(temps)) if temps else math.nan}
+    source["accel"] = data.label
+    record = replace(
+        record, temperature_range_c=_merge_range(record.temperature_range_c, _range(np.array(temps)))
+    )
+    return record, passed
+
+
+def _fit_gyro(
+    args: argparse.Namespace, data: SensorData, record: CalibrationRecord,
+    metrics: dict[str, Any], source: dict[str, Any],
+) -> tuple[CalibrationRecord, bool] | None:  # fmt: skip
+    """The gyro bias at rest, over the longest stationary stretch.
+
+    Fills ``metrics`` and ``source``; None: nothing to fit (said on stderr)."""
+    windows = find_static_windows(data.imu_t_s, data.gyro_rad_s, data.accel_m_s2, data.temperature_c)
+    if not windows:
+        print(
+            "no stationary stretch found (gyro below 3 deg/s, accel spread below 0.15 m/s^2)",
+            file=sys.stderr,
+        )
+        return None
+    w = max(windows, key=lambda x: x.end_s - x.start_s)
+    sel = (data.imu_t_s >= w.start_s) & (data.imu_t_s <= w.end_s)
+    ref = None if data.gyro_reference_rad_s is None else data.gyro_reference_rad_s[sel]
+    b = gyro_bias_at_rest(data.gyro_rad_s[sel], ref)
+    print(
+        f"gyro bias at rest over {w.start_s:.1f}-{w.end_s:.1f} s (deg/s): "
+        + " ".join(f"{math.degrees(x):+.4f}" for x in b)
+    )
+    print("  result               PASS")
+    passed = True
+    record = replace(record, gyro_bias_rad_s=(float(b[0]), float(b[1]), float(b[2])))
+    metrics["gyro"] = {"duration_s": w.end_s - w.start_s}
+    source["gyro"] = data.label
+    return record, passed
+
+
+def _fit_thermal(
+    args: argparse.Namespace, data: SensorData, record: CalibrationRecord,
+    metrics: dict[str, Any], source: dict[str, Any],
+) -> tuple[CalibrationRecord, bool] | None:  # fmt: skip
+    """Gyro and accel bias against temperature.
+
+    Fills ``metrics`` and ``source``; None: nothing to fit (said on stderr)."""
+    if not np.all(np.isfinite(data.temperature_c)):
+        print("the IMU stream has no temperature", file=sys.stderr)
+        return None
+    g_ref = data.gyro_reference_rad_s
+    a_ref = data.accel_reference_m_s2
+    if a_ref is None:  # stationary: the true specific force is constant, of magnitude g
+        mean = data.accel_m_s2.mean(axis=0)
+        a_ref = mean / np.linalg.norm(mean) * (data.gravity_m_s2 or STANDARD_GRAVITY)
+        print("note: no reference input: earth rate ignored (<= 15 deg/h); accel reference g along the mean")
+    grep = fit_thermal_bias(data.imu_t_s, data.gyro_rad_s, data.temperature_c, g_ref, order=args.order)
+    arep2 = fit_thermal_bias(data.imu_t_s, data.accel_m_s2, data.temperature_c, a_ref, order=args.order)
+    tr = (grep.model.t_min_c, grep.model.t_max_c)
+    print(f"thermal bias fit, order {args.order}, {tr[0]:.1f}..{tr[1]:.1f} degC")
+    print(f"  gyro residual (1 s means, RMS)   {math.degrees(grep.residual_rms):.5f} deg/s")
+    print(f"  accel residual (1 s means, RMS)  {arep2.residual_rms / 9.80665e-3:.3f} mg")
+    passed = grep.passed and arep2.passed
+    print(f"  result               {'PASS' if passed else 'FAIL'}")
+    for r in (*grep.reasons, *arep2.reasons):
+        print(f"    - {r}")
+    record = replace(
+        record,
+        gyro_thermal=grep.model,
+        accel_thermal=arep2.model,
+        temperature_range_c=_merge_range(record.temperature_range_c, tr),
+    )
+    metrics["thermal"] = {**grep.metrics("gyro"), **arep2.metrics("accel")}
+    source["thermal"] = data.label
+    return record, passed
 
 
 if __name__ == "__main__":
