@@ -47,6 +47,10 @@ FMT_TYPE = 0x80
 _MAX_MSG = 256
 GPS_EPOCH_UNIX_S = 315964800.0  # 1980-01-06
 # The numbered old-format names map to instances.
+_SENSOR_RECORDS = frozenset(("IMU", "MAG", "BARO"))
+_REFERENCE_RECORDS = frozenset(
+    ("ATT", "AHR2", "EKF1", "NKF1", "XKF1", "SIM", "SIM2", "XKQ", "NKQ", "XKQ1", "NKQ1", "CTUN")
+)
 _INSTANCE_SUFFIX = {"IMU2": ("IMU", 1), "IMU3": ("IMU", 2), "MAG2": ("MAG", 1), "MAG3": ("MAG", 2),
                     "BAR2": ("BARO", 1), "BAR3": ("BARO", 2), "GPS2": ("GPS", 1)}  # fmt: skip
 # Expected FMTU units per field (after the format multiplier), and a conversion for others.
@@ -245,86 +249,10 @@ class DataflashSource(MergedSource):
                     s = scale_cache[key] = self._scale(fmt, field)
                 return s
 
-            if base == "IMU":
-                if label in last_stamp and t <= last_stamp[label]:
-                    self._count("imu_not_newer")
-                    continue
-                last_stamp[label] = t
-                g, a = scale("GyrX"), scale("AccX")
-                temp = v[col["T"]] if "T" in col else v[col["Temp"]] if "Temp" in col else None
-                yield (
-                    t,
-                    ImuSample(
-                        t,
-                        (v[col["GyrX"]] * g, v[col["GyrY"]] * g, v[col["GyrZ"]] * g),
-                        (v[col["AccX"]] * a, v[col["AccY"]] * a, v[col["AccZ"]] * a),
-                        float(temp) if temp is not None else None,
-                        label,
-                    ),
-                )
-            elif base == "MAG":
-                if "Health" in col and not v[col["Health"]]:
-                    self._count("mag_unhealthy")
-                    continue
-                if label in last_stamp and t <= last_stamp[label]:
-                    self._count("mag_not_newer")
-                    continue
-                last_stamp[label] = t
-                m = scale("MagX")
-                yield t, MagSample(t, (v[col["MagX"]] * m, v[col["MagY"]] * m, v[col["MagZ"]] * m), label)
-            elif base == "BARO":
-                if "Health" in col and not v[col["Health"]]:
-                    self._count("baro_unhealthy")
-                    continue
-                if label in last_stamp and t <= last_stamp[label]:
-                    self._count("baro_not_newer")
-                    continue
-                last_stamp[label] = t
-                temp = v[col["Temp"]] if "Temp" in col else None
-                yield t, BaroSample(t, v[col["Press"]] * scale("Press"), temp, label)
-                if "Alt" in col:
-                    yield t, RefAltitude(t, f"{label}.Alt", v[col["Alt"]], False)
-            elif base in ("ATT", "AHR2", "EKF1", "NKF1", "XKF1", "SIM", "SIM2"):
-                if inst != 0:
-                    continue
-                src = base if base in ("ATT", "AHR2", "EKF1", "SIM", "SIM2") else label
-                yield t, RefAttitude(
-                    t, src, math.radians(v[col["Roll"]]), math.radians(v[col["Pitch"]]),
-                    math.radians(v[col["Yaw"]]),
-                )  # fmt: skip
-                if "PD" in col:  # (AHR2.Alt is the GPS height: not a height reference)
-                    yield t, RefAltitude(t, f"{src}.PD", -v[col["PD"]], False)
-            elif base in ("XKQ", "NKQ", "XKQ1", "NKQ1"):
-                if inst != 0:
-                    continue
-                q = (v[col["Q1"]], v[col["Q2"]], v[col["Q3"]], v[col["Q4"]])
-                r, p, y = quat_to_euler(q)
-                yield t, RefAttitude(t, f"{base.rstrip('1')}[0]", r, p, y)
-            elif base == "CTUN":
-                if "Alt" in col:
-                    yield t, RefAltitude(t, "CTUN.Alt", v[col["Alt"]], False)
-            elif base == "GPS":
-                if inst != 0:
-                    continue
-                status = int(v[col["Status"]]) if "Status" in col else 0
-                lat, lng = v[col["Lat"]], v[col["Lng"]]
-                if status >= 3 and (lat or lng):
-                    week = v[col["GWk"]] if "GWk" in col else v[col.get("Week", -1)] if "Week" in col else 0
-                    tow_ms = v[col["GMS"]] if "GMS" in col else v[col["TimeMS"]] if "T" in col else 0
-                    unix = GPS_EPOCH_UNIX_S + week * 604800.0 + tow_ms * 1e-3 if week else None
-                    if unix is not None and self.unix_time_s is None:
-                        self.unix_time_s, self.unix_time_at_s = unix, t
-                    yield t, Position(t, "GPS", lat, lng, v[col["Alt"]], True, unix)
-                if "Spd" in col and "GCrs" in col:
-                    yield t, GnssSample(t, _gnss_fix(v, col, status), label)
-            elif base == "MODE":
-                mode = v[col["Mode"]] if "Mode" in col else None
-                num = int(v[col["ModeNum"]]) if "ModeNum" in col else int(mode or 0)
-                if isinstance(mode, bytes | str) and mode:
-                    mode_name = null_term(mode)
-                else:
-                    mode_name = ardupilot_mode_name(self.mav_type, num)
-                yield t, Event(t, "mode", mode_name)
+            if base in _SENSOR_RECORDS:
+                yield from self._sensor(base, label, t, v, col, scale, last_stamp)
+            elif base in _REFERENCE_RECORDS:
+                yield from self._reference(base, inst, label, t, v, col)
             elif base in ("EV", "ARM"):
                 if base == "EV":
                     ev = int(v[col["Id"]])
@@ -334,14 +262,111 @@ class DataflashSource(MergedSource):
                 if state is not None and state != armed:
                     armed = state
                     yield t, Event(t, "armed" if state else "disarmed")
-            elif base == "PARM":
-                self.params[null_term(v[col["Name"]])] = float(v[col["Value"]])
-            elif base == "MSG":
-                text = null_term(v[col["Message"]])
-                if not self.firmware and vehicle_type_from_text(text) is not None:
-                    self.firmware = text
-                    self.mav_type = vehicle_type_from_text(text)
-                    yield t, Event(t, "vehicle", str(self.mav_type))
+            else:
+                yield from self._other(base, inst, label, t, v, col)
+    def _sensor(
+        self, base: str, label: str, t: float, v: list[Any], col: dict[str, int],
+        scale: Callable[[str], float], last_stamp: dict[str, float],
+    ) -> Iterator[tuple[float, Item]]:  # fmt: skip
+        """IMU, MAG and BARO records: a sample each, unless unhealthy or not newer than the last."""
+        if base == "IMU":
+            if label in last_stamp and t <= last_stamp[label]:
+                self._count("imu_not_newer")
+                return
+            last_stamp[label] = t
+            g, a = scale("GyrX"), scale("AccX")
+            temp = v[col["T"]] if "T" in col else v[col["Temp"]] if "Temp" in col else None
+            yield (
+                t,
+                ImuSample(
+                    t,
+                    (v[col["GyrX"]] * g, v[col["GyrY"]] * g, v[col["GyrZ"]] * g),
+                    (v[col["AccX"]] * a, v[col["AccY"]] * a, v[col["AccZ"]] * a),
+                    float(temp) if temp is not None else None,
+                    label,
+                ),
+            )
+        elif base == "MAG":
+            if "Health" in col and not v[col["Health"]]:
+                self._count("mag_unhealthy")
+                return
+            if label in last_stamp and t <= last_stamp[label]:
+                self._count("mag_not_newer")
+                return
+            last_stamp[label] = t
+            m = scale("MagX")
+            yield t, MagSample(t, (v[col["MagX"]] * m, v[col["MagY"]] * m, v[col["MagZ"]] * m), label)
+        elif base == "BARO":
+            if "Health" in col and not v[col["Health"]]:
+                self._count("baro_unhealthy")
+                return
+            if label in last_stamp and t <= last_stamp[label]:
+                self._count("baro_not_newer")
+                return
+            last_stamp[label] = t
+            temp = v[col["Temp"]] if "Temp" in col else None
+            yield t, BaroSample(t, v[col["Press"]] * scale("Press"), temp, label)
+            if "Alt" in col:
+                yield t, RefAltitude(t, f"{label}.Alt", v[col["Alt"]], False)
+
+    def _reference(
+        self, base: str, inst: int, label: str, t: float, v: list[Any], col: dict[str, int]
+    ) -> Iterator[tuple[float, Item]]:
+        """The autopilot's (and a simulator's) attitude and height: references, never fused."""
+        if base in ("ATT", "AHR2", "EKF1", "NKF1", "XKF1", "SIM", "SIM2"):
+            if inst != 0:
+                return
+            src = base if base in ("ATT", "AHR2", "EKF1", "SIM", "SIM2") else label
+            yield t, RefAttitude(
+                t, src, math.radians(v[col["Roll"]]), math.radians(v[col["Pitch"]]),
+                math.radians(v[col["Yaw"]]),
+            )  # fmt: skip
+            if "PD" in col:  # (AHR2.Alt is the GPS height: not a height reference)
+                yield t, RefAltitude(t, f"{src}.PD", -v[col["PD"]], False)
+        elif base in ("XKQ", "NKQ", "XKQ1", "NKQ1"):
+            if inst != 0:
+                return
+            q = (v[col["Q1"]], v[col["Q2"]], v[col["Q3"]], v[col["Q4"]])
+            r, p, y = quat_to_euler(q)
+            yield t, RefAttitude(t, f"{base.rstrip('1')}[0]", r, p, y)
+        elif base == "CTUN":
+            if "Alt" in col:
+                yield t, RefAltitude(t, "CTUN.Alt", v[col["Alt"]], False)
+
+    def _other(
+        self, base: str, inst: int, label: str, t: float, v: list[Any], col: dict[str, int]
+    ) -> Iterator[tuple[float, Item]]:
+        """GPS fixes, modes, parameters and the firmware's banner."""
+        if base == "GPS":
+            if inst != 0:
+                return
+            status = int(v[col["Status"]]) if "Status" in col else 0
+            lat, lng = v[col["Lat"]], v[col["Lng"]]
+            if status >= 3 and (lat or lng):
+                week = v[col["GWk"]] if "GWk" in col else v[col.get("Week", -1)] if "Week" in col else 0
+                tow_ms = v[col["GMS"]] if "GMS" in col else v[col["TimeMS"]] if "T" in col else 0
+                unix = GPS_EPOCH_UNIX_S + week * 604800.0 + tow_ms * 1e-3 if week else None
+                if unix is not None and self.unix_time_s is None:
+                    self.unix_time_s, self.unix_time_at_s = unix, t
+                yield t, Position(t, "GPS", lat, lng, v[col["Alt"]], True, unix)
+            if "Spd" in col and "GCrs" in col:
+                yield t, GnssSample(t, _gnss_fix(v, col, status), label)
+        elif base == "MODE":
+            mode = v[col["Mode"]] if "Mode" in col else None
+            num = int(v[col["ModeNum"]]) if "ModeNum" in col else int(mode or 0)
+            if isinstance(mode, bytes | str) and mode:
+                mode_name = null_term(mode)
+            else:
+                mode_name = ardupilot_mode_name(self.mav_type, num)
+            yield t, Event(t, "mode", mode_name)
+        elif base == "PARM":
+            self.params[null_term(v[col["Name"]])] = float(v[col["Value"]])
+        elif base == "MSG":
+            text = null_term(v[col["Message"]])
+            if not self.firmware and vehicle_type_from_text(text) is not None:
+                self.firmware = text
+                self.mav_type = vehicle_type_from_text(text)
+                yield t, Event(t, "vehicle", str(self.mav_type))
 
     def _scale(self, fmt: Any, field: str) -> float:
         """SI scale of a field, from FMTU when the log has it (new format), else ArduPilot's units."""

@@ -35,6 +35,10 @@ from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
 _KNOWN_TYPES = frozenset(b"FDIMPQARSOLCB")
 _INT32_MAX = 2147483647
+_REFERENCE_TOPICS = frozenset(
+    ("vehicle_attitude", "vehicle_attitude_groundtruth", "vehicle_local_position", "vehicle_gps_position",
+     "sensor_gps")
+)  # fmt: skip
 _STRUCT = {
     "int8_t": "b", "uint8_t": "B", "int16_t": "h", "uint16_t": "H", "int32_t": "i", "uint32_t": "I",
     "int64_t": "q", "uint64_t": "Q", "float": "f", "double": "d", "bool": "?", "char": "c",
@@ -251,9 +255,7 @@ class UlogSource(MergedSource):
         last_baro_t: float | None = None
         last_imu_t: float | None = None
         accel: dict[int, tuple[float, tuple[float, float, float]]] = {}
-        armed: bool | None = None
-        nav: int | None = None
-        vehicle: int | None = None
+        seen = _StatusSeen()
         have = self._topics_seen = set()
         for topic, inst, v in self.reader:
             have.add(topic)
@@ -311,36 +313,55 @@ class UlogSource(MergedSource):
                 if last_baro_t is None or tb > last_baro_t:
                     last_baro_t = tb
                     yield tb, BaroSample(tb, p, temp, topic)
-            elif topic in ("vehicle_attitude", "vehicle_attitude_groundtruth"):
-                if inst != 0:
-                    continue
-                q = (v["q[0]"], v["q[1]"], v["q[2]"], v["q[3]"])
-                if not all(map(math.isfinite, q)) or abs(sum(c * c for c in q) - 1.0) > 0.1:
-                    self._count(f"{topic}_invalid")
-                    continue
-                r, p_, y = quat_to_euler(q)
-                src = "vehicle_attitude" if topic == "vehicle_attitude" else "groundtruth"
-                yield t, RefAttitude(t, src, r, p_, y)
-            elif topic == "vehicle_local_position":
-                if inst == 0 and v.get("z_valid", True):
-                    yield t, RefAltitude(t, "vehicle_local_position.z", -v["z"], False)
-            elif topic in ("vehicle_gps_position", "sensor_gps"):
-                if inst == 0 and v["fix_type"] >= 3 and (v["lat"] or v["lon"]):
-                    unix = v["time_utc_usec"] * 1e-6 if v.get("time_utc_usec") else None
-                    if unix is not None and self.unix_time_s is None:
-                        self.unix_time_s, self.unix_time_at_s = unix, t
-                    yield t, Position(t, topic, v["lat"] * 1e-7, v["lon"] * 1e-7, v["alt"] * 1e-3, True, unix)
+            elif topic in _REFERENCE_TOPICS:
+                yield from self._reference(topic, inst, t, v)
             elif topic == "vehicle_status":
-                if vehicle is None and v.get("system_type") is not None:
-                    vehicle = int(v["system_type"])
-                    yield t, Event(t, "vehicle", str(vehicle))
-                is_armed = v["arming_state"] == 2
-                if is_armed != armed:
-                    armed = is_armed
-                    yield t, Event(t, "armed" if is_armed else "disarmed")
-                if v["nav_state"] != nav:
-                    nav = int(v["nav_state"])
-                    yield t, Event(t, "mode", PX4_NAV_STATE.get(nav, f"NAV{nav}"))
+                yield from _vehicle_status(t, v, seen)
+
+    def _reference(self, topic: str, inst: int, t: float, v: dict[str, Any]) -> Iterator[tuple[float, Item]]:
+        """The autopilot's attitude and height (references, never fused) and its GPS fixes."""
+        if topic in ("vehicle_attitude", "vehicle_attitude_groundtruth"):
+            if inst != 0:
+                return
+            q = (v["q[0]"], v["q[1]"], v["q[2]"], v["q[3]"])
+            if not all(map(math.isfinite, q)) or abs(sum(c * c for c in q) - 1.0) > 0.1:
+                self._count(f"{topic}_invalid")
+                return
+            r, p_, y = quat_to_euler(q)
+            src = "vehicle_attitude" if topic == "vehicle_attitude" else "groundtruth"
+            yield t, RefAttitude(t, src, r, p_, y)
+        elif topic == "vehicle_local_position":
+            if inst == 0 and v.get("z_valid", True):
+                yield t, RefAltitude(t, "vehicle_local_position.z", -v["z"], False)
+        elif topic in ("vehicle_gps_position", "sensor_gps"):
+            if inst == 0 and v["fix_type"] >= 3 and (v["lat"] or v["lon"]):
+                unix = v["time_utc_usec"] * 1e-6 if v.get("time_utc_usec") else None
+                if unix is not None and self.unix_time_s is None:
+                    self.unix_time_s, self.unix_time_at_s = unix, t
+                yield t, Position(t, topic, v["lat"] * 1e-7, v["lon"] * 1e-7, v["alt"] * 1e-3, True, unix)
+
+
+@dataclass
+class _StatusSeen:
+    """What vehicle_status said last: an event is the change."""
+
+    armed: bool | None = None
+    nav: int | None = None
+    vehicle: int | None = None
+
+
+def _vehicle_status(t: float, v: dict[str, Any], seen: _StatusSeen) -> Iterator[tuple[float, Item]]:
+    """The vehicle type (once), arming and the navigation state (mode), as events when they change."""
+    if seen.vehicle is None and v.get("system_type") is not None:
+        seen.vehicle = int(v["system_type"])
+        yield t, Event(t, "vehicle", str(seen.vehicle))
+    is_armed = v["arming_state"] == 2
+    if is_armed != seen.armed:
+        seen.armed = is_armed
+        yield t, Event(t, "armed" if is_armed else "disarmed")
+    if v["nav_state"] != seen.nav:
+        nav = seen.nav = int(v["nav_state"])
+        yield t, Event(t, "mode", PX4_NAV_STATE.get(nav, f"NAV{nav}"))
 
 
 def _isa_pressure(alt_m: float) -> float:
