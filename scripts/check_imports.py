@@ -18,7 +18,9 @@ Exit status 1 (and a line per finding) if:
 * the module graph has a cycle (modules importing each other, directly or round a loop; imports
   under ``if TYPE_CHECKING:`` are never run and do not count here, but do count as room arrows);
 * the room graph has a cycle: an arrow running back up (no floors can be drawn then);
-* a file in mav_ahrs/service/ is over 500 lines, or a function in it over 80 lines.
+* a file in mav_ahrs/ is over 500 lines, or a function in it over 80 lines. For now those in
+  ``core/``, ``config.py`` and ``io/`` (rooms being split on other branches) are printed as warnings
+  only, and do not count against the exit status.
 
 With ``--scope ROOM`` (repeatable) only the cycles that involve that room count against the exit
 status; the others are still printed, as "elsewhere".
@@ -34,7 +36,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "mav_ahrs"
-SIZE_CHECKED = PACKAGE / "service"
+SIZE_WARN_ONLY = frozenset(("core/", "config.py", "io/"))  # being split on other branches: warnings
 MAX_FILE_LINES = 500
 MAX_FUNCTION_LINES = 80
 
@@ -223,15 +225,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.modules:
         for room, edges in sorted(inside.items()):
             print(f"[{room}] " + ", ".join(sorted(edges)))
-    for path in sorted(SIZE_CHECKED.rglob("*.py")):
+    warnings: list[str] = []
+    for path in files:
         lines = len(path.read_text().splitlines())
         rel = path.relative_to(ROOT)
+        found = problems if room_of(module_name(path)) not in SIZE_WARN_ONLY else warnings
         if lines > MAX_FILE_LINES:
-            problems.append(f"{rel}: {lines} lines (at most {MAX_FILE_LINES})")
+            found.append(f"{rel}: {lines} lines (at most {MAX_FILE_LINES})")
         for name, line, n in long_functions(path):
-            problems.append(f"{rel}:{line}: {name} is {n} lines (at most {MAX_FUNCTION_LINES})")
+            found.append(f"{rel}:{line}: {name} is {n} lines (at most {MAX_FUNCTION_LINES})")
     for p in elsewhere:
         print(f"elsewhere (outside --scope): {p}")
+    for w in warnings:
+        print(f"warning (size, not yet counted): {w}")
     for p in problems:
         print(p)
     print("ok" if not problems else f"{len(problems)} problem(s)")
