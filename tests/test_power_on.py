@@ -1,5 +1,5 @@
 """Power-on (issue #5): the calibration applied at run time, uncalibrated / refused calibration shown on
-every output, the power-on self-test, and survey parameters (site, declination) from the autopilot's GPS.
+every output, the power-on self-test, and site parameters (site, declination) from the autopilot's GPS.
 
 End to end where a user would see it: the SITL feeder -> ``mav-ahrs run`` (UDP, MQTT, fault log) -> a
 ground-station socket; in-process (``Service.push_sample`` / ``feed_bytes``) where the check is numeric.
@@ -468,7 +468,7 @@ def test_selftest_config_errors_name_the_key() -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-# 4. survey parameters from the autopilot's GPS
+# 4. site parameters from the autopilot's GPS
 
 
 class Autopilot:
