@@ -143,7 +143,7 @@ def test_ardusub_bin_imu_frame_matches_xkq_and_trim_is_explained() -> None:
 
 
 def test_sitl_tlog_replays_to_the_offline_evaluation_figures(tmp_path: Path) -> None:
-    from mav_ahrs.evaluation import params_for_site, run_scenario, score
+    from mav_ahrs.replay.sitl_eval import params_for_site, run_scenario, score
     from sitl import simulate
 
     # GIVEN a SITL-written tlog with its truth file
@@ -551,11 +551,11 @@ def test_recorder_thins_in_place_to_every_other_row() -> None:
 
     from mav_ahrs.core.estimator import Estimator
     from mav_ahrs.core.params import EstimatorParams
-    from mav_ahrs.replay.engine import _Recorder
+    from mav_ahrs.replay.series import SolutionRecorder
 
     # GIVEN a recorder bounded to 1000 rows, fed 3001 outputs (after every sample: rate 0)
     base = Estimator(EstimatorParams()).output()
-    rec = _Recorder(0.0, max_rows=1000)
+    rec = SolutionRecorder(0.0, max_rows=1000)
     expected: list[float] = []
     for i in range(3001):
         t = i * 0.01

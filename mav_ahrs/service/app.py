@@ -19,19 +19,18 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from mav_ahrs.bit import BitLimits, BitMonitor
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.store import CalibrationRecord
 from mav_ahrs.config import ServiceConfig
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
+from mav_ahrs.health.bit import BitLimits, BitMonitor
+from mav_ahrs.health.selftest import SelfTest
 from mav_ahrs.io.mavlink import signing
 from mav_ahrs.io.mavlink.decode import Ingest
 from mav_ahrs.io.stream_requests import StreamRequester
 from mav_ahrs.io.transports import open_link
-from mav_ahrs.modes import ModeManager, parse_key_hex
 from mav_ahrs.pipeline import SamplePipeline, SiteHooks
-from mav_ahrs.recorder import TlogRecorder
-from mav_ahrs.selftest import SelfTest
+from mav_ahrs.pipeline.site import SiteLearner
 from mav_ahrs.service.commands import Commands
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.faults import FaultRouting
@@ -39,6 +38,7 @@ from mav_ahrs.service.health import Health, HealthSources, Liveness, SysStatusFi
 from mav_ahrs.service.inbound import Handlers, Inbound
 from mav_ahrs.service.magcal import COUNTERS as MAGCAL_COUNTERS
 from mav_ahrs.service.magcal import MagCalLink, MagCalPorts
+from mav_ahrs.service.mode_machine import ModeManager, parse_key_hex
 from mav_ahrs.service.modes import ModeControl
 from mav_ahrs.service.outputs import Outputs
 from mav_ahrs.service.params import ParamProtocol, load_pending
@@ -48,8 +48,8 @@ from mav_ahrs.service.stats import SERVICE_COUNTERS, ServiceStats
 from mav_ahrs.service.surface import ServiceSurface
 from mav_ahrs.service.taps import service_taps
 from mav_ahrs.service.texts import StatusTexts
+from mav_ahrs.service.tlog_recorder import TlogRecorder
 from mav_ahrs.service.tx import Transmitter
-from mav_ahrs.survey import SiteLearner
 
 log = logging.getLogger("mav_ahrs.service")
 
@@ -302,7 +302,7 @@ class Service(ServiceSurface):
         """The fault log, the recording's stop, the links and MQTT, each closed by ``stack``."""
         cfg = self.cfg
         if cfg.faults.db is not None:
-            from mav_ahrs.faultlog import FaultLog
+            from mav_ahrs.health.faultlog import FaultLog
 
             try:
                 self.events.faultlog = FaultLog(cfg.faults.db, cfg.faults.max_rows)

@@ -1,1 +1,1 @@
-"""MAVLink at the edge: decoding, encoding, framing, signatures."""
+"""MAVLink on the wire: decoding, encoding, framing, health bitmasks."""

@@ -1,11 +1,11 @@
 """Power-on self-test: the first seconds of input judged once, each failed item a named fault event.
 
 The paper's power-on is self-test, then alignment, then normal or factory. The self-test runs beside
-the alignment (it never delays or blocks mode entry, which stays with mav_ahrs/modes.py):
+the alignment (it never delays or blocks mode entry, which stays with mav_ahrs/service/mode_machine.py):
 
 * ``imu``, ``mag``, ``baro``: the stream is present at its expected rate (distinct samples per second
   of *sample* time, so a feeder at 10x real time is judged as at 1x) and at most
-  ``max_out_of_range`` of its samples are outside the built-in test's limits (mav_ahrs/bit.py).
+  ``max_out_of_range`` of its samples are outside the built-in test's limits (mav_ahrs/health/bit.py).
 * ``calibration``: the calibration file was loaded (skipped when none is configured: that case is
   reported as "uncalibrated" by the service, not as a self-test failure).
 * ``faultlog``: the fault log is open and has had no write error (skipped when disabled).
@@ -24,8 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from mav_ahrs.bit import BitLimits, Severity
 from mav_ahrs.config import SelftestConfig
+from mav_ahrs.health.bit import BitLimits, Severity
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
 
 ITEMS = ("imu", "mag", "baro", "calibration", "faultlog")
