@@ -133,7 +133,7 @@ class FaultsConfig:
 
 @dataclass(frozen=True)
 class SelftestConfig:
-    """Power-on self-test (mav_ahrs/selftest.py): inputs present at their rates, values in range,
+    """Power-on self-test (mav_ahrs/health/selftest.py): inputs present at their rates, values in range,
     calibration file valid, fault log writable. Rates are distinct samples per second of sample time."""
 
     enabled: bool = True

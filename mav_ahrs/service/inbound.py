@@ -28,7 +28,7 @@ from mav_ahrs.service.params import PARAM_MESSAGES
 from mav_ahrs.service.stats import ServiceStats
 from mav_ahrs.service.tx import Transmitter
 
-SURVEY_MESSAGES = frozenset(("GLOBAL_POSITION_INT", "GPS_RAW_INT", "SYSTEM_TIME"))
+SITE_MESSAGES = frozenset(("GLOBAL_POSITION_INT", "GPS_RAW_INT", "SYSTEM_TIME"))
 Handler = Callable[[Any], None]
 
 
@@ -140,7 +140,7 @@ class Inbound:
         for sample in self.ingest.feed(msg, now, signed):
             self.pipeline.push(sample)
         # The site: only our own system's GPS.
-        if mtype in SURVEY_MESSAGES and msg.get_srcSystem() == self.tx.system_id:
+        if mtype in SITE_MESSAGES and msg.get_srcSystem() == self.tx.system_id:
             site = site_sample(msg, msg_time_s(msg))
             if site is not None:
                 self.pipeline.push(site)

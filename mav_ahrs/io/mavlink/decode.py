@@ -393,7 +393,7 @@ def gnss_fix_from_gps_raw_int(msg: Any) -> GnssFix:
 
 
 def site_sample(msg: Any, t_s: float) -> SiteSample | None:
-    """What a message says for the site (mav_ahrs.survey.SiteLearner), stamped ``t_s``:
+    """What a message says for the site (mav_ahrs.pipeline.site.SiteLearner), stamped ``t_s``:
     GLOBAL_POSITION_INT with a position (not 0, 0) and GPS_RAW_INT with a 3-D fix -> Position (degE7
     and mm on the wire), SYSTEM_TIME with a UNIX time -> SystemTime; anything else None."""
     mtype = msg.get_type()
