@@ -5,7 +5,7 @@ The stable public API is re-exported here; see README.md "Public API".
 The names are resolved on first use (PEP 562), so ``import mav_ahrs`` (and with it every
 ``mav-ahrs ...`` command, which starts by importing ``mav_ahrs.cli``) does not load numpy and the
 estimator until something needs them: ``mav-ahrs --help`` or ``mav-ahrs faults`` stay quick.
-``from mav_ahrs import Estimator`` works as before. ``tests/test_import_cost.py`` holds this.
+``from mav_ahrs import Estimator`` works as before. ``tests/e2e/test_import_cost.py`` holds this.
 """
 
 from __future__ import annotations

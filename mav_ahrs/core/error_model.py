@@ -14,7 +14,7 @@ error defined as *true minus nominal* and the attitude error on the left in NED
 
 where dw_ie, dw_en are the changes of earth and transport rate with position and velocity error,
 and dg = (d gravity / d height) dh is what makes the unaided vertical channel unstable.
-Every block is checked against finite differences of the nonlinear model in tests/test_error_model.py.
+Every block is checked against finite differences of the nonlinear model in tests/core/test_error_model.py.
 """
 
 from __future__ import annotations

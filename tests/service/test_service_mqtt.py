@@ -48,7 +48,7 @@ PREFIX = "ahrs"
 OUTAGE_S = 4.0
 ATTITUDE_KEYS = {"t_s", "q", "roll_deg", "pitch_deg", "yaw_deg", "sigma_deg", "valid", "heading_valid"}
 AID_SOURCES = set(AID_NAMES)  # every aid source of the estimator, each documented in docs/mqtt.md
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "mqtt.md"
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "mqtt.md"
 
 
 class GcsThread:

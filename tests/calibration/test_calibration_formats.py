@@ -12,7 +12,7 @@ from conftest import MAV_AHRS
 
 from mav_ahrs.calibration import mag as magmod
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="shared real logs not present")
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from mav_ahrs.replay.fleet import Settings, run_fleet, write_fleet
 
-REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
+REAL = Path(__file__).resolve().parents[3] / "shared/data/real"
 needs_real = pytest.mark.skipif(
     not REAL.is_dir(), reason=f"real logs not present at {REAL} (shared/data/real)"
 )

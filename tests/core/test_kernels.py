@@ -13,7 +13,7 @@ import pytest
 
 from mav_ahrs.core import kernels
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _problem(rng: np.random.Generator, m: int) -> tuple[np.ndarray, ...]:

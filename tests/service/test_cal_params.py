@@ -77,7 +77,7 @@ def test_table_names_units_and_docs() -> None:
     assert len(set(names)) == len(names) == len(param_table.PARAMS) + len(param_table.CAL_PARAMS) == 41
     assert all(len(n) <= param_table.NAME_MAX for n in names)
     assert all(p.name.startswith("CAL_") for p in param_table.CAL_PARAMS)
-    doc = (Path(__file__).parents[1] / "docs" / "params.md").read_text()
+    doc = (Path(__file__).parents[2] / "docs" / "params.md").read_text()
     for i, p in enumerate(param_table.CAL_PARAMS, start=len(param_table.PARAMS)):
         row = next((line for line in doc.splitlines() if line.startswith(f"| {i} | `{p.name}` |")), None)
         assert row is not None, f"{p.name} (index {i}) not in docs/params.md"

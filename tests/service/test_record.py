@@ -120,7 +120,7 @@ def test_unsigned_arming_holds_writes_and_the_recording_goes_on(
     )
     texts = [m.text for m in gcs.of("STATUSTEXT")]
     # THEN the SITL's arming HEARTBEAT is unsigned (anyone can send one): it holds writes but does not
-    # end the factory session (issue #9; a signed one does, tests/test_signing.py), so the recording
+    # end the factory session (issue #9; a signed one does, tests/io/test_signing.py), so the recording
     # goes on to the end
     assert "AHRS: unsigned armed heartbeat: writes held" in texts
     assert "AHRS: factory mode left: vehicle armed" not in texts

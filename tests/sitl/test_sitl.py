@@ -20,7 +20,7 @@ import pytest
 try:
     import sitl  # noqa: F401
 except ImportError:  # running from a checkout without an install
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
@@ -594,7 +594,7 @@ def test_cli_parser_and_list(capsys: pytest.CaptureFixture[str]) -> None:
     assert all(name in out for name in EXPECTED_SCENARIOS)
     with pytest.raises(SystemExit):
         main(["--imu-rate", "5000"])
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     cmd = [sys.executable, "-m", "sitl", "--list"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=root, check=False)
     assert proc.returncode == 0 and "maneuver" in proc.stdout

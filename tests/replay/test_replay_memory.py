@@ -22,7 +22,7 @@ def test_kept_solution_is_thinned_past_the_cap_and_metrics_still_hold(
         [sys.executable, "-m", "sitl", "--scenario", "maneuver", "--duration", "60", "--tlog", str(tlog),
          "--quiet"],
         check=True,
-        cwd=Path(__file__).resolve().parents[1],
+        cwd=Path(__file__).resolve().parents[2],
     )  # fmt: skip
     full = replay_log(tlog, ReplayOptions())
     # WHEN the cap is far below the log's length

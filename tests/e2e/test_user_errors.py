@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from conftest import HOST, MAV_AHRS, free_udp_port
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="shared real logs not present")
 QUIET = ("--set", "faults.db=none", "--set", "params_file=none", "--set", "selftest.enabled=false")
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ (INFO|WARNING) mav_ahrs\.")

@@ -19,7 +19,7 @@ import pytest
 try:
     import sitl  # noqa: F401
 except ImportError:  # running from a checkout without an install
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
@@ -199,7 +199,7 @@ def test_gnss_messages_as_an_autopilot_sends_them() -> None:
 
 
 def test_gnss_outage_reports_no_fix(tmp_path: Path) -> None:
-    base = (Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "copter_drag.toml").read_text()
+    base = (Path(__file__).resolve().parents[2] / "sitl" / "scenarios" / "copter_drag.toml").read_text()
     body = base.replace("[gnss]\nrate_hz = 5.0", "[gnss]\nrate_hz = 5.0\noutages = [[30.0, 40.0]]")
     assert body != base
     p = tmp_path / "outage.toml"
@@ -313,7 +313,7 @@ def test_gyro_drift_ramp_matches_ardupilot_semantics(tmp_path: Path) -> None:
         assert d[k, 0] == pytest.approx(want, abs=1e-3), t_s
     # The same scenario without the drift table (same name, so the same noise streams): the gyro
     # outputs differ by the drift alone, up to one LSB of quantisation.
-    base = (Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "gyro_drift.toml").read_text()
+    base = (Path(__file__).resolve().parents[2] / "sitl" / "scenarios" / "gyro_drift.toml").read_text()
     cut = base[: base.index("[gyro_drift]")] + base[base.index("[site]") :]
     p = tmp_path / "nodrift.toml"
     p.write_text(cut, encoding="utf-8")

@@ -204,7 +204,7 @@ def test_param_request_list_returns_every_documented_param(tmp_path: Path) -> No
     for v, p in zip(values[: len(param_table.PARAMS)], param_table.PARAMS, strict=True):
         assert v.param_type == mavlink2.MAV_PARAM_TYPE_REAL32
         assert v.param_value == pytest.approx(getattr(service.cfg.estimator, p.field), rel=1e-6)
-    doc = (Path(__file__).parents[1] / "docs" / "params.md").read_text()
+    doc = (Path(__file__).parents[2] / "docs" / "params.md").read_text()
     for p in param_table.TABLE:
         assert len(p.name) <= 16
         assert f"`{p.name}`" in doc and f"`{p.field}`" in doc

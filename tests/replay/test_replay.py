@@ -18,7 +18,7 @@ from mav_ahrs.io.logs.tlog import TlogReader
 from mav_ahrs.replay.engine import ReplayOptions, ReplayResult, replay_log
 from mav_ahrs.replay.metrics import find_row, format_table, sitl_metrics, summary_rows
 
-REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
+REAL = Path(__file__).resolve().parents[3] / "shared/data/real"
 needs_real = pytest.mark.skipif(
     not REAL.is_dir(), reason=f"real logs not present at {REAL} (shared/data/real)"
 )
@@ -162,7 +162,7 @@ def test_sitl_tlog_replays_to_the_offline_evaluation_figures(tmp_path: Path) -> 
             "--quiet",
         ],
         check=True,
-        cwd=Path(__file__).resolve().parents[1],
+        cwd=Path(__file__).resolve().parents[2],
     )
     # WHEN it is replayed, recording after every IMU sample
     r = replay_log(tlog, ReplayOptions(rate_hz=0))
@@ -219,7 +219,7 @@ def test_report_renders(tmp_path: Path) -> None:
         assert png.stat().st_size > 15_000, name  # a real picture, not an empty canvas
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f'src="{name}"' in page
-    # AND no comparison plot without --compare (tests/test_compare.py has it with peers)
+    # AND no comparison plot without --compare (tests/replay/test_compare.py has it with peers)
     assert COMPARE_PLOT not in files and not (tmp_path / COMPARE_PLOT).exists()
     assert COMPARE_PLOT not in page
     assert "XKQ[0]" in page and "<table>" in page
@@ -363,7 +363,7 @@ def test_service_stream_replayed_reproduces_its_live_outputs(tmp_path: Path, cas
     subprocess.run(
         [sys.executable, "-m", "sitl", "--scenario", "hover", "--duration", "30", "--tlog", str(tlog),
          "--jitter-ms", "2", "--drop-prob", "0.01", "--dup-prob", "0.01", "--quiet"],
-        check=True, cwd=Path(__file__).resolve().parents[1],
+        check=True, cwd=Path(__file__).resolve().parents[2],
     )  # fmt: skip
     # (and, in one case, a calibration file: gyro rest bias and a hard/soft-iron model)
     cal_file = None
@@ -447,7 +447,7 @@ def test_tlog_out_interleaves_our_estimate_with_the_original_stream(tmp_path: Pa
     subprocess.run(
         [sys.executable, "-m", "sitl", "--scenario", "static", "--duration", "20", "--tlog", str(tlog),
          "--quiet"],
-        check=True, cwd=Path(__file__).resolve().parents[1],
+        check=True, cwd=Path(__file__).resolve().parents[2],
     )  # fmt: skip
     replay_to_dir(str(tlog), str(tmp_path / "b"), Settings(plots=False, tlog_out=True, rate_hz=10))
     walls, ours = [], 0
@@ -599,7 +599,7 @@ def test_a_fix_after_the_survey_is_learned_on_the_way(tmp_path: Path) -> None:
     subprocess.run(
         [sys.executable, "-m", "sitl", "--scenario", "maneuver", "--duration", "90", "--tlog", str(tlog),
          "--quiet"],
-        check=True, cwd=Path(__file__).resolve().parents[1],
+        check=True, cwd=Path(__file__).resolve().parents[2],
     )  # fmt: skip
     att, _, site = load_truth(tmp_path / "m.truth.csv")
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -252,7 +252,7 @@ def test_highres_imu_freshness_comes_from_fields_updated_not_from_values() -> No
 # ---------------------------------------------------------------------------- unit sanity
 def test_highres_mag_1000x_too_large_is_flagged_not_emitted() -> None:
     # GIVEN an autopilot that sends HIGHRES_IMU mag in milligauss, and the spec unit configured
-    # (the default detects the unit: tests/test_ardupilot_logs.py)
+    # (the default detects the unit: tests/replay/test_ardupilot_logs.py)
     ingest = Ingest(IngestConfig(imu_message="HIGHRES_IMU", highres_mag_unit_gauss=1.0))
     out = ingest.feed(Autopilot().highres(1000, HR_ALL_IMU | HR_MAG, mag=(200.0, 0.0, 450.0)))
     # THEN the IMU sample still goes through, the mag is counted as a unit error
