@@ -92,8 +92,8 @@ os._exit(3)  # the service came back without saying "service up"
 
 
 def child_env(no_pyc: bool, state_dir: str) -> dict[str, str]:
-    """The environment of a measured process: its own state directory (the fault log), no kernels choice."""
-    env = {k: v for k, v in os.environ.items() if k not in ("STATE_DIRECTORY", "MAV_AHRS_KERNELS")}
+    """The environment of a measured process: its own state directory (the fault log)."""
+    env = {k: v for k, v in os.environ.items() if k != "STATE_DIRECTORY"}
     env["XDG_STATE_HOME"] = state_dir
     if no_pyc:
         env["PYTHONDONTWRITEBYTECODE"] = "1"

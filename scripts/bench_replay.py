@@ -63,12 +63,12 @@ def phase_reader(path: str) -> dict[str, float]:
     return {"s": time.perf_counter() - t0, "items": n, "imu": imu, "rss_mb": _rss_mb()}
 
 
-def phase_replay(path: str) -> dict[str, float]:
+def phase_replay(path: str, kernels: str = "numpy") -> dict[str, float]:
     from mav_ahrs.replay.engine import ReplayOptions, replay_log
     from mav_ahrs.replay.metrics import summary_rows
 
     t0 = time.perf_counter()
-    r = replay_log(path, ReplayOptions())
+    r = replay_log(path, ReplayOptions(kernels=kernels))
     rows = summary_rows(r, 0.02)
     return {
         "s": time.perf_counter() - t0,
@@ -82,19 +82,23 @@ def phase_replay(path: str) -> dict[str, float]:
     }
 
 
-PHASES = {"decode": phase_decode, "reader": phase_reader, "replay": phase_replay, "replay-fast": phase_replay}
+def phase_replay_fast(path: str) -> dict[str, float]:
+    """The replay with the compiled filter kernels (numba; mav_ahrs/core/kernels.py), as `replay --fast`."""
+    return phase_replay(path, "numba")
+
+
+PHASES = {
+    "decode": phase_decode, "reader": phase_reader, "replay": phase_replay, "replay-fast": phase_replay_fast,
+}
 
 
 def run_phase(name: str, path: Path) -> dict[str, float]:
-    # replay-fast: the compiled filter kernels (numba; mav_ahrs/core/kernels.py), as `replay --fast`.
-    env = {**os.environ, "MAV_AHRS_KERNELS": "numba" if name == "replay-fast" else "numpy"}
     out = subprocess.run(
         [sys.executable, __file__, "--phase", name, str(path)],
         check=True,
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env=env,
     ).stdout
     result: dict[str, float] = json.loads(out.strip().splitlines()[-1])
     return result

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mav_ahrs import Estimator
 from mav_ahrs.core import kernels
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +33,7 @@ def test_compiled_kernels_equal_the_numpy_reference(m: int) -> None:
     compiled = kernels.compiled()
     if compiled is None:
         pytest.skip("numba is not installed (pip install mav-ahrs[fast])")
-    ref = kernels.reference()
+    ref = (kernels.NUMPY.innovation, kernels.NUMPY.joseph, kernels.NUMPY.reset_attitude)
     rng = np.random.default_rng(m)
     for _ in range(50):
         p, h, r, r_gate, residual, mask = _problem(rng, m)
@@ -66,57 +65,60 @@ def test_joseph_reference_is_the_textbook_joseph_form() -> None:
     k = p @ h.T @ np.linalg.inv(s) * mask[:, None]
     i_kh = np.eye(18) - k @ h
     expected = i_kh @ p @ i_kh.T + k @ np.diag(r) @ k.T
-    dx = kernels.joseph(p, h, s, r, residual, mask)  # whichever backend this process uses
+    dx = kernels.NUMPY.joseph(p, h, s, r, residual, mask)
     np.testing.assert_allclose(p, expected, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(dx, k @ residual, rtol=1e-10, atol=1e-14)
 
 
 def test_bad_backend_name_is_a_clear_error() -> None:
-    out = subprocess.run(
-        [sys.executable, "-c", "from mav_ahrs.core import kernels; kernels.load()"],
-        env={**os.environ, "MAV_AHRS_KERNELS": "fortran"},
-        capture_output=True, text=True, cwd=ROOT,
+    with pytest.raises(ValueError, match="kernels 'fortran': expected numba or numpy"):
+        Estimator(kernels="fortran")
+
+
+def test_the_backend_is_the_constructor_argument_not_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    # GIVEN the variable that once chose the backend
+    monkeypatch.setenv("MAV_AHRS_KERNELS", "numba")
+    # WHEN an estimator is made without a choice, and one with "numpy"
+    # THEN both run the numpy reference
+    assert Estimator()._kernels is kernels.NUMPY
+    assert Estimator(kernels="numpy")._kernels is kernels.NUMPY
+    if kernels.compiled() is not None:
+        assert Estimator(kernels="numba")._kernels.name == "numba"
+
+
+def _scores(backend: str) -> dict[str, object]:
+    from mav_ahrs.evaluation import SCENARIO_PARAMS, gnss_samples, params_for_site
+    from mav_ahrs.pipeline.batch import run_batch
+    from sitl import simulate
+    from sitl.mavlink_out import heartbeat_type
+
+    run = simulate("maneuver", seed=1)
+    params = params_for_site(run, **SCENARIO_PARAMS.get("maneuver", {}))
+    est = Estimator(params, kernels=backend)
+    est.set_vehicle_type(heartbeat_type(run))
+    r = run_batch(
+        params, run.imu.t_s, run.imu.gyro_rad_s, run.imu.accel_m_s2, run.mag.t_s, run.mag.field_gauss,
+        run.baro.t_s, run.baro.pressure_pa, estimator=est, gnss=gnss_samples(run),
     )  # fmt: skip
-    assert out.returncode != 0 and "MAV_AHRS_KERNELS='fortran': expected numba or numpy" in out.stderr
-
-
-_RUN = """
-import json, sys
-from mav_ahrs.core import kernels
-from mav_ahrs.evaluation import evaluate
-m, _, result = evaluate("maneuver", seed=1)
-print(json.dumps({"backend": kernels.load(), "rp": m.roll_pitch_rmse_deg, "hdg": m.heading_rmse_deg,
-                  "alt": m.altitude_rmse_m, "q_end": list(result.quat_wxyz[-1])}))
-"""
+    return {"q_end": list(r.quat_wxyz[-1]), "alt_end": float(r.altitude_amsl_m[-1])}
 
 
 def test_the_estimator_scores_the_same_on_both_backends() -> None:
     if kernels.compiled() is None:
         pytest.skip("numba is not installed (pip install mav-ahrs[fast])")
-    runs = {}
-    for backend in ("numpy", "numba"):
-        out = subprocess.run(
-            [sys.executable, "-c", _RUN], env={**os.environ, "MAV_AHRS_KERNELS": backend},
-            capture_output=True, text=True, cwd=ROOT, check=True,
-        )  # fmt: skip
-        runs[backend] = json.loads(out.stdout.strip().splitlines()[-1])
-        assert runs[backend]["backend"] == backend
-    a, b = runs["numpy"], runs["numba"]
-    print(f"\nnumpy: {a}\nnumba: {b}")
-    # Round-off only (summation order): the same figures, the same attitude at the end.
-    for key in ("rp", "hdg", "alt"):
-        assert b[key] == pytest.approx(a[key], rel=1e-6)
+    a, b = _scores("numpy"), _scores("numba")
+    # Round-off only (summation order): the same attitude and height at the end.
     np.testing.assert_allclose(b["q_end"], a["q_end"], atol=1e-9)
+    assert b["alt_end"] == pytest.approx(a["alt_end"], abs=1e-6)
 
 
 def test_the_default_backend_is_numpy_and_numba_is_not_even_imported() -> None:
     # The live service's memory budget: numba (LLVM) would add ~160 MB to every process.
     code = (
-        "import sys; from mav_ahrs import Estimator; from mav_ahrs.core import kernels; "
-        "Estimator(); print(kernels.load(), 'numba' in sys.modules)"
+        "import sys; from mav_ahrs import Estimator; "
+        "print(Estimator()._kernels.name, 'numba' in sys.modules)"
     )
-    env = {k: v for k, v in os.environ.items() if k != "MAV_AHRS_KERNELS"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.stdout.split() == ["numpy", "False"], out.stderr
 
 
@@ -132,8 +134,7 @@ def test_replay_fast_on_a_short_log_keeps_numpy_and_never_imports_numba() -> Non
         f"r = replay_log(Path({str(REAL_ULG)!r}), ReplayOptions(kernels='auto', background=False)); "
         "print([n for n in r.notes if n.startswith('kernels:')], kernels.load(), 'numba' in sys.modules)"
     )
-    env = {k: v for k, v in os.environ.items() if k != "MAV_AHRS_KERNELS"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     # THEN the numpy kernels ran, the note says why, and numba (0.5 s, 120 MB) was never loaded
     line = out.stdout.strip().splitlines()[-1]
     assert "too few for the compiled kernels" in line, out.stdout + out.stderr

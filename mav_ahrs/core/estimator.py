@@ -19,7 +19,7 @@ import numpy as np
 
 from mav_ahrs.core import baro as baro_model
 from mav_ahrs.core import earth as earth_model
-from mav_ahrs.core import kernels
+from mav_ahrs.core import kernels as kernel_backends
 from mav_ahrs.core import mag_learner as mag_fit
 from mav_ahrs.core.aid_sources import baro_height, drag, gnss, gravity, horizontal_constraint, mag_heading
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
@@ -236,14 +236,16 @@ class EstimatorState:
 class Estimator:
     """Error-state Kalman AHRS. See the module docstring and README "Public API"."""
 
-    def __init__(self, params: EstimatorParams | None = None) -> None:
+    def __init__(self, params: EstimatorParams | None = None, kernels: str = "numpy") -> None:
+        """``kernels``: the update's backend, "numpy" (the reference) or "numba" (compiled now; the
+        ``fast`` extra), see mav_ahrs.core.kernels."""
         self.params = params if params is not None else EstimatorParams()
         self._configured_params = self.params  # a learned site (in the state) goes on top of these
         self.coeffs = Coefficients.from_params(self.params)
         self._vehicle_model_detected = "other"
         self._armed: bool | None = None
         self._s = self._fresh_state()
-        kernels.load()  # compile (or load the cached kernels) now, not at the first filter step
+        self._kernels = kernel_backends.backend(kernels)  # compiled now, not at the first filter step
 
     # ------------------------------------------------------------------ state handling
     def _fresh_state(self) -> EstimatorState:
@@ -661,8 +663,8 @@ class Estimator:
             self._fuse_unconditionally(obs)
 
     def _fuse_unconditionally(self, obs: Observation) -> None:
-        s, _, _ = gate(obs, self._s.filt.covariance, 1.0)
-        dx = joseph_update(self._s.filt.covariance, obs, s)
+        s, _, _ = gate(obs, self._s.filt.covariance, 1.0, kernels=self._kernels)
+        dx = joseph_update(self._s.filt.covariance, obs, s, kernels=self._kernels)
         self._inject(dx)
 
     # ------------------------------------------------------------------ propagation
@@ -938,8 +940,8 @@ class Estimator:
             h = np.zeros((3, ERROR_STATE_SIZE))
             h[:, MAG_BIAS] = vecs.T
             obs = Observation(residual=vecs.T @ diff, jacobian=h, noise_variance=np.maximum(w, 1e-10))
-            sm, _, _ = gate(obs, cov, 1.0)
-            self._inject(joseph_update(cov, obs, sm))
+            sm, _, _ = gate(obs, cov, 1.0, kernels=self._kernels)
+            self._inject(joseph_update(cov, obs, sm, kernels=self._kernels))
             learner.heading_noise_var = excess / horizontal**2
             s.sigma_cache = None
             s.counters["mag_learner_fused"] += 1
@@ -1055,12 +1057,12 @@ class Estimator:
             s.gnss.position_var(fix),
             fuse_position=True,
         )
-        sm, _, ratio = gate(obs, s.filt.covariance, s.gnss.gate_sigma)
+        sm, _, ratio = gate(obs, s.filt.covariance, s.gnss.gate_sigma, kernels=self._kernels)
         record(status, obs, sm, ratio)
         if ratio > 1.0 and self.gnss_in_use():
             reject(status, "innovation gate")
             return
-        self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_NO_MAG_BIAS))
+        self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_NO_MAG_BIAS, kernels=self._kernels))
         accept(status, t)
 
     def _horizontal_constraint(self, t: float, drag_on: bool = False) -> None:
@@ -1087,9 +1089,9 @@ class Estimator:
             (100.0 * p.horizontal_velocity_sigma_m_s) ** 2 if drag_on else p.horizontal_velocity_sigma_m_s**2,
             p.horizontal_position_sigma_m**2,
         )
-        sm, _, ratio = gate(obs, s.filt.covariance, 1.0)
+        sm, _, ratio = gate(obs, s.filt.covariance, 1.0, kernels=self._kernels)
         record(status, obs, sm, ratio)
-        self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_HORIZONTAL))
+        self._inject(joseph_update(s.filt.covariance, obs, sm, _MASK_HORIZONTAL, kernels=self._kernels))
         accept(status, t)
 
     def _gate_and_fuse(
@@ -1100,7 +1102,7 @@ class Estimator:
         t: float,
         mask: FloatArray | None = None,
     ) -> bool:
-        sm, _, ratio = gate(obs, self._s.filt.covariance, gate_rec.gate_for(t))
+        sm, _, ratio = gate(obs, self._s.filt.covariance, gate_rec.gate_for(t), kernels=self._kernels)
         record(status, obs, sm, ratio)
         passed = ratio <= 1.0
         gate_rec.after_gate(passed, t)
@@ -1112,7 +1114,7 @@ class Estimator:
         noise = obs.gate_noise_variance if obs.gate_noise_variance is not None else obs.noise_variance
         limit = _AGREE_SIGMA.get(status.name, 3.0) * np.sqrt(noise)
         self._s.agreeing[status.name] = bool(np.all(np.abs(obs.residual) < limit))
-        self._inject(joseph_update(self._s.filt.covariance, obs, sm, mask))
+        self._inject(joseph_update(self._s.filt.covariance, obs, sm, mask, kernels=self._kernels))
         accept(status, t)
         return True
 
@@ -1140,7 +1142,7 @@ class Estimator:
         x.mag_bias_gauss = _add(x.mag_bias_gauss, dx[MAG_BIAS])
         # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).
         if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
-            kernels.reset_attitude(s.filt.covariance, ATT.start, phi)
+            self._kernels.reset_attitude(s.filt.covariance, ATT.start, *phi)
 
     def _inflate_attitude(self, tilt_sigma_rad: float, yaw_sigma_rad: float) -> None:
         """Add independent attitude uncertainty (a gap, a reboot): honest sigma until the aids return."""

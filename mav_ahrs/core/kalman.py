@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mav_ahrs.core import kernels
+from mav_ahrs.core.kernels import Kernels
 from mav_ahrs.core.rotation import FloatArray
 from mav_ahrs.core.state import ERROR_STATE_SIZE
 
@@ -55,7 +55,9 @@ class Observation:
     """Per-sample noise for the gate when R is inflated for time-correlated errors (None: R)."""
 
 
-def gate(obs: Observation, covariance: FloatArray, gate_sigma: float) -> tuple[FloatArray, FloatArray, float]:
+def gate(
+    obs: Observation, covariance: FloatArray, gate_sigma: float, *, kernels: Kernels
+) -> tuple[FloatArray, FloatArray, float]:
     """Innovation covariance S (for the update), per-component test ratios and their max.
 
     The ratios use the per-sample noise: inflating R for correlated errors must not widen the gate.
@@ -95,6 +97,8 @@ def joseph_update(
     obs: Observation,
     s: FloatArray,
     gain_mask: FloatArray | None = None,
+    *,
+    kernels: Kernels,
 ) -> FloatArray:
     """Kalman update of ``covariance`` in place (Joseph form); returns the error-state estimate dx.
 

@@ -5,25 +5,25 @@ of its dozen operations costs a microsecond or two of call overhead, more than t
 compiled loop does the whole update in a few. Both implementations compute the same thing (tested
 against each other to 1e-12, and the estimator end to end), and the numpy one is the reference.
 
-The default is numpy. ``MAV_AHRS_KERNELS=numba`` (``pip install mav-ahrs[fast]``) makes a process use
-the compiled kernels; a replay passes its own choice to :func:`select` (``mav-ahrs replay --fast``
-takes numba only for a log long enough to pay back its load time). They are not for the live
+The default is numpy. An :class:`~mav_ahrs.Estimator` is given its backend when it is made
+(``Estimator(params, kernels="numba")``, ``pip install mav-ahrs[fast]``): the compiling, or loading the
+machine code cached beside this file, happens then, before any sample. A replay records its choice
+with :func:`select` (``mav-ahrs replay --fast`` takes numba only for a log long enough to pay back its
+load time) and passes :func:`load`'s answer to the estimator it makes. They are not for the live
 service, because numba costs about 160 MB of memory per process (LLVM) and the live service needs
-0.5 % of a core anyway. The choice is made once per process, at the first :func:`load` (an
-:class:`~mav_ahrs.Estimator` calls it when it is made, so that compiling, or loading the machine code
-cached beside this file, happens before any sample). Live and replay outputs are equal to the bit
-when both run on the same backend; across backends they differ by round-off (summation order).
+0.5 % of a core anyway. Live and replay outputs are equal to the bit when both run on the same
+backend; across backends they differ by round-off (summation order).
 
-* :func:`innovation`: S = H P H^T + R, and the test ratios r^2 / (gate^2 (H P H^T + R_gate)).
-* :func:`joseph`: K = P H^T S^-1 (rows masked), P <- (I - K H) P (I - K H)^T + K R K^T, returns K r.
+* ``innovation``: S = H P H^T + R, and the test ratios r^2 / (gate^2 (H P H^T + R_gate)).
+* ``joseph``: K = P H^T S^-1 (rows masked), P <- (I - K H) P (I - K H)^T + K R K^T, returns K r.
   Multiplied out as P - K (P H^T)^T - (P H^T) K^T + K S K^T: the same for any gain, masked too.
-* :func:`reset_attitude`: P <- G P G^T on the attitude rows and columns, G = I + [phi/2 x].
+* ``reset_attitude``: P <- G P G^T on the attitude rows and columns, G = I + [phi/2 x].
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -166,37 +166,49 @@ def _reset_attitude_loops(p: Any, att: int, phi0: float, phi1: float, phi2: floa
             p[i, att + a] = cols[i, a]
 
 
-Kernels = tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]
-_KERNELS: Kernels | None = None
-_BACKEND: str | None = None
+Compiled = tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]
+BACKENDS = ("numba", "numpy")
+
+
+@dataclass(frozen=True, slots=True)
+class Kernels:
+    """One backend's three kernels (see the module docstring), called as ``kernels.joseph(...)``."""
+
+    name: str
+    innovation: Callable[..., tuple[FloatArray, FloatArray]]
+    joseph: Callable[..., FloatArray]
+    reset_attitude: Callable[..., None]
+
+
+NUMPY = Kernels("numpy", _innovation_np, _joseph_np, _reset_attitude_np)
+
+
+def backend(name: str) -> Kernels:
+    """The kernels of ``name`` ("numpy" or "numba", compiled now). ImportError if numba is asked for and
+    not installed."""
+    if name not in BACKENDS:
+        raise ValueError(f"kernels {name!r}: expected numba or numpy")
+    if name == "numpy":
+        return NUMPY
+    k = compiled()
+    if k is None:
+        raise ImportError('the numba kernels need numba: pip install "mav-ahrs[fast]"')
+    return Kernels("numba", *k)
+
+
+_REPLAY_CHOICE: list[str] = []
+
+
+def select(name: str) -> str:
+    """Record a replay's choice of backend (checked and compiled now) for :func:`load` to answer."""
+    backend(name)
+    _REPLAY_CHOICE[:] = [name]
+    return name
 
 
 def load() -> str:
-    """Choose the backend (once per process) and compile; returns ``"numba"`` or ``"numpy"``."""
-    global _KERNELS, _BACKEND
-    if _BACKEND is not None:
-        return _BACKEND
-    choice = os.environ.get("MAV_AHRS_KERNELS", "numpy")
-    if choice not in ("numba", "numpy"):
-        raise ValueError(f"MAV_AHRS_KERNELS={choice!r}: expected numba or numpy")
-    _KERNELS = compiled() if choice == "numba" else None
-    if choice == "numba" and _KERNELS is None:
-        raise ImportError("MAV_AHRS_KERNELS=numba needs numba: pip install mav-ahrs[fast]")
-    _BACKEND = choice
-    return _BACKEND
-
-
-def select(backend: str) -> str:
-    """Use ``backend`` ("numpy" or "numba") from now on in this process, whatever :func:`load` chose:
-    a replay passes its choice explicitly. ImportError if numba is asked for and not installed."""
-    global _KERNELS, _BACKEND
-    if backend not in ("numba", "numpy"):
-        raise ValueError(f"kernels {backend!r}: expected numba or numpy")
-    chosen = compiled() if backend == "numba" else None
-    if backend == "numba" and chosen is None:
-        raise ImportError('the numba kernels need numba: pip install "mav-ahrs[fast]"')
-    _KERNELS, _BACKEND = chosen, backend
-    return backend
+    """The backend :func:`select` last recorded in this process, else "numpy"."""
+    return _REPLAY_CHOICE[0] if _REPLAY_CHOICE else "numpy"
 
 
 def numba_installed() -> bool:
@@ -206,12 +218,12 @@ def numba_installed() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
-_COMPILED: list[Kernels | None] = []
+_COMPILED: list[Compiled | None] = []
 
 
-def compiled() -> Kernels | None:
+def compiled() -> Compiled | None:
     """The compiled kernels (compiled or loaded from the cache on the first call), None without numba.
-    Whether this process's filter uses them is :func:`load`'s choice."""
+    An estimator uses them when it is made with ``kernels="numba"``."""
     if not _COMPILED:
         try:
             import numba  # type: ignore[import-untyped, unused-ignore]
@@ -227,7 +239,7 @@ def compiled() -> Kernels | None:
     return _COMPILED[0]
 
 
-def _warm(k: Kernels) -> None:
+def _warm(k: Compiled) -> None:
     """Compile now, for the array types the filter passes (one and three measurement rows)."""
     for m in (1, 3):
         p = np.eye(18)
@@ -237,44 +249,3 @@ def _warm(k: Kernels) -> None:
         s, _ = k[0](p, h, r, r, r, 1.0)
         k[1](p, h, s, r, r, np.ones(18))
     k[2](np.eye(18), 6, 0.0, 0.0, 0.0)
-
-
-# ---------------------------------------------------------------------------- the API
-def innovation(
-    p: FloatArray, h: FloatArray, r: FloatArray, r_gate: FloatArray, residual: FloatArray, gate_sigma: float
-) -> tuple[FloatArray, FloatArray]:
-    """(S, test ratios) of one observation; ``p`` is not changed."""
-    if _BACKEND is None:
-        load()
-    if _KERNELS is None:
-        return _innovation_np(p, h, r, r_gate, residual, gate_sigma)
-    s, ratios = _KERNELS[0](p, h, r, r_gate, residual, gate_sigma)
-    return s, ratios
-
-
-def joseph(
-    p: FloatArray, h: FloatArray, s: FloatArray, r: FloatArray, residual: FloatArray, mask: FloatArray
-) -> FloatArray:
-    """Update ``p`` in place; return dx. ``mask`` (0/1 per state) zeroes the gain rows it excludes."""
-    if _BACKEND is None:
-        load()
-    if _KERNELS is None:
-        return _joseph_np(p, h, s, r, residual, mask)
-    dx: FloatArray = _KERNELS[1](p, h, s, r, residual, mask)
-    return dx
-
-
-def reset_attitude(p: FloatArray, att: int, phi: tuple[float, float, float]) -> None:
-    """P <- G P G^T on the attitude block starting at row ``att``, G = I + [phi/2 x], in place."""
-    if _BACKEND is None:
-        load()
-    if _KERNELS is None:
-        _reset_attitude_np(p, att, *phi)
-    else:
-        _KERNELS[2](p, att, *phi)
-
-
-def reference() -> Kernels:
-    """The numpy implementations (for tests comparing the two)."""
-    return _innovation_np, _joseph_np, _reset_attitude_np
-

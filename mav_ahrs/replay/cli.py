@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fast", action="store_true",
         help="compiled filter kernels (numba, pip install mav-ahrs[fast]) on logs long enough to pay back "
-        "their load time (MAV_AHRS_KERNELS=numba without --fast: always)",
+        "their load time",
     )  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="replay N logs at once on local processes")
     p.add_argument(

@@ -705,7 +705,7 @@ class _Pass:
             from mav_ahrs.replay.compare import Peers
 
             self.peers = Peers(opts.compare, setup.median_imu_dt_s, opts.rate_hz)
-        self.est = Estimator(params)
+        self.est = Estimator(params, kernels=kernels.load())  # the backend select() recorded
         self.pipe = SamplePipeline(
             self.est, cal,
             taps=self._peer_taps(),
