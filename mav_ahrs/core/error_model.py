@@ -98,14 +98,7 @@ def error_dynamics(
     f[v + 1, v + 2] = wx
     f[v + 2, v] = wy - vn * inv_rm
     f[v + 2, v + 1] = -wx - ve * inv_rn
-    # -[f^n x].
-    fn, fe, fd = specific_force_ned
-    f[v, a + 1] = fd
-    f[v, a + 2] = -fe
-    f[v + 1, a] = -fd
-    f[v + 1, a + 2] = fn
-    f[v + 2, a] = fe
-    f[v + 2, a + 1] = -fn
+    _specific_force_block(f, specific_force_ned)
 
     # Attitude: -(dw_ie/dr + dw_en/dr), -dw_en/dv, -[w_in x].
     f[a, p] = -ie_n0
@@ -124,14 +117,30 @@ def error_dynamics(
     f[a + 2, a] = iy
     f[a + 2, a + 1] = -ix
 
-    # -C_b^n into the velocity (accel bias) and attitude (gyro bias) rows.
+    _bias_blocks(f, x, coeffs)
+    return f
+
+
+def _specific_force_block(f: FloatArray, specific_force_ned: Vec3) -> None:
+    """-[f^n x] into the velocity rows' attitude columns."""
+    v, a = VEL.start, ATT.start
+    fn, fe, fd = specific_force_ned
+    f[v, a + 1] = fd
+    f[v, a + 2] = -fe
+    f[v + 1, a] = -fd
+    f[v + 1, a + 2] = fn
+    f[v + 2, a] = fe
+    f[v + 2, a + 1] = -fn
+
+
+def _bias_blocks(f: FloatArray, x: NominalState, coeffs: Coefficients) -> None:
+    """-C_b^n into the velocity (accel bias) and attitude (gyro bias) rows; the biases' own decay."""
     c_bn = quat_to_dcm(x.quat_wxyz)
     f[VEL, ACCEL_BIAS] = -c_bn
     f[ATT, GYRO_BIAS] = -c_bn
     idx = _BIAS_DIAG
     f[GYRO_BIAS.start + idx, GYRO_BIAS.start + idx] = -np.asarray(coeffs.gyro_bias_inv_tau)
     f[ACCEL_BIAS.start + idx, ACCEL_BIAS.start + idx] = -np.asarray(coeffs.accel_bias_inv_tau)
-    return f
 
 
 def transition_matrix(f: FloatArray, dt_s: float, coeffs: Coefficients) -> FloatArray:

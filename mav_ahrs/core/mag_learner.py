@@ -229,7 +229,6 @@ def fit(
     u = np.asarray(raw_gauss, dtype=float)
     d = np.asarray(down_body, dtype=float)
     n = len(u)
-    reasons: list[str] = []
     if n < max(c.min_samples, 12):
         return MagFit(
             np.zeros(3), np.eye(3), math.nan, math.nan, np.eye(3), math.nan, 0, n, False,
@@ -246,28 +245,7 @@ def fit(
     F = float(F0) if F0 is not None else float(np.mean(np.linalg.norm(m0, axis=1)))
     V0 = F * math.sin(inclination_prior_rad) if inclination_prior_rad is not None else None
     V = V0 if V0 is not None else float(np.mean(np.sum(m0 * d, axis=1)))
-    # Prior rows: (index, mean, sigma).
-    priors: list[tuple[int, float, float]] = [(i, 0.0, c.hard_iron_prior_sigma_gauss) for i in range(3)]
-    # Only the horizontal block of S (xx, yy, xy) is observable from yaw turns; the rows that
-    # mix in body z need tumbling, and in flight they would absorb motor-current effects instead.
-    s_sigma = c.soft_iron_sigma if c.soft_iron else 1e-6
-    priors += [
-        (3 + k, 0.0, s_sigma if (c.soft_iron_vertical or _SYM[k] in ((0, 0), (1, 1), (0, 1))) else 1e-6)
-        for k in range(6)
-    ]
-    if F0 is not None:
-        priors.append((9, float(F0), c.field_prior_sigma * float(F0)))
-    else:  # the scale then rests on S's prior (a weak prior on F keeps the normal matrix regular)
-        priors.append((9, F, 0.5 * F))
-    if V0 is not None and inclination_prior_rad is not None:
-        # V = F sin(incl): the inclination's sigma, plus the field strength's, along V.
-        sig_v = math.hypot(
-            F * math.cos(inclination_prior_rad) * math.radians(c.inclination_prior_sigma_deg),
-            c.field_prior_sigma * F * math.sin(inclination_prior_rad),
-        )
-        priors.append((10, V0, sig_v))
-    else:
-        priors.append((10, V, 0.5 * max(abs(V), F)))
+    priors = _priors(c, F0, F, V0, V, inclination_prior_rad)
     idx = np.array([p[0] for p in priors], dtype=np.intp)
     mean = np.array([p[1] for p in priors])
     w_prior = 1.0 / np.array([p[2] for p in priors])
@@ -302,6 +280,52 @@ def fit(
     sectors = (
         heading_coverage(heading_rad) if heading_rad is not None else heading_sectors((u - b) @ S.T, d)
     )
+    reasons = _refusals(c, n_used, sectors, rms, cov_b, S, F)
+    return MagFit(
+        b.copy(), S, F, V, cov_b, rms, sectors, n_used, not reasons, tuple(reasons),
+        soft_iron_sigma=s_sigma_fit, n_outliers=n - n_used,
+    )  # fmt: skip
+
+
+def _priors(
+    c: MagFitConfig,
+    F0: float | None,
+    F: float,
+    V0: float | None,
+    V: float,
+    inclination_prior_rad: float | None,
+) -> list[tuple[int, float, float]]:
+    """The prior rows of the fit: (index, mean, sigma) for b (0-2), s (3-8), F (9) and V (10)."""
+    # Prior rows: (index, mean, sigma).
+    priors: list[tuple[int, float, float]] = [(i, 0.0, c.hard_iron_prior_sigma_gauss) for i in range(3)]
+    # Only the horizontal block of S (xx, yy, xy) is observable from yaw turns; the rows that
+    # mix in body z need tumbling, and in flight they would absorb motor-current effects instead.
+    s_sigma = c.soft_iron_sigma if c.soft_iron else 1e-6
+    priors += [
+        (3 + k, 0.0, s_sigma if (c.soft_iron_vertical or _SYM[k] in ((0, 0), (1, 1), (0, 1))) else 1e-6)
+        for k in range(6)
+    ]
+    if F0 is not None:
+        priors.append((9, float(F0), c.field_prior_sigma * float(F0)))
+    else:  # the scale then rests on S's prior (a weak prior on F keeps the normal matrix regular)
+        priors.append((9, F, 0.5 * F))
+    if V0 is not None and inclination_prior_rad is not None:
+        # V = F sin(incl): the inclination's sigma, plus the field strength's, along V.
+        sig_v = math.hypot(
+            F * math.cos(inclination_prior_rad) * math.radians(c.inclination_prior_sigma_deg),
+            c.field_prior_sigma * F * math.sin(inclination_prior_rad),
+        )
+        priors.append((10, V0, sig_v))
+    else:
+        priors.append((10, V, 0.5 * max(abs(V), F)))
+    return priors
+
+
+def _refusals(
+    c: MagFitConfig, n_used: int, sectors: int, rms: float, cov_b: FloatArray, S: FloatArray, F: float
+) -> list[str]:
+    """Why a fit is refused (empty: accepted)."""
+    reasons: list[str] = []
     if n_used < c.min_samples:
         reasons.append(f"too few samples: {n_used} < {c.min_samples}")
     if sectors < c.min_heading_sectors:
@@ -317,10 +341,7 @@ def fit(
     ev = np.linalg.eigvalsh(S)
     if ev.min() < 1.0 / 1.5 or ev.max() > 1.5 or not (F > 0):
         reasons.append(f"soft-iron scale {ev.min():.3f}..{ev.max():.3f} outside [0.667, 1.5]")
-    return MagFit(
-        b.copy(), S, F, V, cov_b, rms, sectors, n_used, not reasons, tuple(reasons),
-        soft_iron_sigma=s_sigma_fit, n_outliers=n - n_used,
-    )  # fmt: skip
+    return reasons
 
 
 class MagLearner:
@@ -371,6 +392,12 @@ class MagLearner:
         self._heading[self._next] = heading_rad
         self._next = (self._next + 1) % self.capacity
         self._n = min(self._n + 1, self.capacity)
+
+    def renewed(self) -> MagLearner:
+        """A learner of the same configuration and schedule, with no samples and no fit."""
+        return MagLearner(
+            self.config, self.sample_interval_s, self.capacity * self.sample_interval_s, self.fit_interval_s
+        )
 
     def clear(self) -> None:
         """Forget the samples (not the fit in use): the offset they carry no longer holds."""

@@ -24,6 +24,63 @@ MAG_UNIT_TO_GAUSS: dict[str, float] = {
 Vec3 = tuple[float, float, float]
 
 
+# Parameters that must be > 0.
+_POSITIVE = (
+    "gyro_noise_rad_s_sqrt_hz",
+    "accel_noise_m_s2_sqrt_hz",
+    "gyro_bias_tau_s",
+    "gyro_bias_sigma_rad_s",
+    "accel_bias_tau_s",
+    "accel_bias_sigma_m_s2",
+    "gyro_bias_initial_sigma_rad_s",
+    "accel_bias_initial_sigma_m_s2",
+    "filter_rate_hz",
+    "alignment_duration_s",
+    "attitude_valid_confirm_s",
+    "alignment_timeout_s",
+    "alignment_gyro_std_max_rad_s",
+    "alignment_accel_std_max_m_s2",
+    "gravity_noise_m_s2",
+    "drag_noise_m_s2",
+    "drag_gate_sigma",
+    "gravity_norm_tolerance_m_s2",
+    "gravity_gate_sigma",
+    "gravity_recovery_s",
+    "mag_heading_noise_rad",
+    "mag_gate_sigma",
+    "mag_norm_tolerance",
+    "mag_inclination_tolerance_deg",
+    "mag_bias_initial_sigma_gauss",
+    "mag_reference_learn_s",
+    "mag_reference_new_s",
+    "mag_reference_first_s",
+    "mag_bias_noise_gauss_sqrt_s",
+    "mag_learner_max_sigma_gauss",
+    "mag_learner_max_rms_gauss",
+    "mag_learner_field_prior_fraction",
+    "mag_hard_iron_suspect_fraction",
+    "baro_noise_m",
+    "baro_gate_sigma",
+    "baro_timeout_s",
+    "horizontal_velocity_sigma_m_s",
+    "horizontal_constraint_rate_hz",
+    "horizontal_position_sigma_m",
+    "gnss_velocity_noise_m_s",
+    "gnss_position_noise_m",
+    "gnss_gate_sigma",
+    "gnss_max_horizontal_accuracy_m",
+    "gnss_max_speed_accuracy_m_s",
+    "gnss_timeout_s",
+    "imu_max_dt_s",
+    "gyro_range_rad_s",
+    "accel_range_m_s2",
+    "attitude_valid_sigma_rad",
+    "heading_valid_sigma_rad",
+    "heading_valid_confirm_s",
+    "heading_gyro_only_max_s",
+)
+
+
 @dataclass(frozen=True)
 class EstimatorParams:
     """Tunables of the estimator. All are SI unless the name says otherwise."""
@@ -269,6 +326,11 @@ class EstimatorParams:
     and the sigma does not see a disturbance that made the compass rejected)."""
 
     def __post_init__(self) -> None:
+        self._check_types()
+        _require_positive(self, list(_POSITIVE))
+        self._check_ranges()
+
+    def _check_types(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name.startswith("enable_"):
@@ -291,63 +353,8 @@ class EstimatorParams:
                     continue
                 if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
                     raise ValueError(f"{f.name}: {value!r} is not a finite number")
-        _require_positive(
-            self,
-            [
-                "gyro_noise_rad_s_sqrt_hz",
-                "accel_noise_m_s2_sqrt_hz",
-                "gyro_bias_tau_s",
-                "gyro_bias_sigma_rad_s",
-                "accel_bias_tau_s",
-                "accel_bias_sigma_m_s2",
-                "gyro_bias_initial_sigma_rad_s",
-                "accel_bias_initial_sigma_m_s2",
-                "filter_rate_hz",
-                "alignment_duration_s",
-                "attitude_valid_confirm_s",
-                "alignment_timeout_s",
-                "alignment_gyro_std_max_rad_s",
-                "alignment_accel_std_max_m_s2",
-                "gravity_noise_m_s2",
-                "drag_noise_m_s2",
-                "drag_gate_sigma",
-                "gravity_norm_tolerance_m_s2",
-                "gravity_gate_sigma",
-                "gravity_recovery_s",
-                "mag_heading_noise_rad",
-                "mag_gate_sigma",
-                "mag_norm_tolerance",
-                "mag_inclination_tolerance_deg",
-                "mag_bias_initial_sigma_gauss",
-                "mag_reference_learn_s",
-                "mag_reference_new_s",
-                "mag_reference_first_s",
-                "mag_bias_noise_gauss_sqrt_s",
-                "mag_learner_max_sigma_gauss",
-                "mag_learner_max_rms_gauss",
-                "mag_learner_field_prior_fraction",
-                "mag_hard_iron_suspect_fraction",
-                "baro_noise_m",
-                "baro_gate_sigma",
-                "baro_timeout_s",
-                "horizontal_velocity_sigma_m_s",
-                "horizontal_constraint_rate_hz",
-                "horizontal_position_sigma_m",
-                "gnss_velocity_noise_m_s",
-                "gnss_position_noise_m",
-                "gnss_gate_sigma",
-                "gnss_max_horizontal_accuracy_m",
-                "gnss_max_speed_accuracy_m_s",
-                "gnss_timeout_s",
-                "imu_max_dt_s",
-                "gyro_range_rad_s",
-                "accel_range_m_s2",
-                "attitude_valid_sigma_rad",
-                "heading_valid_sigma_rad",
-                "heading_valid_confirm_s",
-                "heading_gyro_only_max_s",
-            ],
-        )
+
+    def _check_ranges(self) -> None:
         for name in ("drag_linear_per_s", "drag_quadratic_per_m", "gravity_motion_inflation"):
             if not 0.0 <= getattr(self, name) <= 10.0:
                 raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")

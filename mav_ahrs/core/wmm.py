@@ -263,16 +263,7 @@ def geomagnetic_field(
         ValueError: an argument is NaN or infinite, the latitude is outside [-90, 90], or the altitude
             puts the point within 1 km of the Earth's centre.
     """
-    for name, value in (
-        ("latitude_deg", latitude_deg),
-        ("longitude_deg", longitude_deg),
-        ("altitude_m", altitude_m),
-        ("decimal_year", decimal_year),
-    ):
-        if not math.isfinite(value):
-            raise ValueError(f"geomagnetic_field: {name} must be finite, got {value!r}")
-    if not -90.0 <= latitude_deg <= 90.0:
-        raise ValueError(f"geomagnetic_field: latitude_deg must be within [-90, 90], got {latitude_deg!r}")
+    _check_arguments(latitude_deg, longitude_deg, altitude_m, decimal_year)
 
     # Geodetic -> geocentric spherical (WMM report eq. 7-8).
     lat = math.radians(latitude_deg)
@@ -304,6 +295,41 @@ def geomagnetic_field(
     cos_lon = math.cos(lon)
     sin_lon = math.sin(lon)
 
+    x_sph, y_sph, z_sph = _spherical_field(g_list, h_list, radial, cos_lon, sin_lon, sin_phi, cos_phi)
+
+    # Rotate from the geocentric to the geodetic frame by psi = phi' - phi (WMM report eq. 17).
+    cos_psi = cos_phi * cos_lat + sin_phi * sin_lat
+    sin_psi = sin_phi * cos_lat - cos_phi * sin_lat
+    north = x_sph * cos_psi - z_sph * sin_psi
+    down = x_sph * sin_psi + z_sph * cos_psi
+    return GeomagneticField(north_nt=float(north), east_nt=float(y_sph), down_nt=float(down))
+
+
+def _check_arguments(
+    latitude_deg: float, longitude_deg: float, altitude_m: float, decimal_year: float
+) -> None:
+    for name, value in (
+        ("latitude_deg", latitude_deg),
+        ("longitude_deg", longitude_deg),
+        ("altitude_m", altitude_m),
+        ("decimal_year", decimal_year),
+    ):
+        if not math.isfinite(value):
+            raise ValueError(f"geomagnetic_field: {name} must be finite, got {value!r}")
+    if not -90.0 <= latitude_deg <= 90.0:
+        raise ValueError(f"geomagnetic_field: latitude_deg must be within [-90, 90], got {latitude_deg!r}")
+
+
+def _spherical_field(
+    g_list: list[float],
+    h_list: list[float],
+    radial: list[float],
+    cos_lon: float,
+    sin_lon: float,
+    sin_phi: float,
+    cos_phi: float,
+) -> tuple[float, float, float]:
+    """X' (geocentric north), Y' (east), Z' (towards the centre) of the spherical-harmonic sum, in nT."""
     x_sph = 0.0  # X': geocentric north
     y_sph = 0.0  # Y': geocentric east
     z_sph = 0.0  # Z': towards the Earth's centre
@@ -359,13 +385,7 @@ def geomagnetic_field(
         x_sph += sum_x
         y_sph += m * sum_y
         z_sph += sum_z
-
-    # Rotate from the geocentric to the geodetic frame by psi = phi' - phi (WMM report eq. 17).
-    cos_psi = cos_phi * cos_lat + sin_phi * sin_lat
-    sin_psi = sin_phi * cos_lat - cos_phi * sin_lat
-    north = x_sph * cos_psi - z_sph * sin_psi
-    down = x_sph * sin_psi + z_sph * cos_psi
-    return GeomagneticField(north_nt=float(north), east_nt=float(y_sph), down_nt=float(down))
+    return x_sph, y_sph, z_sph
 
 
 def decimal_year(unix_s: float) -> float | None:
