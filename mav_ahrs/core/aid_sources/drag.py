@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
 from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
@@ -80,8 +81,8 @@ def observe(
 
 
 class DragControl:
-    """Whether the drag aid runs: a multirotor (configured, or from its HEARTBEAT), armed (where the
-    autopilot says), without GNSS."""
+    """Whether the drag aid runs: enabled, a multirotor (configured, or from its HEARTBEAT), armed
+    (where the autopilot says), without GNSS."""
 
     def __init__(self, params: EstimatorParams) -> None:
         self.configured = params.vehicle_model
@@ -117,3 +118,27 @@ class DragControl:
         if not all(map(math.isfinite, velocity_ned_m_s)):
             return "non-finite velocity"
         return ""
+
+    def step(self, ctx: AidContext) -> None:
+        """Fuse the interval's mean horizontal specific force as drag, when the aid runs; sets
+        ``ctx.drag_on``. The hard iron gets no gain; a fused residual teaches the offset (there is no
+        outlier in the mean then)."""
+        x = ctx.nominal
+        status = ctx.status("drag")
+        ctx.drag_on = ctx.params.enable_drag_aid and not self.precheck(ctx.gnss_in_use(), x.velocity_ned_m_s)
+        if not ctx.drag_on:  # not a stale "fused" in the health record while another aid carries the velocity
+            status.active = status.fused = False
+            return
+        status.active = True
+        obs = observe(
+            x.quat_wxyz,
+            x.velocity_ned_m_s,
+            x.accel_bias_m_s2,
+            ctx.inputs.mean_accel_m_s2,
+            self.linear_per_s,
+            self.quadratic_per_m,
+            self.noise_var,
+            self.offset_m_s2,
+        )
+        if ctx.gate_and_fuse(status, obs, self.gate, MASK_NO_MAG_BIAS):
+            self.learn_offset(ctx.inputs.time_s, (float(obs.residual[0]), float(obs.residual[1])))

@@ -10,7 +10,9 @@ no longer has to be trusted as a gravity reference during sustained acceleration
 
 Control: a sample is usable only with a 3-D fix, enough satellites and accuracies (where the
 receiver reports them) below the configured limits. Vertical velocity is fused only when the
-receiver sends it (GPS_RAW_INT does not); height stays the barometer's.
+receiver sends it (GPS_RAW_INT does not); height stays the barometer's. At a (re)start the
+horizontal position is taken from the fix (its correlations forgotten) and the fix is fused
+ungated; in use, the gate rejects. The hard iron gets no gain.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mav_ahrs.core.kalman import Observation
+from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.earth import LocalEarth
+from mav_ahrs.core.kalman import AidStatus, Observation, accept, reject
 from mav_ahrs.core.latency import LagEstimator
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Vec3
-from mav_ahrs.core.state import ERROR_STATE_SIZE, POS, VEL
+from mav_ahrs.core.state import ERROR_STATE_SIZE, POS, VEL, NominalState
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,8 +80,25 @@ def observe(
     )
 
 
+def horizontal_offset_m(
+    x: NominalState, earth: LocalEarth, latitude_rad: float, longitude_rad: float
+) -> tuple[float, float]:
+    """Nominal horizontal position north/east of a point, in metres (small-offset, local radii)."""
+    north = (x.latitude_rad - latitude_rad) * (earth.meridian_radius_m + x.height_m)
+    east = math.remainder(x.longitude_rad - longitude_rad, 2.0 * math.pi) * (
+        (earth.transverse_radius_m + x.height_m) * earth.cos_latitude
+    )
+    return north, east
+
+
+def in_use(status: AidStatus, time_s: float | None, timeout_s: float) -> bool:
+    """A fix was fused within ``timeout_s`` of ``time_s``."""
+    last = status.time_last_fused_s
+    return last is not None and time_s is not None and time_s - last <= timeout_s
+
+
 class GnssControl:
-    """Quality checks and the noise model of the GNSS aid."""
+    """Quality checks, the noise model and the start / reject policy of the GNSS aid."""
 
     def __init__(self, params: EstimatorParams) -> None:
         self.min_satellites = params.gnss_min_satellites
@@ -136,3 +157,43 @@ class GnssControl:
         hacc = fix.horizontal_accuracy_m
         sigma = max(self.position_noise_m, hacc if hacc is not None else 0.0)
         return sigma * sigma
+
+    def step(self, ctx: AidContext, sample: tuple[float, GnssFix] | None) -> None:
+        """The newest fix (its time, the fix), if one came since the last filter step."""
+        if sample is None:
+            return
+        t = ctx.inputs.time_s
+        x = ctx.nominal
+        t_fix, fix = sample
+        status = ctx.status("gnss")
+        status.active = ctx.params.enable_gnss_aid
+        reason = self.precheck(fix) if ctx.params.enable_gnss_aid else "disabled"
+        if reason:
+            reject(status, reason)
+            return
+        lat, lon = math.radians(fix.latitude_deg), math.radians(fix.longitude_deg)
+        if not ctx.gnss_in_use():
+            # (Re)start: take the fix's horizontal position rather than fuse a jump of kilometres.
+            x.latitude_rad, x.longitude_rad = lat, lon
+            ctx.reset_states(slice(POS.start, POS.start + 2), self.position_var(fix))
+        north, east = horizontal_offset_m(x, ctx.earth, lat, lon)
+        age_s = max(0.0, t - t_fix)  # the fix waited for this filter step
+        if ctx.gnss_in_use():
+            self.learn_delay(t, fix, x.velocity_ned_m_s, ctx.accel_ned_m_s2, age_s)
+        obs = observe(
+            fix,
+            north,
+            east,
+            x.velocity_ned_m_s,
+            ctx.accel_ned_m_s2,
+            self.delay_s + age_s,
+            self.velocity_var(fix),
+            self.position_var(fix),
+            fuse_position=True,
+        )
+        sm, ratio = ctx.gate(status, obs, self.gate_sigma)
+        if ratio > 1.0 and ctx.gnss_in_use():
+            reject(status, "innovation gate")
+            return
+        ctx.fuse(obs, sm, MASK_NO_MAG_BIAS)
+        accept(status, t)

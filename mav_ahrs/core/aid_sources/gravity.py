@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mav_ahrs.core.kalman import GateRecovery, Observation
+from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.kalman import GateRecovery, Observation, correlated_noise_variance, reject
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE
@@ -49,12 +50,41 @@ def observe(
 
 
 class GravityControl:
-    """Decides whether a gravity observation is used."""
+    """Decides whether a gravity observation is used, and with what noise."""
 
     def __init__(self, params: EstimatorParams) -> None:
         self.norm_tolerance = params.gravity_norm_tolerance_m_s2
         self.gate = GateRecovery(params.gravity_gate_sigma, recovery_s=params.gravity_recovery_s)
         self.noise_var = params.gravity_noise_m_s2**2
+
+    def step(self, ctx: AidContext) -> None:
+        """Fuse the interval's mean specific force as a tilt measurement, unless accelerating or gated.
+
+        The hard iron gets no gain (MASK_NO_MAG_BIAS). With an aided velocity, the acceleration it
+        shows (not gravity) inflates the noise and the gate.
+        """
+        p = ctx.params
+        x = ctx.nominal
+        status = ctx.status("gravity")
+        status.active = p.enable_gravity_aid
+        mean_accel = ctx.inputs.mean_accel_m_s2
+        ba = x.accel_bias_m_s2
+        corrected = (mean_accel[0] - ba[0], mean_accel[1] - ba[1], mean_accel[2] - ba[2])
+        g = ctx.earth.gravity_m_s2
+        reason = self.precheck(corrected, g) if p.enable_gravity_aid else "disabled"
+        if reason:
+            reject(status, reason)
+            return
+        dt = ctx.inputs.interval_s
+        noise = correlated_noise_variance(p.gravity_noise_m_s2, p.gravity_error_correlation_s, dt)
+        gate_var = self.noise_var
+        if ctx.velocity_aided():
+            # What the aided velocity says the vehicle accelerates by is not gravity.
+            extra = (p.gravity_motion_inflation * ctx.motion_accel_m_s2) ** 2
+            noise += extra * (noise / gate_var)
+            gate_var += extra
+        obs = observe(x.quat_wxyz, ba, mean_accel, g, noise, gate_var)
+        ctx.gate_and_fuse(status, obs, self.gate, MASK_NO_MAG_BIAS)
 
     def precheck(self, corrected_accel: Vec3, gravity_m_s2: float) -> str:
         """Empty string if usable, else the reason it is not."""

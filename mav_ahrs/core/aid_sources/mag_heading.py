@@ -26,10 +26,12 @@ import math
 
 import numpy as np
 
-from mav_ahrs.core.kalman import GateRecovery, Observation
+from mav_ahrs.core import mag_learner as mag_fit
+from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.kalman import AidStatus, GateRecovery, Observation, correlated_noise_variance, reject
 from mav_ahrs.core.latency import LagEstimator
 from mav_ahrs.core.params import EstimatorParams
-from mav_ahrs.core.rotation import Quat, Vec3, quat_rotate, quat_to_euler, wrap_pi
+from mav_ahrs.core.rotation import FloatArray, Quat, Vec3, quat_conjugate, quat_rotate, quat_to_euler, wrap_pi
 from mav_ahrs.core.state import ATT, ERROR_STATE_SIZE, MAG_BIAS
 
 MAX_PITCH_FOR_HEADING_RAD = math.radians(75.0)
@@ -95,10 +97,32 @@ def field_norm_and_inclination(quat_wxyz: Quat, mag_corrected_gauss: Vec3) -> tu
     return math.sqrt(horizontal * horizontal + md * md), math.atan2(md, horizontal)
 
 
+def new_learner(params: EstimatorParams) -> mag_fit.MagLearner:
+    """The in-flight hard-iron learner the parameters describe (mav_ahrs.core.mag_learner)."""
+    p = params
+    return mag_fit.MagLearner(
+        mag_fit.MagFitConfig(
+            soft_iron=p.enable_mag_learner_soft_iron,
+            soft_iron_vertical=False,
+            field_prior_sigma=p.mag_learner_field_prior_fraction,
+            max_sigma_gauss=p.mag_learner_max_sigma_gauss,
+            max_rms_gauss=p.mag_learner_max_rms_gauss,
+            min_heading_sectors=p.mag_learner_min_heading_sectors,
+        ),
+        p.mag_learner_sample_interval_s,
+        p.mag_learner_window_s,
+        p.mag_learner_fit_interval_s,
+    )
+
+
 class MagHeadingControl:
-    """Start / reject / recover policy for the magnetic heading, and hard-iron observability."""
+    """Start / reject / recover policy for the magnetic heading, hard-iron observability (the gain
+    mask), and the hand-off of the in-flight learner's fits (mav_ahrs.core.mag_learner)."""
 
     def __init__(self, params: EstimatorParams) -> None:
+        self.learner = new_learner(params)
+        self.last_fused_input_s: float | None = None  # stamp of the last sample taken to a filter step
+        self.hard_iron_suspect_checked = False
         self.gate = GateRecovery(params.mag_gate_sigma, recovery_s=10.0)
         self.noise_var = params.mag_heading_noise_rad**2
         self.norm_tolerance = params.mag_norm_tolerance
@@ -188,3 +212,224 @@ class MagHeadingControl:
     @property
     def bias_observable(self) -> bool:
         return self.rotation_rate_lp_rad_s >= self.learn_min_rate_rad_s
+
+    def step(self, ctx: AidContext, sample: tuple[float, Vec3] | None) -> None:
+        """The newest sample (its time, the raw field in gauss), if one came since the last filter
+        step: run the learner when due, check the sample, feed the learner, fuse or reject."""
+        if sample is None:
+            return
+        t = ctx.inputs.time_s
+        t_mag, m = sample
+        p = ctx.params
+        x = ctx.nominal
+        last = self.last_fused_input_s
+        mag_interval = t_mag - last if last is not None else 0.0
+        self.last_fused_input_s = t_mag
+        status = ctx.status("mag_heading")
+        status.active = p.enable_mag_aid
+        # P as fused so far in this step, not cached: the cache is keyed on the step, and the
+        # fusions below change P again (a cached value would be the output's stale sigma).
+        sig_roll, sig_pitch, _ = ctx.attitude_sigmas()
+        tilt_trusted = max(sig_roll, sig_pitch) < p.attitude_valid_sigma_rad
+        learner = self.learner if p.enable_mag_learner else None
+        if learner is not None and tilt_trusted and learner.due(t):
+            self._run_learner(ctx, learner, m)
+        soft = learner.soft_iron if learner is not None and learner.accepted else None
+        suspect = (
+            soft is None and learner is not None and ctx.wmm_field is not None
+            and self._hard_iron_suspect(ctx)
+        )  # fmt: skip
+        reason = self._reason(ctx, m, soft, t_mag, tilt_trusted, suspect)
+        # The learner takes the samples the compass check passes (a disturbance is not the
+        # installation's iron); before its first fit every sample, and its residual test guards.
+        if learner is not None and tilt_trusted and (not learner.accepted or reason in ("", "disabled")):
+            _, _, yaw_now = quat_to_euler(x.quat_wxyz)
+            learner.add(t_mag, m, quat_rotate(quat_conjugate(x.quat_wxyz), (0.0, 0.0, 1.0)), yaw_now)
+        if reason:
+            reject(status, reason)
+            return
+        self._fuse(ctx, status, sample, mag_interval, soft)
+
+    def _reason(
+        self,
+        ctx: AidContext,
+        m: Vec3,
+        soft: FloatArray | None,
+        t_mag: float,
+        tilt_trusted: bool,
+        suspect: bool,
+    ) -> str:
+        """Why the sample is not fused ("" if it may be)."""
+        x = ctx.nominal
+        b = x.mag_bias_gauss
+        corrected_m = (m[0] - b[0], m[1] - b[1], m[2] - b[2])
+        if soft is not None:
+            cm = soft @ np.asarray(corrected_m)
+            corrected_m = (float(cm[0]), float(cm[1]), float(cm[2]))
+        _, pitch, _ = quat_to_euler(x.quat_wxyz)
+        reason = (
+            self.precheck(x.quat_wxyz, corrected_m, pitch, t_mag, tilt_trusted)
+            if ctx.params.enable_mag_aid
+            else "disabled"
+        )
+        if suspect and not reason:
+            reason = "hard iron unknown (field strength off the WMM)"
+        return reason
+
+    def _fuse(
+        self,
+        ctx: AidContext,
+        status: AidStatus,
+        sample: tuple[float, Vec3],
+        mag_interval: float,
+        soft: FloatArray | None,
+    ) -> None:
+        p = ctx.params
+        x = ctx.nominal
+        t = ctx.inputs.time_s
+        yaw_rate = ctx.inputs.yaw_rate_rad_s
+        t_mag, m = sample
+        learner = self.learner if p.enable_mag_learner else None
+        noise = correlated_noise_variance(p.mag_heading_noise_rad, p.mag_error_correlation_s, mag_interval)
+        fit_noise = learner.heading_noise_var if learner is not None and soft is not None else 0.0
+        # The learned correction leaves the fit's residual unexplained: part of the noise.
+        noise += correlated_noise_variance(
+            math.sqrt(fit_noise), p.mag_error_correlation_s, mag_interval
+        ) if fit_noise > 0.0 else 0.0
+        lag_s = self.delay.lag_s
+        obs = observe(
+            x.quat_wxyz,
+            m,
+            x.mag_bias_gauss,
+            ctx.declination_rad,
+            noise,
+            self.noise_var,
+            yaw_rate_rad_s=yaw_rate,
+            age_s=max(0.0, t - t_mag) + lag_s,
+            soft_iron=soft,
+        )
+        if ctx.gnss_in_use():  # else tilt errors in turns would pass for compass lag
+            self.learn_delay(t, float(obs.residual[0]), yaw_rate, lag_s)
+        # Unobservable hard iron stays a Schmidt "consider" state: no gain, but its
+        # correlation with heading is kept, so its uncertainty stays in the heading sigma.
+        mask = None if self.bias_observable else MASK_NO_MAG_BIAS
+        if ctx.gate_and_fuse(status, obs, self.gate, mask):
+            self.confirm()
+
+    def _hard_iron_suspect(self, ctx: AidContext) -> bool:
+        """Before any accepted fit: a field reference that the data have moved far off the WMM's
+        strength (mag_hard_iron_suspect_fraction) means an uncompensated hard iron of at least the
+        difference (a passing disturbance does not move the reference). The hard-iron sigma grows
+        to that difference and the yaw sigma to the heading error it can cause, and the heading is
+        not fused until the learner has a fit."""
+        assert ctx.wmm_field is not None
+        wmm_norm, wmm_incl = ctx.wmm_field
+        ref = self.reference_norm_gauss
+        if ref is None:
+            return False
+        off = abs(ref - wmm_norm)
+        if off <= ctx.params.mag_hard_iron_suspect_fraction * wmm_norm:
+            return False
+        if not self.hard_iron_suspect_checked:
+            self.hard_iron_suspect_checked = True
+            ctx.counters["mag_hard_iron_suspect"] += 1
+            ctx.reset_states(MAG_BIAS, off * off)
+            cov = ctx.covariance
+            horizontal = wmm_norm * math.cos(wmm_incl)
+            turn = math.asin(min(1.0, off / max(horizontal, 1e-6)))
+            a = ATT.start + 2
+            cov[a, a] = max(cov[a, a], turn * turn)
+            ctx.covariance_changed()
+        return True
+
+    def _run_learner(self, ctx: AidContext, learner: mag_fit.MagLearner, m: Vec3) -> None:
+        """Fit the learner's window and give an accepted fit to the filter (mav_ahrs.core.mag_learner).
+
+        * The filter's hard iron agrees with the fit (Mahalanobis distance^2 <= 25 over both
+          covariances) and the fit knows it better (half the variance or less): the fit is fused
+          as a measurement of the MAG_BIAS states (independent of the heading, so with its own
+          covariance), which keeps their correlations with the yaw.
+        * It disagrees, or the soft iron changed: the filter's hard iron was wrong (never learned, or
+          learned through a wrong heading). :meth:`_take_fit` replaces it.
+        """
+        x = ctx.nominal
+        prior_f, prior_incl = ctx.wmm_field if ctx.wmm_field is not None else (None, None)
+        had_fit = learner.accepted > 0
+        old_b = np.asarray(x.mag_bias_gauss)
+        f = learner.run(ctx.inputs.time_s, prior_f, prior_incl, old_b if had_fit else None)
+        ctx.counters["mag_learner_fits"] += 1
+        if not f.accepted:
+            return
+        ctx.counters["mag_learner_accepted"] += 1
+        cov = ctx.covariance
+        new_b = f.hard_iron_gauss
+        new_soft = f.significant_soft_iron(learner.soft_iron)
+        cov_b = f.hard_iron_cov + np.eye(3) * 1e-8
+        diff = new_b - old_b
+        held = cov[MAG_BIAS, MAG_BIAS]
+        try:
+            d2 = float(diff @ np.linalg.solve(held + cov_b, diff))
+        except np.linalg.LinAlgError:
+            d2 = math.inf
+        soft_change = float(np.max(np.abs(new_soft - learner.soft_iron)))
+        horizontal = math.sqrt(max(f.field_gauss**2 - f.vertical_gauss**2, 1e-6))
+        excess = max(0.0, f.rms_gauss**2 - learner.config.noise_gauss**2)
+        if not (d2 <= 25.0 and soft_change <= 0.02):
+            self._take_fit(ctx, learner, m, (new_b, new_soft, cov_b), excess / horizontal**2, horizontal)
+            return
+        if float(np.trace(held)) <= 2.0 * float(np.trace(cov_b)):
+            return  # the filter knows it as well already
+        # Decorrelated: R must be diagonal (cov_b = V diag(w) V^T, measure V^T b).
+        w, vecs = np.linalg.eigh(cov_b)
+        h = np.zeros((3, ERROR_STATE_SIZE))
+        h[:, MAG_BIAS] = vecs.T
+        obs = Observation(residual=vecs.T @ diff, jacobian=h, noise_variance=np.maximum(w, 1e-10))
+        ctx.fuse_unconditionally(obs)
+        learner.heading_noise_var = excess / horizontal**2
+        ctx.covariance_changed()
+        ctx.counters["mag_learner_fused"] += 1
+
+    def _take_fit(
+        self,
+        ctx: AidContext,
+        learner: mag_fit.MagLearner,
+        m: Vec3,
+        fit: tuple[FloatArray, FloatArray, FloatArray],
+        heading_noise_var: float,
+        horizontal: float,
+    ) -> None:
+        """The fit (hard iron, soft iron, hard-iron covariance) replaces the filter's hard iron with its
+        covariance and no correlations, and a yaw more than 3 sigma off the heading the compass now
+        gives is reset to it (as EKF3's yaw reset does; the velocity turns with it, so that the
+        vehicle-model aids do not pull the old yaw back). The field reference becomes the fit's
+        strength and dip."""
+        x = ctx.nominal
+        new_b, new_soft, cov_b = fit
+        x.mag_bias_gauss = (float(new_b[0]), float(new_b[1]), float(new_b[2]))
+        learner.soft_iron = new_soft
+        learner.heading_noise_var = heading_noise_var
+        cov = ctx.covariance
+        cov[MAG_BIAS, :] = 0.0
+        cov[:, MAG_BIAS] = 0.0
+        cov[MAG_BIAS, MAG_BIAS] = cov_b
+        roll, pitch, yaw = quat_to_euler(x.quat_wxyz)
+        corrected = tuple(new_soft @ (np.asarray(m) - new_b))
+        heading = tilt_compensated_heading(corrected, roll, pitch) + ctx.declination_rad
+        turn = math.remainder(heading - yaw, 2.0 * math.pi)
+        sig_b = math.sqrt(max(float(cov_b[0, 0]), float(cov_b[1, 1])))
+        heading_var = (sig_b / horizontal) ** 2 + ctx.params.mag_heading_noise_rad**2
+        a = ATT.start + 2
+        if turn * turn > 9.0 * (float(cov[a, a]) + heading_var):
+            ctx.turn_heading(turn)
+            cov = ctx.covariance
+            cov[a, :] = 0.0
+            cov[:, a] = 0.0
+            cov[a, a] = heading_var
+            ctx.counters["mag_learner_yaw_resets"] += 1
+        ctx.covariance_changed()
+        # The reference: the field as the new correction gives it (the fit's F is of its own scale).
+        ref_norm, ref_incl = field_norm_and_inclination(x.quat_wxyz, corrected)
+        self.set_reference(ref_norm, ref_incl)
+        self.reference_confirmed = True
+        learner.handoffs += 1
+        ctx.counters["mag_learner_handoffs"] += 1
