@@ -44,7 +44,7 @@ def test_given_a_still_vehicle_when_the_step_runs_then_it_fuses_without_the_hard
     h.s.gravity.step(h.ctx)
     status = h.s.status["gravity"]
     assert status.active and status.fused and status.fused_count == 1
-    (_, mask), = h.fused
+    ((_, mask),) = h.fused
     assert not learns_mag_bias(mask)
     assert mask_keeps(mask) == set(range(MAG_BIAS.start))
 
@@ -81,7 +81,7 @@ def test_given_an_aided_velocity_that_accelerates_when_the_step_runs_then_the_no
     h.use_gnss()
     h.s.motion_accel_m_s2 = 2.0
     h.s.gravity.step(h.ctx)
-    (obs, _), = h.fused
+    ((obs, _),) = h.fused
     p = h.params
     extra = (p.gravity_motion_inflation * 2.0) ** 2
     sample_var = p.gravity_noise_m_s2**2

@@ -1,0 +1,105 @@
+"""GIVEN/WHEN/THEN spec of the rotor-drag aid (mav_ahrs/core/aid_sources/drag.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from aid_harness import Harness, learns_mag_bias
+
+from mav_ahrs.core.aid_sources import drag
+from mav_ahrs.core.rotation import euler_to_quat
+
+K1, K2 = 0.25, 0.035
+
+
+def _multirotor(**changes: object) -> Harness:
+    h = Harness(dataclasses.replace(Harness().params, vehicle_model="multirotor", **changes))
+    assert h.s.drag is not None
+    h.s.drag.armed = True
+    return h
+
+
+def test_given_a_level_multirotor_flying_north_when_observed_then_drag_opposes_the_air_velocity() -> None:
+    """GIVEN a level multirotor facing north at 5 m/s north WHEN the accelerometer reads no horizontal
+    force THEN the residual is the drag the model expects reversed: +(k1 + k2 |v|) v on body x, 0 on y."""
+    obs = drag.observe(
+        euler_to_quat(0.0, 0.0, 0.0), (5.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, -9.8), K1, K2, 0.01
+    )
+    np.testing.assert_allclose(obs.residual, [(K1 + K2 * 5.0) * 5.0, 0.0], atol=1e-12)
+
+
+def test_given_a_multirotor_facing_east_when_it_flies_north_then_the_drag_is_on_its_left() -> None:
+    """GIVEN a level multirotor facing east (yaw 90 deg) flying north at 5 m/s (air from its left,
+    body y is right) WHEN the accelerometer reads exactly the expected drag THEN the residual is zero,
+    and that drag is +(k1 + k2 |v|) v along body y."""
+    q = euler_to_quat(0.0, 0.0, math.radians(90.0))
+    expected_fy = (K1 + K2 * 5.0) * 5.0  # v_b,y = -5 m/s: the drag pushes to the right, +y
+    obs = drag.observe(q, (5.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, expected_fy, -9.8), K1, K2, 0.01)
+    np.testing.assert_allclose(obs.residual, [0.0, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("configured", "armed", "gnss", "reason"),
+    [
+        ("other", True, False, "not a multirotor"),
+        ("multirotor", True, True, "GNSS in use"),
+        ("multirotor", False, False, "disarmed"),
+        ("auto", None, False, "not a multirotor"),
+    ],
+)
+def test_given_a_vehicle_that_is_not_flying_on_drag_when_the_step_runs_then_the_aid_stays_off(
+    configured: str, armed: bool | None, gnss: bool, reason: str
+) -> None:
+    """GIVEN not a multirotor, GNSS in use, or disarmed WHEN the step runs THEN the drag aid is off
+    (inactive, not fused, ctx.drag_on False) for the reason precheck gives, and nothing is fused."""
+    h = Harness(dataclasses.replace(Harness().params, vehicle_model=configured))
+    control = h.s.drag
+    assert control is not None
+    control.armed = armed
+    if gnss:
+        h.use_gnss()
+    assert control.precheck(h.ctx.gnss_in_use(), (0.0, 0.0, 0.0)) == reason
+    h.s.status["drag"].fused = True  # a stale record from before must not stay
+    control.step(h.ctx)
+    status = h.s.status["drag"]
+    assert not h.ctx.drag_on and not status.active and not status.fused and h.fused == []
+
+
+def test_given_an_armed_multirotor_without_gnss_when_the_step_runs_then_it_fuses_without_the_hard_iron() -> (
+    None
+):
+    """GIVEN an armed multirotor hovering without GNSS WHEN the step runs THEN the drag aid is on
+    (ctx.drag_on, which the horizontal constraint reads) and fused with the hard iron masked out."""
+    h = _multirotor()
+    assert h.s.drag is not None
+    h.s.drag.step(h.ctx)
+    assert h.ctx.drag_on and h.s.status["drag"].fused
+    ((_, mask),) = h.fused
+    assert not learns_mag_bias(mask)
+
+
+def test_given_the_aid_disabled_when_the_step_runs_then_it_stays_off_for_a_multirotor() -> None:
+    """GIVEN enable_drag_aid=False on an armed multirotor WHEN the step runs THEN the aid is off."""
+    h = _multirotor(enable_drag_aid=False)
+    assert h.s.drag is not None
+    h.s.drag.step(h.ctx)
+    assert not h.ctx.drag_on and h.fused == []
+
+
+def test_given_a_thrust_axis_off_the_imu_z_when_fused_then_the_offset_is_learned_slowly() -> None:
+    """GIVEN a hovering multirotor whose accelerometer reads a steady 0.3 m/s^2 on body x WHEN two
+    steps 3 s apart are fused THEN the first only starts the clock and the second moves the offset by
+    3 s / offset_tau_s of the residual it saw."""
+    h = _multirotor()
+    control = h.s.drag
+    assert control is not None
+    g = h.gravity
+    control.step(h.step(100.0, mean_accel_m_s2=(0.3, 0.0, -g)))
+    assert control.offset_m_s2 == (0.0, 0.0)
+    control.step(h.step(103.0, mean_accel_m_s2=(0.3, 0.0, -g)))
+    obs, _ = h.fused[-1]
+    assert control.offset_m_s2[0] == pytest.approx(3.0 / control.offset_tau_s * obs.residual[0])
+    assert control.offset_m_s2[0] > 0.0
