@@ -1,0 +1,144 @@
+"""GIVEN/WHEN/THEN spec of the magnetic heading aid (mav_ahrs/core/aid_sources/mag_heading.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from aid_harness import Harness, learns_mag_bias
+
+from mav_ahrs.core.aid_sources import mag_heading
+from mav_ahrs.core.rotation import Quat, Vec3, euler_to_quat, quat_conjugate, quat_rotate
+from mav_ahrs.core.state import ATT, MAG_BIAS
+
+
+def _reads(q_true: Quat, declination_rad: float, field_gauss: float, inclination_rad: float) -> Vec3:
+    """What a compass without iron reads in the body of a vehicle at attitude ``q_true``."""
+    horizontal = field_gauss * math.cos(inclination_rad)
+    ned = (horizontal * math.cos(declination_rad), horizontal * math.sin(declination_rad),
+           field_gauss * math.sin(inclination_rad))  # fmt: skip
+    return quat_rotate(quat_conjugate(q_true), ned)
+
+
+def _site_field(h: Harness) -> tuple[float, float]:
+    assert h.s.mag is not None
+    norm, incl = h.s.mag.reference_norm_gauss, h.s.mag.reference_inclination_rad
+    assert norm is not None and incl is not None
+    return norm, incl
+
+
+def _sample(
+    h: Harness, yaw_deg: float = 0.0, pitch_deg: float = 0.0, scale: float = 1.0
+) -> tuple[float, Vec3]:
+    norm, incl = _site_field(h)
+    q = euler_to_quat(0.0, math.radians(pitch_deg), math.radians(yaw_deg))
+    return 99.98, _reads(q, h.s.declination_rad, scale * norm, incl)
+
+
+def test_given_a_vehicle_yawed_10_deg_when_the_estimate_says_0_then_the_residual_is_10_deg() -> None:
+    """GIVEN a level estimate at yaw 0 and 3 deg of declination WHEN the compass reads the field of a
+    vehicle yawed 10 deg THEN the residual is +10 deg, and an error about down moves it one for one."""
+    decl = math.radians(3.0)
+    m = _reads(euler_to_quat(0.0, 0.0, math.radians(10.0)), decl, 0.5, math.radians(60.0))
+    obs = mag_heading.observe(euler_to_quat(0.0, 0.0, 0.0), m, (0.0, 0.0, 0.0), decl, 0.01)
+    assert math.degrees(obs.residual[0]) == pytest.approx(10.0, abs=1e-9)
+    assert obs.jacobian[0, ATT.start + 2] == 1.0
+
+
+def test_given_a_tilted_vehicle_when_the_heading_is_tilt_compensated_then_it_is_the_yaw() -> None:
+    """GIVEN a vehicle rolled 20 deg, pitched -15 deg, yawed 130 deg WHEN eq. 4 levels its compass with
+    that roll and pitch THEN the magnetic heading is 130 deg (no declination)."""
+    q = euler_to_quat(math.radians(20.0), math.radians(-15.0), math.radians(130.0))
+    m = _reads(q, 0.0, 0.5, math.radians(65.0))
+    heading = mag_heading.tilt_compensated_heading(m, math.radians(20.0), math.radians(-15.0))
+    assert math.degrees(heading) == pytest.approx(130.0, abs=1e-9)
+
+
+def test_given_no_rotation_when_a_good_sample_is_fused_then_the_hard_iron_gets_no_gain() -> None:
+    """GIVEN a still vehicle (the hard iron unobservable) WHEN a sample agreeing with the reference comes
+    THEN it is fused with the hard iron masked out (a Schmidt consider state), and the reference is
+    confirmed by data."""
+    h = Harness()
+    assert h.s.mag is not None and not h.s.mag.bias_observable
+    h.s.mag.step(h.ctx, _sample(h))
+    assert h.s.status["mag_heading"].fused and h.s.mag.reference_confirmed
+    ((_, mask),) = h.fused
+    assert not learns_mag_bias(mask) and mask[ATT.start + 2] == 1.0
+
+
+def test_given_a_turning_vehicle_when_a_good_sample_is_fused_then_the_hard_iron_learns() -> None:
+    """GIVEN a vehicle that has been turning faster than mag_bias_learn_min_rate_rad_s WHEN a sample is
+    fused THEN no state is masked out."""
+    h = Harness()
+    assert h.s.mag is not None
+    for _ in range(200):
+        h.s.mag.update_rotation_rate(0.5, 0.08)
+    assert h.s.mag.bias_observable
+    h.s.mag.step(h.ctx, _sample(h))
+    ((_, mask),) = h.fused
+    assert mask is None
+
+
+@pytest.mark.parametrize(
+    ("scale", "pitch_deg", "reason"),
+    [(1.3, 0.0, "field norm off reference"), (1.0, 80.0, "pitch too steep for heading")],
+)
+def test_given_a_disturbed_field_or_a_steep_pitch_when_the_step_runs_then_it_is_rejected(
+    scale: float, pitch_deg: float, reason: str
+) -> None:
+    """GIVEN a field 30 % stronger than the reference, or a pitch beyond 75 deg, WHEN the step runs THEN
+    the sample is rejected for that reason before any gate, and nothing is fused."""
+    h = Harness()
+    assert h.s.mag is not None
+    h.s.nominal.quat_wxyz = euler_to_quat(0.0, math.radians(pitch_deg), 0.0)
+    h.s.mag.step(h.ctx, _sample(h, pitch_deg=pitch_deg, scale=scale))
+    status = h.s.status["mag_heading"]
+    assert status.rejected and status.reject_reason == reason and h.gated == []
+
+
+def test_given_the_aid_disabled_when_a_sample_comes_then_it_is_inactive_and_says_so() -> None:
+    """GIVEN enable_mag_aid=False WHEN a sample comes THEN the aid is inactive, rejected as "disabled"."""
+    h = Harness(dataclasses.replace(Harness().params, enable_mag_aid=False))
+    assert h.s.mag is not None
+    h.s.mag.step(h.ctx, _sample(h))
+    status = h.s.status["mag_heading"]
+    assert not status.active and status.reject_reason == "disabled" and h.fused == []
+
+
+def test_given_a_confident_yaw_when_the_compass_says_90_deg_more_then_the_gate_refuses_it() -> None:
+    """GIVEN a yaw sigma of ~3 deg WHEN a (clean) sample of a vehicle yawed 90 deg comes THEN it is
+    rejected by the innovation gate and the yaw does not move."""
+    h = Harness()
+    assert h.s.mag is not None
+    q = h.s.nominal.quat_wxyz
+    h.s.mag.last_fused_input_s = 99.9  # a stream at 10 Hz: R is not widened for a first sample
+    h.s.mag.step(h.ctx, _sample(h, yaw_deg=90.0))
+    status = h.s.status["mag_heading"]
+    assert status.rejected and status.reject_reason == "innovation gate" and h.s.nominal.quat_wxyz == q
+
+
+def test_given_a_reference_far_off_the_wmm_when_samples_come_then_the_hard_iron_is_suspected_once() -> None:
+    """GIVEN a field reference 40 % stronger than the WMM's (beyond mag_hard_iron_suspect_fraction)
+    and no accepted learner fit WHEN two samples agreeing with that reference come THEN both are
+    refused ("hard iron unknown"), and once only the hard iron's P is reset to the difference squared,
+    uncorrelated, and the yaw variance grows to at least the heading error that hard iron can make."""
+    h = Harness()
+    mag = h.s.mag
+    assert mag is not None and h.s.wmm_field is not None
+    wmm_norm, wmm_incl = h.s.wmm_field
+    mag.set_reference(1.4 * wmm_norm, wmm_incl)
+    cov = h.s.filt.covariance
+    cov[MAG_BIAS.start, ATT.start + 2] = cov[ATT.start + 2, MAG_BIAS.start] = 1e-4
+    for t in (99.98, 100.06):
+        mag.step(h.step(t + 0.02), (t, _sample(h)[1]))
+        status = h.s.status["mag_heading"]
+        assert status.rejected and status.reject_reason == "hard iron unknown (field strength off the WMM)"
+    assert h.s.counters["mag_hard_iron_suspect"] == 1
+    off = 0.4 * wmm_norm
+    np.testing.assert_allclose(np.diag(cov)[MAG_BIAS], off * off, rtol=1e-9)
+    assert cov[MAG_BIAS.start, ATT.start + 2] == 0.0
+    yaw_sigma_min = math.asin(off / (wmm_norm * math.cos(wmm_incl)))
+    assert cov[ATT.start + 2, ATT.start + 2] >= yaw_sigma_min**2 > 0.05**2
+    assert h.fused == []
