@@ -82,6 +82,7 @@ def test_the_backend_is_the_constructor_argument_not_the_environment(monkeypatch
     # THEN both run the numpy reference
     assert Estimator()._kernels is kernels.NUMPY
     assert Estimator(kernels="numpy")._kernels is kernels.NUMPY
+    assert Estimator(kernels=kernels.NUMPY)._kernels is kernels.NUMPY
     if kernels.compiled() is not None:
         assert Estimator(kernels="numba")._kernels.name == "numba"
 

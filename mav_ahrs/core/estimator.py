@@ -1,10 +1,13 @@
 """The estimator: an error-state (indirect) Kalman filter over a strapdown INS, multi-rate.
 
 * Every IMU sample propagates the nominal state (quaternion attitude, NED velocity, lat/lon/h).
-* At ``filter_rate_hz`` the covariance is propagated and the aid sources run: gravity/level from
-  the accelerometer mean over the interval, magnetic heading and baro height from the newest
-  samples of their own streams (each at its own sensor's rate), and the horizontal constraint.
-* Corrections are injected into the nominal state and the error state is reset to zero.
+* At ``filter_rate_hz`` the covariance is propagated and each aid source's control is asked in
+  turn (mav_ahrs.core.aid_sources; each decides its own start, rejection, reset and gain mask):
+  GNSS and magnetic heading and baro height with the newest samples of their own streams (each at
+  its own sensor's rate), rotor drag and gravity/level with the accelerometer mean over the
+  interval, and the horizontal constraint.
+* Corrections are injected into the nominal state and the error state is reset to zero
+  (mav_ahrs.core.covariance); the health flags are mav_ahrs.core.validity's.
 
 Pure: no I/O, no clock. Time is the samples' own timestamps.
 """
@@ -47,15 +50,19 @@ BARO_MIN_PA, BARO_MAX_PA = 1000.0, 120000.0
 class Estimator:
     """Error-state Kalman AHRS. See the module docstring and README "Public API"."""
 
-    def __init__(self, params: EstimatorParams | None = None, kernels: str = "numpy") -> None:
+    def __init__(
+        self, params: EstimatorParams | None = None, kernels: str | kernel_backends.Kernels = "numpy"
+    ) -> None:
         """``kernels``: the update's backend, "numpy" (the reference) or "numba" (compiled now; the
-        ``fast`` extra), see mav_ahrs.core.kernels."""
+        ``fast`` extra), or a :class:`~mav_ahrs.core.kernels.Kernels`; see mav_ahrs.core.kernels."""
         self.params = params if params is not None else EstimatorParams()
         self._configured_params = self.params  # a learned site (in the state) goes on top of these
         self.coeffs = Coefficients.from_params(self.params)
         self._vehicle_model_detected = "other"
         self._armed: bool | None = None
-        self._kernels = kernel_backends.backend(kernels)  # compiled now, not at the first filter step
+        if not isinstance(kernels, kernel_backends.Kernels):
+            kernels = kernel_backends.backend(kernels)  # compiled now, not at the first filter step
+        self._kernels = kernels
         self._s = self._fresh_state()
 
     # ------------------------------------------------------------------ state handling
