@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 from mav_ahrs.calibration.apply import Corrector
+from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.io.logs.records import Event, Item, RefAltitude, RefAttitude
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position
@@ -51,7 +52,7 @@ class ReplayPass:
             from mav_ahrs.replay.compare import Peers
 
             self.peers = Peers(opts.compare, setup.median_imu_dt_s, opts.rate_hz)
-        self.est = Estimator(params)
+        self.est = Estimator(params, kernels=kernels.load())  # the backend select() recorded
         self.pipe = SamplePipeline(
             self.est, cal,
             taps=self._peer_taps(),
