@@ -213,7 +213,7 @@ def _faults(argv: list[str]) -> int:
     except (ValueError, OSError) as exc:
         print(f"mav-ahrs faults: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:  # sqlite3.DatabaseError: not a fault log
+    except Exception as exc:  # noqa: BLE001 - sqlite3.DatabaseError: not a fault log
         print(f"mav-ahrs faults: {a.db}: {exc}", file=sys.stderr)
         return 2
     if a.export:

@@ -311,7 +311,7 @@ def fuzz_frames(rng: random.Random, real: bytes | None) -> list[bytes]:
             rng.randrange(2**64), *[ints(0) for _ in range(9)], rng.randrange(256), ints(0)
         )
     elif choice == 1:
-        msg = m.scaled_pressure_encode(rng.randrange(2**32), rng.choice(nasty + [f() * 2000]), f(), ints(0))
+        msg = m.scaled_pressure_encode(rng.randrange(2**32), rng.choice([*nasty, f() * 2000]), f(), ints(0))
     elif choice == 2:
         msg = m.command_long_encode(
             1, rng.choice((0, 200)), rng.randrange(65536), 0, *[rng.choice(nasty) for _ in range(7)]
@@ -340,8 +340,17 @@ async def phase_a(work: Path, rows: list[CaseStats]) -> None:
     svc = ServiceProc(
         work,
         "phaseA",
-        ["--input", f"udpin:{HOST}:{p_svc}", "--out", f"udpout:{HOST}:{p_gcs}", "--set", "system_id=1"]
-        + ["--set", f"faults.db={json.dumps(str(work / 'faults.sqlite'))}", *site_args(run)],
+        [
+            "--input",
+            f"udpin:{HOST}:{p_svc}",
+            "--out",
+            f"udpout:{HOST}:{p_gcs}",
+            "--set",
+            "system_id=1",
+            "--set",
+            f"faults.db={json.dumps(str(work / 'faults.sqlite'))}",
+            *site_args(run),
+        ],
     )
     await svc.start()
     await asyncio.sleep(2.0)
@@ -645,9 +654,19 @@ class SigningRig:
         self.svc = ServiceProc(
             self.work,
             f"phaseC{self.sessions}",
-            ["--input", f"udpin:{HOST}:{self.p_svc}", "--out", f"udpout:{HOST}:{p_gcs}", "--factory"]
-            + ["--set", "system_id=1", "--set", f"factory_key_hex={KEY.hex()}"]
-            + ["--set", f"params_file={json.dumps(str(self.params))}"],
+            [
+                "--input",
+                f"udpin:{HOST}:{self.p_svc}",
+                "--out",
+                f"udpout:{HOST}:{p_gcs}",
+                "--factory",
+                "--set",
+                "system_id=1",
+                "--set",
+                f"factory_key_hex={KEY.hex()}",
+                "--set",
+                f"params_file={json.dumps(str(self.params))}",
+            ],
         )
         await self.svc.start()
         await asyncio.sleep(1.5)

@@ -273,8 +273,8 @@ def measure(imu_hz: float, a: argparse.Namespace, site: Any, tmp: Path) -> Resul
 
 def report(results: list[Result], a: argparse.Namespace) -> str:
     lines = [
-        f"{'IMU Hz':>7}{'sent':>8}{'matched':>9}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}"
-        f"{'CPU %core':>11}{'RSS MB':>8}{'p50 1st/last quarter ms':>26}",
+        (f"{'IMU Hz':>7}{'sent':>8}{'matched':>9}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}"
+        f"{'CPU %core':>11}{'RSS MB':>8}{'p50 1st/last quarter ms':>26}"),
     ]
     for r in results:
         lines.append(

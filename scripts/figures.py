@@ -37,11 +37,11 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from mav_ahrs import HealthFlags  # noqa: E402
-from mav_ahrs.replay.sitl_eval import evaluate  # noqa: E402
+from mav_ahrs import HealthFlags
+from mav_ahrs.replay.sitl_eval import evaluate
 
 PAPER = "Liu & Wu, Design of AHRS based on MEMS sensor"
 AXES = ("roll", "pitch", "yaw")

@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     sender = None
     if a.tlog is not None:
         a.tlog.parent.mkdir(parents=True, exist_ok=True)
-        fh = open(a.tlog, "wb")  # closed in the finally below
+        fh = open(a.tlog, "wb")  # noqa: SIM115 (closed in the finally below)
         sinks.append(TlogWriter(fh))
     if udp is not None:
         sender = UdpSender(udp[0], udp[1], a.speed)

@@ -259,7 +259,7 @@ def encode_run(
                             int(mg[2]),
                             0,
                             int(temp_cdeg[i]),
-                        )  # fmt: skip
+                        )
                     )
                 elif name in ("scaled_imu", "scaled_imu2"):
                     enc = mav.scaled_imu_encode if name == "scaled_imu" else mav.scaled_imu2_encode
@@ -276,7 +276,7 @@ def encode_run(
                             int(mg[1]),
                             int(mg[2]),
                             int(temp_cdeg[i]),
-                        )  # fmt: skip
+                        )
                     )
                 else:
                     acc, gyr, mv = imu.accel_m_s2[i], imu.gyro_rad_s[i], mag_val[i]
@@ -298,7 +298,7 @@ def encode_run(
                             float(imu.temperature_c[i]),
                             int(fields[i]),
                             0,
-                        )  # fmt: skip
+                        )
                     )
         elif kind == 2:
             msgs.append(

@@ -44,7 +44,7 @@ def quat_to_dcm(q: ArrayLike) -> Array:
     """DCM ``C_b^n`` (body -> NED) of a unit quaternion."""
     q = np.asarray(q, dtype=float)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    c = np.empty(q.shape[:-1] + (3, 3))
+    c = np.empty((*q.shape[:-1], 3, 3))
     c[..., 0, 0] = 1 - 2 * (y * y + z * z)
     c[..., 0, 1] = 2 * (x * y - w * z)
     c[..., 0, 2] = 2 * (x * z + w * y)
@@ -72,7 +72,7 @@ def dcm_to_quat(c: ArrayLike) -> Array:
     s01 = c[..., 0, 1] + c[..., 1, 0]
     s02 = c[..., 0, 2] + c[..., 2, 0]
     s12 = c[..., 1, 2] + c[..., 2, 1]
-    q = np.empty(c.shape[:-2] + (4,))
+    q = np.empty((*c.shape[:-2], 4))
     choices = [
         (s / 4, d21 / s, d02 / s, d10 / s),
         (d21 / s, s / 4, s01 / s, s02 / s),

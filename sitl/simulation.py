@@ -445,7 +445,7 @@ def simulate(
             site.field_strength_gauss,
             site.name,
             field_true,
-        ),  # fmt: skip
+        ),
         imu=ImuData(t_imu, imu_out.gyro_rad_s, imu_out.accel_m_s2, imu_out.temperature_c),
         mag=MagData(t_mag, mag_meas, m_body),
         baro=BaroData(
@@ -470,7 +470,7 @@ def simulate(
             tuple(vib_events),
             tuple(dist),
             ideal,
-        ),  # fmt: skip
+        ),
         initial_heading_rad=tr.initial_heading_rad,
         gnss=gnss,
         global_position=glob,

@@ -25,6 +25,7 @@ misalignment, so level the bench (a tilt of e rad gives an error of about e in a
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -104,7 +105,7 @@ def find_static_windows(
     edges = np.arange(t[0], t[-1] + block_s, block_s)
     idx = np.searchsorted(t, edges)
     blocks: list[tuple[int, int, bool, FloatArray]] = []
-    for i0, i1 in zip(idx[:-1], idx[1:], strict=True):
+    for i0, i1 in itertools.pairwise(idx):
         if i1 - i0 < 3:
             continue
         am = a[i0:i1].mean(axis=0)
@@ -172,8 +173,8 @@ class SixPositionReport:
 
     def text(self) -> str:
         lines = [
-            f"accelerometer six-position calibration: {len(self.poses)}/6 poses, "
-            f"g = {self.gravity_m_s2:.5f} m/s^2"
+            (f"accelerometer six-position calibration: {len(self.poses)}/6 poses, "
+            f"g = {self.gravity_m_s2:.5f} m/s^2")
         ]
         for name, w in self.poses.items():
             y = w.mean_accel_m_s2

@@ -104,7 +104,7 @@ def block_means(t_s: FloatArray, values: FloatArray, block_s: float = 1.0) -> tu
     means = np.stack(
         [np.bincount(k, weights=flat[:, j], minlength=n)[ok] / cnt[ok] for j in range(flat.shape[1])], axis=1
     )
-    return tm, means.reshape((len(tm),) + v.shape[1:])
+    return tm, means.reshape((len(tm), *v.shape[1:]))
 
 
 def fit_thermal_bias(

@@ -25,8 +25,18 @@ REFRESH_S = 0.25  # the live view's refresh period (4 Hz)
 DRAIN_S = 0.5  # after the feeder ends: this long without a new output ends the run
 # Counters that only count throughput (the rate table shows that): the live view lists the others.
 _THROUGHPUT = frozenset(
-    ("rx_messages", "tx_messages", "statustext", "filter_steps")
-    + ("imu", "mag", "baro", "imu_accepted", "mag_accepted", "baro_accepted")
+    (
+        "rx_messages",
+        "tx_messages",
+        "statustext",
+        "filter_steps",
+        "imu",
+        "mag",
+        "baro",
+        "imu_accepted",
+        "mag_accepted",
+        "baro_accepted",
+    )
 )
 
 

@@ -16,8 +16,8 @@ from datetime import UTC, datetime
 from typing import Any
 
 __all__ = [
-    "CHECK_BY_NAME",
     "CHECKS",
+    "CHECK_BY_NAME",
     "RATIO_CHECKS",
     "BitLimits",
     "CheckSpec",

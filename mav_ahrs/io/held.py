@@ -29,7 +29,7 @@ PERCENTILE = 0.10
 class HeldTracker:
     """One stream's change / repeat bookkeeping. ``update(raw, t_s)`` -> (emit, held)."""
 
-    __slots__ = ("_intervals", "interval_s", "last_change_t", "last_emit_t", "last_raw", "changes", "held")
+    __slots__ = ("_intervals", "changes", "held", "interval_s", "last_change_t", "last_emit_t", "last_raw")
 
     def __init__(self) -> None:
         self.last_raw: tuple[float, ...] | None = None

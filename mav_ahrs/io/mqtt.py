@@ -313,7 +313,7 @@ class MqttPublisher:
             if not topic or topic.startswith("/") or any(c in topic for c in "+#\0"):
                 raise ValueError(f"invalid relative topic {topic!r}")
             message = _Message(self.topic(topic), encode_json(payload), bool(retain))
-        except Exception:  # noqa: BLE001 - the contract is "never raises"; the drop is counted
+        except Exception:  # the contract is "never raises"; the drop is counted
             self.counters["dropped_invalid"] += 1
             log.debug("mqtt: dropped an invalid message for topic %r", topic, exc_info=True)
             return

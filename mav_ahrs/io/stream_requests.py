@@ -356,8 +356,8 @@ class StreamRequester:
         if not missing:
             return f"autopilot streams ok ({how}): {', '.join(parts)}", False
         return (
-            f"autopilot streams short of what the estimator needs ({how}): {', '.join(parts)}; "
-            f"{self.advice(missing)}; docs/autopilot.md",
+            (f"autopilot streams short of what the estimator needs ({how}): {', '.join(parts)}; "
+            f"{self.advice(missing)}; docs/autopilot.md"),
             True,
         )
 

@@ -63,7 +63,7 @@ def _reader_main(conn: Any, path: str, fmt: str, ingest_cfg: IngestConfig | None
     except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent
         try:
             conn.send(("error", exc))
-        except Exception:  # an exception that does not pickle: send its text
+        except Exception:  # noqa: BLE001 - an exception that does not pickle: send its text
             conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
     finally:
         conn.close()

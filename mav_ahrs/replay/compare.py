@@ -283,4 +283,4 @@ def format_compare(rows: list[CompareRow]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["PEERS", "CompareRow", "Peers", "PeerSeries", "compare_rows", "format_compare", "parse_compare"]
+__all__ = ["PEERS", "CompareRow", "PeerSeries", "Peers", "compare_rows", "format_compare", "parse_compare"]

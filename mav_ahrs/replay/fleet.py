@@ -124,7 +124,7 @@ def replay_to_dir(
     except OSError as exc:  # a missing or unreadable file (or output folder): what the system said
         where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(path) else ""
         return LogSummary(log=str(path), status="error", error=f"{exc.strerror or exc}{where}")
-    except Exception as exc:  # one bad log gets a row with its error, never sinks the batch
+    except Exception as exc:  # noqa: BLE001 - one bad log gets a row with its error, never sinks the batch
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
         return LogSummary(log=str(path), status="error", error=f"{type(exc).__name__}: {exc}{where}")

@@ -69,7 +69,7 @@ def interpolate(
     i1 = np.clip(idx, 1, max(ts.size - 1, 1))
     i0 = i1 - 1
     if ts.size < 2:
-        return np.full((t.size,) + values.shape[1:], np.nan), np.zeros(t.size, bool)
+        return np.full((t.size, *values.shape[1:]), np.nan), np.zeros(t.size, bool)
     span = ts[i1] - ts[i0]
     ok &= span <= max_gap_s
     w = np.where(span > 0, (t - ts[i0]) / np.where(span > 0, span, 1.0), 0.0)

@@ -189,8 +189,8 @@ def describe(result: ReplayResult, window_s: tuple[float, float] | None = None) 
         + (f", {st.bytes_skipped} garbage bytes" if st.bytes_skipped else "")
         + (f", truncated tail {st.truncated_tail_bytes} bytes" if st.truncated_tail_bytes else ""),
         *_bad_by_message(st.bad_by_message),
-        f"span       {result.t0_s:.1f} .. {result.t_end_s:.1f} s autopilot time "
-        f"({result.t_end_s - result.t0_s:.1f} s)",
+        (f"span       {result.t0_s:.1f} .. {result.t_end_s:.1f} s autopilot time "
+        f"({result.t_end_s - result.t0_s:.1f} s)"),
         f"site       {result.site}",
         f"date       {result.date}",
     ]

@@ -25,7 +25,7 @@ class TlogWriter:
 
     def __init__(self, path: Path, unix_offset_s: float = 0.0) -> None:
         self.path = path
-        self._fh: IO[bytes] = open(path, "wb")  # closed by close()
+        self._fh: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed by close())
         self.enc = OutputEncoder(1)
         self.last_wall_us: int | None = None
         self.unix_offset_s = unix_offset_s

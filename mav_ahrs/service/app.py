@@ -356,7 +356,7 @@ class Service(ServiceSurface):
                 return
             except asyncio.CancelledError:
                 raise
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001 - the supervisor counts and logs it
                 self.unexpected(name, e)
                 await asyncio.sleep(0.05)  # no hot loop if it fails at once again
 

@@ -17,11 +17,18 @@ from mav_ahrs.service.texts import StatusTexts
 
 SIGNING_SAVE_S = 1.0  # the signing state is persisted at most this often (and before a write applies)
 # Ingest rejections worth a fault-log row (named, counted): the clock and source checks.
-REPORTED_INGEST = tuple(
-    f"{s}_{e}"
-    for s in ("imu", "mag", "baro")
-    for e in ("time_invalid", "time_jump", "time_back", "two_clocks", "clock_changes", "reboots")
-) + ("wrong_source", "wrong_component", "unsigned_refused", "source_changes", "boot_changes")
+REPORTED_INGEST = (
+    *tuple(
+        f"{s}_{e}"
+        for s in ("imu", "mag", "baro")
+        for e in ("time_invalid", "time_jump", "time_back", "two_clocks", "clock_changes", "reboots")
+    ),
+    "wrong_source",
+    "wrong_component",
+    "unsigned_refused",
+    "source_changes",
+    "boot_changes",
+)
 
 
 class FaultRouting:
@@ -99,7 +106,7 @@ class FaultRouting:
                 self.bit_tick()
                 self._power_on_tick()
                 self.input_tick()
-            except Exception as e:  # counted and logged; the batch below is still written
+            except Exception as e:  # noqa: BLE001 - counted and logged; the batch below is still written
                 self._events.unexpected("bit", e)
             batch = self._events.take()
             if batch and self._events.faultlog is not None:

@@ -172,7 +172,7 @@ class Health:
             try:
                 if self._encoder() is not None:
                     self._send(self.liveness.heartbeat_bytes(), "HEARTBEAT")
-            except Exception as e:  # counted and logged; the next heartbeat comes anyway
+            except Exception as e:  # noqa: BLE001 - counted and logged; the next heartbeat comes anyway
                 self._events.unexpected("heartbeat", e)
             await asyncio.sleep(self._heartbeat_period)
 
@@ -187,5 +187,5 @@ class Health:
                 if changed or now >= next_tick:
                     next_tick = now + interval
                     self.health_tick()
-            except Exception as e:  # counted and logged; the next tick comes anyway
+            except Exception as e:  # noqa: BLE001 - counted and logged; the next tick comes anyway
                 self._events.unexpected("health", e)

@@ -85,7 +85,7 @@ class Inbound:
         """Parse one received chunk and run everything it makes due. Never raises on bad bytes."""
         try:
             messages = self._parsers.parse(link, chunk, whole_frames=link is not None and link.datagrams)
-        except Exception:  # pymavlink raises on some corrupt frames even when robust
+        except Exception:  # noqa: BLE001 - pymavlink raises on some corrupt frames even when robust
             self.stats.counters["rx_bad_data"] += 1
             return
         frame = self.handlers.frame
@@ -95,7 +95,7 @@ class Inbound:
                     frame(bytes(msg.get_msgbuf()))
             try:
                 self.on_message(msg)
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001 - the supervisor counts and logs it
                 # One bad message must never take the service down: count it, log it, carry on.
                 self._events.unexpected(f"handling {msg.get_type()}", e)
 

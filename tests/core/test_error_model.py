@@ -279,7 +279,7 @@ def test_baro_and_horizontal_jacobians() -> None:
 def test_gauss_markov_discretisation_matches_closed_form() -> None:
     # GIVEN a bias with sigma and tau, starting known (variance 0)
     sigma, tau, dt = 0.02, 120.0, 0.02
-    a, q = gauss_markov_discrete(sigma, tau, dt)
+    a, _q = gauss_markov_discrete(sigma, tau, dt)
     assert a == pytest.approx(math.exp(-dt / tau))
     # WHEN the filter's own Phi and Q propagate the covariance for 10 minutes
     params = EstimatorParams(gyro_bias_sigma_rad_s=(sigma,) * 3, gyro_bias_tau_s=(tau,) * 3)

@@ -16,7 +16,7 @@ from sitl import simulate
 
 
 @cache
-def sim(name: str, seed: int = 1, duration_s: float | None = None):  # noqa: ANN201
+def sim(name: str, seed: int = 1, duration_s: float | None = None):
     return simulate(name, seed=seed, duration_s=duration_s)
 
 
@@ -26,14 +26,14 @@ def solve(name: str, seed: int = 1, duration_s: float | None = None, **overrides
     return run_scenario(run, params_for_site(run, **overrides))
 
 
-def window(run, label: str) -> tuple[float, float]:  # noqa: ANN001
+def window(run, label: str) -> tuple[float, float]:
     for name, start, end in run.windows:
         if name == label:
             return start, end
     raise AssertionError(f"no window {label!r} in {run.windows}")
 
 
-def heading_error_deg(run, result: BatchResult) -> np.ndarray:  # noqa: ANN001
+def heading_error_deg(run, result: BatchResult) -> np.ndarray:
     d = result.euler_rad[:, 2] - run.truth.euler_rad[:, 2]
     return np.degrees(np.abs((d + math.pi) % (2 * math.pi) - math.pi))
 

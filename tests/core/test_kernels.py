@@ -157,7 +157,7 @@ def test_auto_picks_numba_on_a_long_log_and_the_estimate_extrapolates_the_survey
             assert note.startswith("kernels: numba") and kernels.load() == "numba"
         else:
             assert "not installed" in note and kernels.load() == "numpy"
-        assert 360_000 >= FAST_MIN_IMU_SAMPLES
+        assert FAST_MIN_IMU_SAMPLES <= 360_000
         assert auto_kernels(sv, 1_000_000).startswith("kernels: numpy") and kernels.load() == "numpy"
     finally:
         kernels.select(before)

@@ -3,6 +3,7 @@ the coning correction makes a coning motion second-order accurate."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -92,7 +93,7 @@ def mean_rates(times: np.ndarray, half_angle: float, omega: float) -> list[tuple
     # 5-point Gauss-Legendre on each interval: the mean rate an integrating IMU reports.
     nodes, weights = np.polynomial.legendre.leggauss(5)
     out = []
-    for a, b in zip(times[:-1], times[1:], strict=True):
+    for a, b in itertools.pairwise(times):
         mid, half = 0.5 * (a + b), 0.5 * (b - a)
         acc = sum(
             w * coning_body_rate(mid + half * n, half_angle, omega)

@@ -115,7 +115,7 @@ def test_mavproxy_alone_shows_our_attitude_with_the_documented_command(
 ) -> None:
     """docs/autopilot.md: `mavproxy.py --master=udpin:...:14550 --target-system=1 --target-component=200`,
     then `status ATTITUDE`, shows the service's attitude with nothing else on the link."""
-    svc, gcs, ap = _ahrs2_run(start_service)
+    _svc, gcs, ap = _ahrs2_run(start_service)
     gcs.close()  # MAVProxy takes the ground station's port
     try:
         with open(tmp_path / "mavproxy.log", "wb") as out:

@@ -299,7 +299,7 @@ def injected(transform: Transform, duration_s: float) -> Iterator[Sample]:
 
 @functools.cache
 def injected_run(index: int) -> Harness:
-    names, duration_s, transform = INJECTIONS[index]
+    _names, duration_s, transform = INJECTIONS[index]
     h = make_harness(Path(tempfile.mkdtemp(prefix=f"bit{index}_")))
     h.feed(injected(transform, duration_s), until_s=T0_S + duration_s + AFTER_S)
     return h

@@ -137,8 +137,10 @@ def test_fault_log_survives_kill_9_and_the_fault_shows_on_all_outputs(
     # whose input queue then shed samples (IMU time jumps) and the fault came too late. Every wait
     # below is on a condition with a generous deadline; none depends on the feeder keeping real time.
     feeder = subprocess.Popen(
-        [sys.executable, "-m", "sitl", "--scenario", "magdisturb", "--duration", "75", "--speed", "4"]
-        + ["--udp", f"{HOST}:{in_port}", "--quiet"]
+        [
+            sys.executable, "-m", "sitl", "--scenario", "magdisturb", "--duration", "75", "--speed", "4",
+            "--udp", f"{HOST}:{in_port}", "--quiet",
+        ]
     )
     try:
         # WHEN the external disturbance starts (t = 50 s of flight, 12.5 s of wall clock at 4x)

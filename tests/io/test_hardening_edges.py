@@ -346,7 +346,7 @@ def test_factory_key_hex_and_file_together_is_an_error(tmp_path: Path) -> None:
     key_file = tmp_path / "key"
     key_file.write_text(KEY)
     key_file.chmod(0o600)
-    with pytest.raises(ConfigError, match="^factory_key_file: give the key one way"):
+    with pytest.raises(ConfigError, match=r"^factory_key_file: give the key one way"):
         load_config(None, [f'factory_key_file="{key_file}"', f"factory_key_hex={KEY}"])
 
 

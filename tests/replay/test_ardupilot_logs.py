@@ -83,7 +83,7 @@ def with_highres(msg: Any, codec: mavlink2.MAVLink) -> list[Any]:
             25.0,
             0x1FFF,
             0,
-        )  # fmt: skip
+        )
     ]
 
 
@@ -147,7 +147,7 @@ def test_every_stream_of_the_log_is_accepted_by_label_and_a_missing_one_is_named
     assert res.streams == {"imu": "RAW_IMU[0]", "mag": "RAW_IMU[0]", "baro": "SCALED_PRESSURE"}
     with pytest.raises(ValueError, match=r"'RAW_IMU\[1\]' is not in the log \(it has RAW_IMU\[0\]\)"):
         replay_log(log, ReplayOptions(imu="RAW_IMU[1]"))
-    with pytest.raises(ValueError, match="SCALED_PRESSURE2.*it has SCALED_PRESSURE"):
+    with pytest.raises(ValueError, match=r"SCALED_PRESSURE2.*it has SCALED_PRESSURE"):
         replay_log(log, ReplayOptions(baro="SCALED_PRESSURE2"))
 
 
@@ -302,7 +302,7 @@ def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
     # filter step's time without its latency)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
-    ours, ekf = evaluate_ardupilot("plane")
+    ours, _ekf = evaluate_ardupilot("plane")
     assert ours.total_rmse_deg < 1.0 and ours.tilt_rmse_deg < 0.4
     assert min(ours.within_2sigma) > 0.9
 

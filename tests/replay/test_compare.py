@@ -31,7 +31,7 @@ def still_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_parse_compare() -> None:
     assert parse_compare("vqf, fusion,vqf") == ("vqf", "fusion")
     assert parse_compare(None) == ()
-    with pytest.raises(ValueError, match="unknown filter.*madgwick"):
+    with pytest.raises(ValueError, match=r"unknown filter.*madgwick"):
         parse_compare("vqf,madgwick")
 
 
@@ -70,7 +70,7 @@ def test_peer_frames_agree_with_ours_when_still(still_log: Path) -> None:
         d[:, 2] = (d[:, 2] + 180.0) % 360.0 - 180.0
         assert np.abs(d[:, :2]).max() < 1.0, name
         # and the heading (declination added) is the true heading: 90 deg on this ground, not 180 or -90
-        tr, ok3 = euler_at(truth.t_s, truth.values, at, 0.2)
+        tr, _ok3 = euler_at(truth.t_s, truth.values, at, 0.2)
         herr = (theirs[:, 2] - tr[:, 2] + 180.0) % 360.0 - 180.0
         assert np.abs(herr).max() < 5.0, (name, float(np.abs(herr).max()))
         assert abs(tr[0, 2] - 90.0) < 2.0

@@ -512,7 +512,7 @@ def test_reader_process_error_reaches_the_caller(tmp_path: Path) -> None:
     # WHEN its items are read through the child process
     src = BackgroundSource(missing, "bin", None)
     # THEN the child's exception is raised here, not a silently empty replay
-    with pytest.raises(Exception, match="gone.bin|No such file"):
+    with pytest.raises(Exception, match=r"gone\.bin|No such file"):
         list(src)
 
 

@@ -18,8 +18,7 @@ LOGS = ("ardusub_bluerov2_small.BIN", "px4_auav_x21_sample.ulg", "ardusub_bluero
 
 def _table(path: Path) -> list[dict[str, str]]:
     with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    return rows
+        return list(csv.DictReader(fh))
 
 
 @pytest.fixture

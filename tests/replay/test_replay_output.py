@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import re
 import struct
@@ -78,10 +79,10 @@ def test_a_small_log_on_a_pipe_prints_a_line_per_tenth(tmp_path: Path, name: str
     progress = [ln for ln in lines if re.match(rf"{re.escape(name)}: +\d+% replayed, \d+ s", ln)]
     percents = [int(re.findall(r"(\d+)% replayed", ln)[0]) for ln in progress]
     assert len(percents) >= 5, lines
-    assert all(a < b for a, b in zip(percents, percents[1:], strict=False)), percents  # increasing
+    assert all(a < b for a, b in itertools.pairwise(percents)), percents  # increasing
     assert percents[-1] == 100 and progress[-1].endswith("; writing the report"), progress
     # a line per tenth: no tenth skipped past the first item (a .bin/.ulg header holds no samples)
-    assert all(b - a <= 11 for a, b in zip(percents, percents[1:], strict=False)), percents
+    assert all(b - a <= 11 for a, b in itertools.pairwise(percents)), percents
     assert sum(ln.endswith("writing the report") for ln in lines) == 1, lines
     assert "\r" not in proc.stdout and "Traceback" not in proc.stdout
 
@@ -99,7 +100,7 @@ def test_replay_reports_progress_by_bytes_at_each_percent(background: bool) -> N
     )
     assert seen[-1] == 1.0 and seen.count(1.0) == 1
     assert seen == sorted(seen)
-    steps = [b - a for a, b in zip(seen, seen[1:-1], strict=False)]
+    steps = [b - a for a, b in itertools.pairwise(seen)]
     assert max(steps) < 0.02, max(steps)  # 1 % plus one record
     assert len(seen) >= 50
 

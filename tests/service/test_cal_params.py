@@ -179,7 +179,7 @@ def test_factory_signed_set_is_persisted_to_the_store_and_applies_at_power_on(tm
 
 
 def test_factory_set_creates_a_missing_store(tmp_path: Path) -> None:
-    service, capture = _factory(tmp_path, cal="new.json")
+    service, _capture = _factory(tmp_path, cal="new.json")
     assert service.calibration is None and service.calibration_error is not None  # reason "missing"
     _set(service, _gcs(KEY), "CAL_ACC_OFS_X", 0.2)
     stored = load_calibration(tmp_path / "new.json", SENSOR)

@@ -139,7 +139,7 @@ def test_factory_refused_while_armed(tmp_path: Path) -> None:
 
 def test_arming_in_factory_mode_leaves_it(tmp_path: Path) -> None:
     # An unsigned armed HEARTBEAT (anyone can send one) only holds writes; a signed one ends the session.
-    service, capture = _factory(tmp_path)
+    service, _capture = _factory(tmp_path)
     _armed_heartbeat(service, False)
     assert _mode(service) is Mode.FACTORY
     _armed_heartbeat(service, True)
@@ -153,7 +153,7 @@ def test_arming_in_factory_mode_leaves_it(tmp_path: Path) -> None:
 def test_bad_factory_key_is_a_config_error() -> None:
     from mav_ahrs.config import ConfigError
 
-    with pytest.raises(ConfigError, match="^factory_key_hex"):
+    with pytest.raises(ConfigError, match=r"^factory_key_hex"):
         load_config(None, ["factory_key_hex=abcd"])
 
 
@@ -264,7 +264,7 @@ def test_factory_unsigned_and_wrong_key_writes_rejected_and_counted(tmp_path: Pa
 
 
 def test_factory_replayed_signed_frame_is_rejected(tmp_path: Path) -> None:
-    service, capture = _factory(tmp_path)
+    service, _capture = _factory(tmp_path)
     gcs = _gcs(KEY)
     frame = gcs.param_set_encode(1, 200, b"AHRS_MAG_GATE", 4.5, mavlink2.MAV_PARAM_TYPE_REAL32).pack(gcs)
     service.feed_bytes(frame)

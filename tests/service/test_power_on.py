@@ -449,7 +449,7 @@ def test_selftest_flags_a_ground_station_rate_and_out_of_range_values() -> None:
 
 
 def test_selftest_without_any_input_waits_one_window_then_fails() -> None:
-    st, now = _selftest()
+    st, _now = _selftest()
     assert st.poll((True, "x"), (None, "x"), now=3.9) is None
     results = st.poll((True, "x"), (None, "x"), now=4.0)
     assert results is not None
@@ -459,11 +459,11 @@ def test_selftest_without_any_input_waits_one_window_then_fails() -> None:
 def test_selftest_config_errors_name_the_key() -> None:
     from mav_ahrs.config import ConfigError
 
-    with pytest.raises(ConfigError, match="^selftest.window_s"):
+    with pytest.raises(ConfigError, match=r"^selftest\.window_s"):
         load_config(None, ["selftest.window_s=0"])
-    with pytest.raises(ConfigError, match="^selftest.rate_tolerance"):
+    with pytest.raises(ConfigError, match=r"^selftest\.rate_tolerance"):
         load_config(None, ["selftest.rate_tolerance=1.5"])
-    with pytest.raises(ConfigError, match="did you mean 'selftest.imu_rate_hz'"):
+    with pytest.raises(ConfigError, match=r"did you mean 'selftest\.imu_rate_hz'"):
         load_config(None, ["selftest.imu_rate=50"])
 
 

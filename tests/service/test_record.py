@@ -72,7 +72,7 @@ def test_factory_mode_records_a_tlog_that_replays(tmp_path: Path, start_service:
     # GIVEN the service asked for factory mode with a key, recording; the SITL feeder as the autopilot
     tlog = tmp_path / "factory.tlog"
     t0 = time.time()
-    svc, gcs, db = _run(
+    svc, gcs, _db = _run(
         start_service, tmp_path, "--factory", "--set", f"factory_key_hex={KEY_HEX}", "--record", str(tlog)
     )
     # THEN it was in factory mode, and said that it records

@@ -22,6 +22,8 @@ try:
 except ImportError:  # running from a checkout without an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+import itertools
+
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
 
 from sitl import SimulationRun, scenario_names, simulate
@@ -317,7 +319,7 @@ def test_imu_noise_bias_and_quantisation() -> None:
     assert np.abs(mean_bias - run.truth.gyro_bias_rad_s.mean(axis=0)).max() < 2e-4
     assert np.abs(run.truth.gyro_bias_rad_s[0]).max() > math.radians(0.02)
     temp = run.imu.temperature_c
-    assert 23.0 < temp.min() and temp.max() < 36.0  # near-constant board temperature
+    assert temp.min() > 23.0 and temp.max() < 36.0  # near-constant board temperature
 
 
 def test_thermal_ramp_moves_biases_by_tempco() -> None:
@@ -508,9 +510,9 @@ def test_mavlink_impairments_deterministic() -> None:
     p2 = list(encode_run(run, impairments=imp))
     assert [p.data for p in p1] == [p.data for p in p2]
     assert 0.8 * len(clean) < len(p1) < 0.97 * len(clean)
-    dups = sum(1 for a, b in zip(p1, p1[1:], strict=False) if a.data == b.data)
+    dups = sum(1 for a, b in itertools.pairwise(p1) if a.data == b.data)
     assert dups > 0
-    assert all(b.t_s >= a.t_s for a, b in zip(p1, p1[1:], strict=False))
+    assert all(b.t_s >= a.t_s for a, b in itertools.pairwise(p1))
     raw = [m for m in _parse(b"".join(p.data for p in p1)) if m.get_type() == "RAW_IMU"]
     t_us = np.array([m.time_usec for m in raw])
     assert np.all(np.diff(t_us) >= 0)

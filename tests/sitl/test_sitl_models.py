@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 try:
-    import sitl  # noqa: F401
+    import sitl
 except ImportError:  # running from a checkout without an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
@@ -414,14 +414,14 @@ def test_new_keys_are_validated(tmp_path: Path) -> None:
     cases = {
         "w1": ('segments = [{ type = "hold", duration_s = 12 }]\n[wind]\nspeed = 3\n', "unknown key"),
         "w2": (
-            'vehicle = "fixedwing"\nsegments = [{ type = "hold", duration_s = 12 }]\n[wind]\n'
-            "mean_ned_m_s = [1.0, 0.0, 0.0]\n",
+            ('vehicle = "fixedwing"\nsegments = [{ type = "hold", duration_s = 12 }]\n[wind]\n'
+            "mean_ned_m_s = [1.0, 0.0, 0.0]\n"),
             "wind is modelled",
         ),
         "w3": (
             'vehicle = "handheld"\ndrag_k_per_s = 0.3\nsegments = [{ type = "hold", duration_s = 12 }]\n',
             "drag_k_per_s",
-        ),  # fmt: skip
+        ),
         "w4": ('segments = [{ type = "hold", duration_s = 12 }]\n[rates]\ngps_hz = 5\n', "unknown key"),
     }
     for name, (body, match) in cases.items():

@@ -40,7 +40,7 @@ from mav_ahrs.io.logs.records import (
 from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
 
 os.environ.setdefault("MAVLINK20", "1")  # DFReader imports mavutil, which picks its dialect at import
-from pymavlink.DFReader import DFFormat, null_term  # type: ignore[import-untyped, unused-ignore]  # noqa: E402
+from pymavlink.DFReader import DFFormat, null_term  # type: ignore[import-untyped, unused-ignore]
 
 HEAD1, HEAD2 = 0xA3, 0x95
 FMT_TYPE = 0x80
@@ -154,7 +154,7 @@ class DataflashReader:
                 ftype, null_term(values[2]), int(values[1]), null_term(values[3]), null_term(values[4]),
                 oldfmt=self.formats.get(ftype),
             )  # fmt: skip
-        except Exception:  # an unsupported format character: that type is skipped as garbage
+        except Exception:  # noqa: BLE001 - an unsupported format character: that type is skipped as garbage
             self.stats.bad["bad_format"] += 1
 
     def _units(self, fmtu: Any, values: list[Any]) -> None:

@@ -111,7 +111,7 @@ class UlogReader:
     def __iter__(self) -> Iterator[tuple[str, int, dict[str, Any]]]:
         from mav_ahrs.io.startup import require
 
-        ULog = require("pyulog", "replay", f"reading the PX4 log {self.path.name}").ULog  # noqa: N806
+        ULog = require("pyulog", "replay", f"reading the PX4 log {self.path.name}").ULog
 
         self.stats = ReadStats(bytes_total=self.path.stat().st_size)
         with open(self.path, "rb") as fh:

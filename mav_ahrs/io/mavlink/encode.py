@@ -152,7 +152,7 @@ def health_bits(flags: HealthFlags) -> tuple[int, int, int]:
     return SENSORS_OURS, SENSORS_OURS, health
 
 
-def SYSTEM_STATUS_FOR(flags: HealthFlags) -> int:  # noqa: N802 (reads as a table lookup)
+def SYSTEM_STATUS_FOR(flags: HealthFlags) -> int:  # named as the table lookup it reads as
     """HEARTBEAT system_status: BOOT while aligning, ACTIVE while attitude is valid, else CRITICAL."""
     if flags & HealthFlags.ALIGNING:
         return MAV_STATE_BOOT
@@ -452,9 +452,9 @@ class OutputEncoder:
 
 __all__ = [
     "MAV_COMP_ID_IMU",
+    "SYSTEM_STATUS_FOR",
     "NonFiniteOutput",
     "OutputEncoder",
-    "SYSTEM_STATUS_FOR",
     "estimator_flags",
     "health_bits",
     "wire_times",
