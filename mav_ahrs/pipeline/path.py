@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mav_ahrs.calibration.apply import Corrector
-from mav_ahrs.calibration.correction import corrected_imu, corrected_mag, corrects_imu
+from mav_ahrs.calibration.correction import SampleCorrection
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.io.samples import (
     BaroSample,
@@ -95,19 +95,16 @@ class SamplePipeline:
         self.site = site
         self.site_hooks = site_hooks if site_hooks is not None else SiteHooks()
         self.wall_clock = wall_clock
-        self._cal = Corrector()
-        self._cal_imu = self._cal_mag = False
-        self.corrector = corrector if corrector is not None else Corrector()
+        self._cal = SampleCorrection(corrector if corrector is not None else Corrector())
 
     @property
     def corrector(self) -> Corrector:
         """The calibration correction applied to every IMU and compass sample."""
-        return self._cal
+        return self._cal.corrector
 
     @corrector.setter
     def corrector(self, value: Corrector) -> None:
-        self._cal = value
-        self._cal_imu, self._cal_mag = corrects_imu(value), value.mag is not None
+        self._cal = SampleCorrection(value)
 
     # ------------------------------------------------------------------ samples
     def push(self, sample: Sample | SiteSample) -> bool:
@@ -131,8 +128,9 @@ class SamplePipeline:
         taps = self.taps
         if taps.imu is not None:
             taps.imu(sample)
-        if self._cal_imu:
-            gyro, accel = corrected_imu(self._cal, sample)
+        cal = self._cal
+        if cal.corrects_imu:
+            gyro, accel = cal.imu(sample)
         else:
             gyro, accel = sample.gyro_rad_s, sample.accel_m_s2
         if taps.imu_corrected is not None:
@@ -152,7 +150,8 @@ class SamplePipeline:
         taps = self.taps
         if taps.mag is not None:
             taps.mag(sample)
-        field = corrected_mag(self._cal, sample) if self._cal_mag else sample.field_gauss
+        cal = self._cal
+        field = cal.mag(sample) if cal.corrects_mag else sample.field_gauss
         if taps.mag_corrected is not None:
             taps.mag_corrected(sample.t_s, field)
         self.estimator.push_mag(sample.t_s, field)

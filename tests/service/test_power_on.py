@@ -252,7 +252,7 @@ def test_mav_ahrs_run_applies_the_compass_calibration(
 
 def test_the_fast_per_sample_correction_is_the_correctors_own() -> None:
     from mav_ahrs.calibration import Corrector, ThermalBiasModel
-    from mav_ahrs.calibration.correction import corrected_imu, corrected_mag
+    from mav_ahrs.calibration.correction import SampleCorrection
 
     rng = np.random.default_rng(5)
     c = Corrector(
@@ -262,14 +262,15 @@ def test_the_fast_per_sample_correction_is_the_correctors_own() -> None:
         gyro_thermal=ThermalBiasModel(rng.normal(size=(3, 3)) * 1e-3, 40.0, 20.0, 60.0),
         accel_thermal=ThermalBiasModel(rng.normal(size=(3, 3)) * 1e-2, 40.0, 20.0, 60.0),
     )
+    fast = SampleCorrection(c)
     for temperature in (*rng.uniform(0.0, 80.0, 30), None):  # inside, outside the range, none
         tc = None if temperature is None else float(temperature)
         s = ImuSample(0.0, tuple(rng.normal(size=3)), tuple(rng.normal(size=3) * 9.0), tc)  # type: ignore[arg-type]
-        g, a = corrected_imu(c, s)
+        g, a = fast.imu(s)
         assert np.allclose(g, c.correct_gyro(np.array(s.gyro_rad_s), tc), rtol=0, atol=1e-12)
         assert np.allclose(a, c.correct_accel(np.array(s.accel_m_s2), tc), rtol=0, atol=1e-12)
         m = MagSample(0.0, tuple(rng.normal(size=3) * 0.5))  # type: ignore[arg-type]
-        assert np.allclose(corrected_mag(c, m), c.correct_mag(np.array(m.field_gauss)), rtol=0, atol=1e-12)
+        assert np.allclose(fast.mag(m), c.correct_mag(np.array(m.field_gauss)), rtol=0, atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------
