@@ -35,6 +35,7 @@ BOUNDS: dict[str, tuple[float, float, bool, str]] = {
     "streams.imu_hz": (0.0, 1000.0, True, "Hz (ArduPilot and PX4 send IMU messages at up to ~400 Hz)"),
     "streams.baro_hz": (0.0, 200.0, True, "Hz"),
     "streams.gps_hz": (0.0, 50.0, False, "Hz (0: not asked for)"),
+    "streams.airspeed_hz": (0.0, 50.0, False, "Hz (0: not asked for)"),
     "streams.attitude_hz": (0.0, 400.0, False, "Hz (0: not asked for)"),
     "streams.check_after_s": (0.0, 600.0, True, "s"),
     "streams.ack_timeout_s": (0.0, 30.0, True, "s"),

@@ -31,7 +31,7 @@ from mav_ahrs.core.kalman import AidStatus
 from mav_ahrs.core.params import Coefficients, EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_euler
 from mav_ahrs.core.state import MAG_BIAS, POS_D, VEL_D
-from mav_ahrs.core.step_context import FilterStepContext, gnss_in_use
+from mav_ahrs.core.step_context import FilterStepContext, gnss_in_use, track_motion
 from mav_ahrs.core.strapdown import propagate_nominal
 from mav_ahrs.core.validity import flags
 from mav_ahrs.core.wmm import geomagnetic_field
@@ -44,6 +44,7 @@ REBOOT_TILT_SIGMA_RAD = math.radians(10.0)  # attitude uncertainty added at an a
 REBOOT_YAW_SIGMA_RAD = math.radians(30.0)
 TIME_RESET_S = 1.0  # a step back in time larger than this is an autopilot reboot, not a glitch
 MAG_ABSURD_GAUSS = 20.0
+MAX_AIRSPEED_M_S = 150.0  # beyond any airframe this estimator is for: a wrong unit or a bad packet
 BARO_MIN_PA, BARO_MAX_PA = 1000.0, 120000.0
 
 
@@ -89,6 +90,8 @@ class Estimator:
         self._vehicle_model_detected = drag.vehicle_model_from_mav_type(mav_type)
         assert self._s.drag is not None
         self._s.drag.detected = self._vehicle_model_detected
+        assert self._s.airspeed is not None
+        self._s.airspeed.detected = self._vehicle_model_detected
 
     def set_armed(self, armed: bool) -> None:
         """The autopilot's arming state: the drag aid needs thrust along body z."""
@@ -96,8 +99,8 @@ class Estimator:
             # Motor current changes the compass offset (interference): a new window for the learner.
             self._s.mag.learner.clear()
         self._armed = armed
-        assert self._s.drag is not None
-        self._s.drag.armed = armed
+        assert self._s.drag is not None and self._s.airspeed is not None
+        self._s.drag.armed = self._s.airspeed.armed = armed
 
     @property
     def vehicle_model(self) -> str:
@@ -334,6 +337,24 @@ class Estimator:
         s.pending_gnss = (t, fix)
         return True
 
+    def push_airspeed(self, t_s: float, eas_m_s: float) -> bool:
+        """An equivalent airspeed (VFR_HUD); the newest is fused at the next step (aid_sources.airspeed)."""
+        s = self._s
+        c = s.counters
+        try:
+            t, v = float(t_s), float(eas_m_s)
+        except (TypeError, ValueError):
+            return self._bad(c, "airspeed_rejected", t_s)
+        if not (math.isfinite(t) and math.isfinite(v) and 0.0 <= v <= MAX_AIRSPEED_M_S) or (
+            s.last_airspeed_s is not None and t < s.last_airspeed_s
+        ):
+            return self._bad(c, "airspeed_rejected", t)
+        s.last_airspeed_s = t
+        c["airspeed_accepted"] += 1
+        if s.aligned:
+            s.pending_airspeed = (t, v)
+        return True
+
     def gnss_in_use(self) -> bool:
         return gnss_in_use(self._s, self.params)
 
@@ -378,18 +399,20 @@ class Estimator:
         s = self._s
         inputs = self._close_interval()
         ctx = FilterStepContext(s, self.params, self._kernels, inputs)
-        assert s.gnss is not None and s.drag is not None and s.gravity is not None
+        assert s.gnss is not None and s.drag is not None and s.gravity is not None and s.airspeed is not None
         assert s.mag is not None and s.baro is not None and s.horizontal is not None
         fix, s.pending_gnss = s.pending_gnss, None
         s.gnss.step(ctx, fix)
         s.drag.step(ctx)
+        air, s.pending_airspeed = s.pending_airspeed, None
+        s.airspeed.step(ctx, air)
         s.gravity.step(ctx)
         mag, s.pending_mag = s.pending_mag, None
         s.mag.step(ctx, mag)
         baro, s.pending_baro = s.pending_baro, None
         s.baro.step(ctx, baro)
         s.horizontal.step(ctx)
-        self._track_motion(inputs.time_s, ctx.velocity_aided())
+        track_motion(s, inputs.time_s, ctx.velocity_aided())
         covariance.check(s, inputs.time_s)
 
     def _close_interval(self) -> StepInputs:
@@ -418,19 +441,6 @@ class Estimator:
         s.filt.time_s = t
         s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
         return StepInputs(t, dt, mean_accel, yaw_rate)
-
-    def _track_motion(self, t: float, velocity_aided: bool, tau_s: float = 1.0) -> None:
-        """Low-passed horizontal acceleration of the aided velocity (see gravity_motion_inflation)."""
-        s = self._s
-        v = s.nominal.velocity_ned_m_s
-        last = s.last_aided_velocity
-        s.last_aided_velocity = (t, v) if velocity_aided else None
-        if last is None or t <= last[0]:
-            s.motion_accel_m_s2 = 0.0
-            return
-        dt = t - last[0]
-        a = math.hypot(v[0] - last[1][0], v[1] - last[1][1]) / dt
-        s.motion_accel_m_s2 += min(1.0, dt / tau_s) * (a - s.motion_accel_m_s2)
 
     # ------------------------------------------------------------------ outputs
     def flags(self) -> HealthFlags:

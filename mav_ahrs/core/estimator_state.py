@@ -6,14 +6,22 @@ import math
 from dataclasses import dataclass, field
 
 from mav_ahrs.core import earth as earth_model
-from mav_ahrs.core.aid_sources import baro_height, drag, gnss, gravity, horizontal_constraint, mag_heading
+from mav_ahrs.core.aid_sources import (
+    airspeed,
+    baro_height,
+    drag,
+    gnss,
+    gravity,
+    horizontal_constraint,
+    mag_heading,
+)
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.kalman import AidStatus
 from mav_ahrs.core.rotation import Quat, Vec3
 from mav_ahrs.core.state import FilterState, NominalState
 
-AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss", "drag")
+AID_NAMES = ("gravity", "mag_heading", "baro_height", "horizontal_constraint", "gnss", "drag", "airspeed")
 COUNTER_NAMES = (
     "imu_accepted",
     "imu_rejected_nonfinite",
@@ -35,6 +43,9 @@ COUNTER_NAMES = (
     "gnss_accepted",
     "gnss_rejected_time",
     "gnss_overwritten",
+    "airspeed_accepted",
+    "airspeed_rejected",
+    "airspeed_starts",
     "filter_steps",
     "covariance_resets",
     "mag_hard_iron_suspect",
@@ -105,6 +116,8 @@ class EstimatorState:
     pending_mag: tuple[float, Vec3] | None = None
     pending_baro: tuple[float, float] | None = None
     pending_gnss: tuple[float, gnss.GnssFix] | None = None
+    pending_airspeed: tuple[float, float] | None = None  # time, equivalent airspeed (m/s)
+    last_airspeed_s: float | None = None
     last_gnss_s: float | None = None
     gnss_position_reset: bool = False
     accel_ned_m_s2: Vec3 = (0.0, 0.0, 0.0)  # mean over the last filter interval, gravity removed
@@ -128,6 +141,7 @@ class EstimatorState:
     baro: baro_height.BaroHeightControl | None = None
     gnss: gnss.GnssControl | None = None
     drag: drag.DragControl | None = None
+    airspeed: airspeed.AirspeedControl | None = None
     horizontal: horizontal_constraint.HorizontalConstraintControl | None = None
     # The WMM's field strength (gauss) and inclination (rad) at the site, the learner's priors.
     wmm_field: tuple[float, float] | None = None

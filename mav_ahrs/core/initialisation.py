@@ -7,7 +7,15 @@ import math
 
 from mav_ahrs.core import covariance
 from mav_ahrs.core import earth as earth_model
-from mav_ahrs.core.aid_sources import baro_height, drag, gnss, gravity, horizontal_constraint, mag_heading
+from mav_ahrs.core.aid_sources import (
+    airspeed,
+    baro_height,
+    drag,
+    gnss,
+    gravity,
+    horizontal_constraint,
+    mag_heading,
+)
 from mav_ahrs.core.alignment import AlignmentResult
 from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.kernels import Kernels
@@ -29,6 +37,9 @@ def fresh_state(
     s.drag = drag.DragControl(p)
     s.drag.detected = vehicle_model
     s.drag.armed = armed
+    s.airspeed = airspeed.AirspeedControl(p)
+    s.airspeed.detected = vehicle_model
+    s.airspeed.armed = armed
     s.horizontal = horizontal_constraint.HorizontalConstraintControl()
     s.nominal.latitude_rad = coeffs.latitude_rad
     s.nominal.longitude_rad = math.radians(p.longitude_deg) if p.longitude_deg is not None else 0.0

@@ -43,6 +43,10 @@ _POSITIVE = (
     "gravity_noise_m_s2",
     "drag_noise_m_s2",
     "drag_gate_sigma",
+    "airspeed_noise_m_s",
+    "airspeed_sideslip_sigma_rad",
+    "airspeed_gate_sigma",
+    "airspeed_timeout_s",
     "gravity_norm_tolerance_m_s2",
     "gravity_gate_sigma",
     "gravity_recovery_s",
@@ -283,6 +287,16 @@ class EstimatorParams:
     """1-sigma error of the drag model per filter step (turbulence, thrust changes, vibration)."""
     drag_gate_sigma: float = 5.0
     """Innovation gate for the drag aid, in sigmas."""
+    airspeed_noise_m_s: float = 1.0
+    """1-sigma error of the true airspeed (pitot noise, position error, the EAS -> TAS density)."""
+    airspeed_sideslip_sigma_rad: float = 0.1
+    """1-sigma sideslip of a fixed-wing in flight (the constraint's noise is this times the speed)."""
+    airspeed_gate_sigma: float = 5.0
+    """Innovation gate for the airspeed aid, in sigmas."""
+    airspeed_min_m_s: float = 8.0
+    """Below this equivalent airspeed the airspeed aid does not run (on the ground, a pitot at rest)."""
+    airspeed_timeout_s: float = 2.0
+    """After this long without a fused airspeed the aid restarts: velocity from the airspeed again."""
     gravity_motion_inflation: float = 1.0
     """Gravity-aid noise grows by this times the horizontal acceleration that the aided velocity
     shows (GNSS or drag): an orbit's centripetal acceleration is not read as tilt."""
@@ -298,6 +312,8 @@ class EstimatorParams:
     """Fuse the weak zero-velocity / position-hold pseudo-measurement (only while GNSS is not in use)."""
     enable_drag_aid: bool = True
     """Fuse the rotor-drag model (multirotors only, while GNSS is not in use)."""
+    enable_airspeed_aid: bool = True
+    """Fuse airspeed and the sideslip constraint (fixed-wings only, while GNSS is not in use)."""
     enable_gnss_aid: bool = True
     """Fuse GNSS velocity and position when the autopilot sends them. Off gives an estimator that is
     dissimilar to the autopilot's (no shared GNSS errors)."""
@@ -358,6 +374,8 @@ class EstimatorParams:
         for name in ("drag_linear_per_s", "drag_quadratic_per_m", "gravity_motion_inflation"):
             if not 0.0 <= getattr(self, name) <= 10.0:
                 raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")
+        if not 0.0 <= self.airspeed_min_m_s <= 100.0:
+            raise ValueError(f"airspeed_min_m_s: {self.airspeed_min_m_s} is outside [0, 100]")
         if not 0.0 <= self.mag_delay_s <= 0.5:
             raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
         if not 0.0 <= self.baro_delay_s <= 0.5:

@@ -3,6 +3,8 @@ mav_ahrs.core.aid_sources.context), made over the estimator's state."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mav_ahrs.core import covariance
@@ -45,6 +47,7 @@ class FilterStepContext:
         self._kernels = kernels
         self._inputs = inputs
         self.drag_on = False
+        self.airspeed_on = False
 
     @property
     def inputs(self) -> StepInputs:
@@ -98,7 +101,7 @@ class FilterStepContext:
         return gnss_in_use(self._s, self._params)
 
     def velocity_aided(self) -> bool:
-        return self.gnss_in_use() or self.drag_on
+        return self.gnss_in_use() or self.drag_on or self.airspeed_on
 
     def attitude_sigmas(self) -> tuple[float, float, float]:
         return covariance.attitude_sigmas(self._s)
@@ -145,3 +148,16 @@ class FilterStepContext:
 
     def set_power_on_height(self, height_m: float) -> None:
         self._s.power_on_height_m = height_m
+
+
+def track_motion(s: EstimatorState, t: float, velocity_aided: bool, tau_s: float = 1.0) -> None:
+    """Low-passed horizontal acceleration of the aided velocity (see gravity_motion_inflation)."""
+    v = s.nominal.velocity_ned_m_s
+    last = s.last_aided_velocity
+    s.last_aided_velocity = (t, v) if velocity_aided else None
+    if last is None or t <= last[0]:
+        s.motion_accel_m_s2 = 0.0
+        return
+    dt = t - last[0]
+    a = math.hypot(v[0] - last[1][0], v[1] - last[1][1]) / dt
+    s.motion_accel_m_s2 += min(1.0, dt / tau_s) * (a - s.motion_accel_m_s2)

@@ -71,6 +71,19 @@ class GnssSample:
 
 
 @dataclass(frozen=True, slots=True)
+class AirspeedSample:
+    """An equivalent airspeed (m/s) from the autopilot's pitot (VFR_HUD.airspeed), stamped with the
+    newest IMU time (VFR_HUD carries none)."""
+
+    t_s: float
+    eas_m_s: float
+    source: str = ""
+
+    def __reduce__(self) -> tuple[type[AirspeedSample], tuple[object, ...]]:
+        return AirspeedSample, (self.t_s, self.eas_m_s, self.source)
+
+
+@dataclass(frozen=True, slots=True)
 class Position:
     """A position fix (a 3-D GNSS fix, or the autopilot's own position solution): the site for
     gravity, earth rate and declination (mav_ahrs.pipeline.site.SiteLearner), never fused.
@@ -93,7 +106,7 @@ class SystemTime:
     unix_time_s: float
 
 
-Sample = ImuSample | MagSample | BaroSample | GnssSample
+Sample = ImuSample | MagSample | BaroSample | GnssSample | AirspeedSample
 SiteSample = Position | SystemTime
 
 NULL_ISLAND_DEG = 0.01  # an autopilot without a fix sends 0, 0 (ArduPlane: 0.00000, 0.00012)

@@ -35,7 +35,8 @@ class StreamsConfig:
     REQUEST_DATA_STREAM (ArduPilot's SRn_* groups). ``check_after_s`` later the rates received are
     logged in one line, with what to set on the autopilot when they fall short. The messages are the
     configured ``ingest.imu_message`` / ``mag_message`` / ``baro_message``, plus GPS_RAW_INT (the site
-    and the GNSS aid), ATTITUDE (the autopilot's own estimate, for comparison) and SYSTEM_TIME (1 Hz)."""
+    and the GNSS aid), ATTITUDE (the autopilot's own estimate, for comparison), VFR_HUD (a fixed-wing's
+    airspeed) and SYSTEM_TIME (1 Hz)."""
 
     request: bool = True
     """Ask the autopilot for the streams (false: take what it sends, e.g. when a router's GCS sets them)."""
@@ -47,6 +48,9 @@ class StreamsConfig:
     """Rate asked for GPS_RAW_INT (0: not asked for)."""
     attitude_hz: float = 10.0
     """Rate asked for the autopilot's ATTITUDE (0: not asked for)."""
+    airspeed_hz: float = 10.0
+    """Rate asked for VFR_HUD, whose airspeed the fixed-wing airspeed aid fuses (0: not asked for).
+    Asked for, not judged: a multirotor's VFR_HUD is not an input."""
     check_after_s: float = 5.0
     """Seconds of received messages judged, once the requests are answered, before the one-line verdict."""
     ack_timeout_s: float = 1.0
@@ -81,6 +85,7 @@ _GROUP = {
     ),
     "GPS_RAW_INT": (mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS, "EXT_STAT"),
     "ATTITUDE": (mavlink2.MAV_DATA_STREAM_EXTRA1, "EXTRA1"),
+    "VFR_HUD": (mavlink2.MAV_DATA_STREAM_EXTRA2, "EXTRA2"),
     "SYSTEM_TIME": (mavlink2.MAV_DATA_STREAM_EXTRA3, "EXTRA3"),
 }
 _RESULT_NAMES = {
@@ -114,6 +119,7 @@ def wanted_streams(streams: StreamsConfig, ingest: IngestConfig) -> list[Wanted]
     add(ingest.baro_message, streams.baro_hz, True)
     add("GPS_RAW_INT", streams.gps_hz, False)
     add("ATTITUDE", streams.attitude_hz, False)
+    add("VFR_HUD", streams.airspeed_hz, False, judged=False)
     add("SYSTEM_TIME", SYSTEM_TIME_HZ, False, judged=False)
     return out
 

@@ -11,7 +11,7 @@ import numpy as np
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, quat_to_euler_array
-from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
+from mav_ahrs.io.samples import AirspeedSample, BaroSample, GnssSample, ImuSample, MagSample
 from mav_ahrs.pipeline.path import SamplePipeline
 
 _IMU, _MAG, _BARO, _GNSS = 2, 0, 1, 3  # at equal timestamps mag and baro go first, so the IMU step sees them
@@ -68,14 +68,14 @@ def run_batch(
     pressure_pa: FloatArray | None = None,
     estimator: Estimator | None = None,
     on_sample: Callable[[int, EstimatorOutput], None] | None = None,
-    gnss: Sequence[GnssSample] = (),
+    gnss: Sequence[GnssSample | AirspeedSample] = (),
     armed_from_s: float | None = None,
 ) -> BatchResult:
     """Feed the streams in timestamp order and record the solution after every IMU sample.
 
     ``on_sample(i, output)`` is called after IMU sample i (a live view hooks in here).
-    ``gnss``: fixes to merge in; ``armed_from_s``: the vehicle is disarmed before, armed after (as
-    its HEARTBEAT would say).
+    ``gnss``: fixes (and airspeeds) to merge in, in time order; ``armed_from_s``: the vehicle is
+    disarmed before, armed after (as its HEARTBEAT would say).
     """
     est = estimator if estimator is not None else Estimator(params)
     pipe = SamplePipeline(est)  # no calibration, taps, site learning or output clock: every sample
@@ -110,7 +110,7 @@ def run_batch(
         elif kind == _MAG:
             pipe.push_mag(MagSample(mag_tl[i], tuple(mag_list[i])))
         elif kind == _GNSS:
-            pipe.push_gnss(gnss[i])
+            pipe.push(gnss[i])
         else:
             pipe.push_baro(BaroSample(baro_tl[i], pressure[i]))
     return rows.result(imu_t, est.counters)

@@ -22,6 +22,7 @@ from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.calibration.correction import SampleCorrection
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.io.samples import (
+    AirspeedSample,
     BaroSample,
     GnssSample,
     ImuSample,
@@ -117,6 +118,8 @@ class SamplePipeline:
             self.push_baro(sample)
         elif isinstance(sample, GnssSample):
             self.push_gnss(sample)
+        elif isinstance(sample, AirspeedSample):
+            self.estimator.push_airspeed(sample.t_s, sample.eas_m_s)
         elif isinstance(sample, Position):
             self.push_position(sample)
         elif isinstance(sample, SystemTime):

@@ -18,7 +18,7 @@ from mav_ahrs.core.estimator import Estimator, EstimatorOutput
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray
-from mav_ahrs.io.samples import GnssSample
+from mav_ahrs.io.samples import AirspeedSample, GnssSample
 from mav_ahrs.pipeline.batch import BatchResult, run_batch
 
 # Targets from the foundation issue, for the default MEMS error levels.
@@ -94,6 +94,14 @@ def pure_sins_params(run: Any) -> EstimatorParams:
     )
 
 
+def airspeed_samples(run: Any) -> list[AirspeedSample]:
+    """The run's VFR_HUD airspeeds (equivalent airspeed) as the ingest makes them."""
+    a = run.airspeed
+    if a is None:
+        return []
+    return [AirspeedSample(float(t), float(v), "VFR_HUD") for t, v in zip(a.t_s, a.eas_m_s, strict=True)]
+
+
 def gnss_samples(run: Any) -> list[GnssSample]:
     """The run's GPS_RAW_INT fixes as the ingest makes them (no vertical velocity: GPS_RAW_INT has none)."""
     g = run.gnss
@@ -140,7 +148,7 @@ def run_scenario(
         run.baro.pressure_pa,
         estimator=est,
         on_sample=on_sample,
-        gnss=gnss_samples(run),
+        gnss=sorted([*gnss_samples(run), *airspeed_samples(run)], key=lambda s: s.t_s),
         armed_from_s=stationary[0][1] if stationary else None,
     )
 

@@ -15,7 +15,7 @@ from mav_ahrs.io.mavlink.decode import (
     orientation_names,
     sensor_rotation_matrix,
 )
-from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample
+from mav_ahrs.io.samples import AirspeedSample, BaroSample, ImuSample, MagSample
 
 G = 9.80665
 HR_ALL_IMU = 0x3F | 0x1000  # accel, gyro, temperature
@@ -505,3 +505,19 @@ def test_counters_are_all_present_from_the_start() -> None:
 def test_bad_ingest_config_names_its_field(kwargs: dict[str, Any], key: str) -> None:
     with pytest.raises(ValueError, match=key):
         IngestConfig(**kwargs)
+
+
+# ---------------------------------------------------------------------------- airspeed
+def test_vfr_hud_airspeed_is_an_airspeed_sample_at_the_newest_imu_time() -> None:
+    # GIVEN an autopilot's VFR_HUD before and after its first RAW_IMU
+    ingest = Ingest(IngestConfig())
+    ap = Autopilot()
+    hud = ap.wire(ap.mav.vfr_hud_encode(21.5, 23.0, 90, 60, 100.0, 1.5))
+    # WHEN it arrives before any IMU time THEN it is counted, not stamped with a guess
+    assert ingest.feed(hud) == [] and ingest.counters["airspeed_unstamped"] == 1
+    ingest.feed(ap.raw_imu(2_500_000))
+    (sample,) = ingest.feed(ap.wire(ap.mav.vfr_hud_encode(21.5, 23.0, 90, 60, 100.0, 1.5)))
+    # THEN the airspeed (not the ground speed) at the IMU's 2.5 s, from VFR_HUD
+    assert isinstance(sample, AirspeedSample)
+    assert (sample.t_s, sample.eas_m_s, sample.source) == (pytest.approx(2.5), pytest.approx(21.5), "VFR_HUD")
+    assert ingest.counters["airspeed"] == 1

@@ -30,11 +30,12 @@ from mav_ahrs.io.mavlink.decode import IngestConfig
 from mav_ahrs.io.stream_requests import StreamRequester, wanted_streams
 
 ID = {name: int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")) for name in (
-    "RAW_IMU", "SCALED_PRESSURE", "GPS_RAW_INT", "ATTITUDE", "SYSTEM_TIME")}  # fmt: skip
+    "RAW_IMU", "SCALED_PRESSURE", "GPS_RAW_INT", "ATTITUDE", "VFR_HUD", "SYSTEM_TIME")}  # fmt: skip
 GROUPS = {
     mavlink2.MAV_DATA_STREAM_RAW_SENSORS: ("RAW_IMU", "SCALED_PRESSURE"),
     mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: ("GPS_RAW_INT",),
     mavlink2.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    mavlink2.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
     mavlink2.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME",),
 }
 
@@ -216,12 +217,12 @@ def test_set_message_interval_is_sent_and_the_autopilot_starts_streaming(
     assert asked[ID["ATTITUDE"]] == pytest.approx(100_000.0)
     assert ID["SYSTEM_TIME"] in asked
     assert not ap.of("REQUEST_DATA_STREAM"), "every command was accepted: no fallback"
-    assert "autopilot streams ok (SET_MESSAGE_INTERVAL accepted 5/5)" in line, line
+    assert "autopilot streams ok (SET_MESSAGE_INTERVAL accepted 6/6)" in line, line
     rate = float(re.search(r"RAW_IMU (\d+) Hz", line).group(1))  # type: ignore[union-attr]
     assert 80 <= rate <= 120, line
     assert svc.stop() == 0
     counters = svc.final_counters()
-    assert counters["counters"]["stream_requests"] == 5
+    assert counters["counters"]["stream_requests"] == 6
     assert counters["ingest"]["imu"] > 100  # the samples reached the estimator
 
 
@@ -241,10 +242,12 @@ def test_no_ack_falls_back_to_request_data_stream(
         mavlink2.MAV_DATA_STREAM_RAW_SENSORS: 100,
         mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: 5,
         mavlink2.MAV_DATA_STREAM_EXTRA1: 10,
+        mavlink2.MAV_DATA_STREAM_EXTRA2: 10,
         mavlink2.MAV_DATA_STREAM_EXTRA3: 1,
     }
-    assert "autopilot streams ok" in line and "REQUEST_DATA_STREAM RAW_SENS+EXT_STAT+EXTRA1+EXTRA3" in line
-    assert "unanswered: 5" in line, line
+    assert "autopilot streams ok" in line, line
+    assert "REQUEST_DATA_STREAM RAW_SENS+EXT_STAT+EXTRA1+EXTRA2+EXTRA3" in line, line
+    assert "unanswered: 6" in line, line
     assert "WARNING" not in line
 
 
@@ -256,7 +259,7 @@ def test_refused_everywhere_says_what_to_set_on_px4(
     svc.wait_up()
     ap = autopilot(port, "deny", data_streams=False, autopilot=mavlink2.MAV_AUTOPILOT_PX4)
     line = _wait_for(svc, r"autopilot streams")[0]
-    assert len(ap.of("COMMAND_LONG", mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL)) == 5  # each answered: DENIED
+    assert len(ap.of("COMMAND_LONG", mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL)) == 6  # each answered: DENIED
     assert "WARNING" in line and "short of what the estimator needs" in line, line
     assert "refused: DENIED" in line and "RAW_IMU 0/100 Hz" in line and "SCALED_PRESSURE 0/25 Hz" in line
     assert "mavlink stream -d /dev/ttySx -s RAW_IMU -r 100" in line, line
@@ -295,7 +298,7 @@ def test_asks_again_after_the_autopilot_reboots(
     lines = _wait_for(svc, r"autopilot streams ok", count=2)  # ...and asked for again
     assert len(ap.of("COMMAND_LONG")) == 2 * n_before
     assert ap.intervals_s.get("RAW_IMU") == pytest.approx(0.01)
-    assert "accepted 5/5" in lines[1]
+    assert "accepted 6/6" in lines[1]
 
 
 def test_request_streams_off_sends_nothing(
@@ -321,9 +324,12 @@ def test_wanted_streams_follow_the_ingest_config() -> None:
         ("HIGHRES_IMU", 250.0, True),  # IMU, mag and baro in one message: asked for once
         ("GPS_RAW_INT", 5.0, False),
         ("ATTITUDE", 10.0, False),
+        ("VFR_HUD", 10.0, False),  # a fixed-wing's airspeed: asked for, never judged
         ("SYSTEM_TIME", 1.0, False),
     ]
-    two = wanted_streams(StreamsConfig(gps_hz=0, attitude_hz=0), IngestConfig(mag_message="SCALED_IMU2"))
+    two = wanted_streams(
+        StreamsConfig(gps_hz=0, attitude_hz=0, airspeed_hz=0), IngestConfig(mag_message="SCALED_IMU2")
+    )
     assert [w.name for w in two] == ["RAW_IMU", "SCALED_IMU2", "SCALED_PRESSURE", "SYSTEM_TIME"]
 
 
@@ -360,7 +366,7 @@ def test_stream_config_bounds(key: str) -> None:
 
 def test_streams_that_stop_after_an_ok_verdict_are_asked_for_again(caplog: pytest.LogCaptureFixture) -> None:
     """A router or GCS resetting the rates later (MAVProxy's periodic REQUEST_DATA_STREAM): asked again."""
-    cfg = StreamsConfig(imu_hz=100, baro_hz=20, gps_hz=0, attitude_hz=0, check_after_s=2)
+    cfg = StreamsConfig(imu_hz=100, baro_hz=20, gps_hz=0, attitude_hz=0, airspeed_hz=0, check_after_s=2)
     r = StreamRequester(cfg, IngestConfig(), started_s=0.0)
     ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
 
@@ -447,7 +453,7 @@ def test_stream_requests_through_mavproxy_as_the_router(
         ours = [m for m in ap.of("COMMAND_LONG") if m.get_srcComponent() == 200]
         assert {int(m.param1) for m in ours} >= {ID["RAW_IMU"], ID["SCALED_PRESSURE"]}, ours
         assert not [m for m in ap.of("REQUEST_DATA_STREAM") if m.get_srcComponent() != 200]  # --streamrate=-1
-        assert "autopilot streams ok (SET_MESSAGE_INTERVAL accepted 5/5)" in line, line
+        assert "autopilot streams ok (SET_MESSAGE_INTERVAL accepted 6/6)" in line, line
         assert mavproxy.poll() is None, (tmp_path / "mavproxy.log").read_text()[-3000:]
     finally:
         stop_process(mavproxy)

@@ -77,6 +77,7 @@ class AidContext(Protocol):
         ...
 
     drag_on: bool  # set by the drag control: the rotor-drag aid carries the velocity this step
+    airspeed_on: bool  # set by the airspeed control: airspeed and sideslip carry the velocity
 
     def status(self, name: str) -> AidStatus: ...
 

@@ -86,7 +86,7 @@ class HorizontalConstraintControl:
             x.velocity_ned_m_s[1],
             offset_n,
             offset_e,
-            (100.0 * sigma_v) ** 2 if ctx.drag_on else sigma_v**2,
+            (100.0 * sigma_v) ** 2 if ctx.velocity_aided() else sigma_v**2,
             p.horizontal_position_sigma_m**2,
         )
         sm, _ = ctx.gate(status, obs, 1.0)

@@ -10,7 +10,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from mav_ahrs.io.samples import BaroSample, GnssSample, ImuSample, MagSample
+from mav_ahrs.io.samples import AirspeedSample, BaroSample, GnssSample, ImuSample, MagSample
 from mav_ahrs.io.samples import Position as Position  # re-exported: the readers yield it
 from mav_ahrs.io.samples import SystemTime as SystemTime
 
@@ -46,7 +46,7 @@ class Event:
     value: str = ""
 
 
-Sample = ImuSample | MagSample | BaroSample | GnssSample
+Sample = ImuSample | MagSample | BaroSample | GnssSample | AirspeedSample
 Item = Sample | RefAttitude | RefAltitude | Position | SystemTime | Event
 
 

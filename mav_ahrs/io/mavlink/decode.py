@@ -38,6 +38,7 @@ from mav_ahrs.io.mavlink.decode_config import (
 )
 from mav_ahrs.io.mavlink.decode_rotation import Matrix3, orientation_names, rotate, sensor_rotation_matrix
 from mav_ahrs.io.samples import (
+    AirspeedSample,
     BaroSample,
     GnssSample,
     ImuSample,
@@ -76,6 +77,8 @@ COUNTER_NAMES = (
     "other_instance",
     "gnss",  # GNSS fixes emitted
     "gnss_unstamped",  # a GNSS fix before any IMU time to stamp it with
+    "airspeed",  # VFR_HUD airspeeds emitted
+    "airspeed_unstamped",  # a VFR_HUD before any IMU time to stamp it with
     "ignored_type",
     "source_changes",  # provisional source lock replaced by an autopilot heartbeat
     # Clock validation (live: ``feed(msg, now=...)``): named rejections, never a new time base.
@@ -160,7 +163,7 @@ class Ingest:
             self._heartbeat(msg, now)
             return []
         roles = self._roles.get(mtype)
-        if roles is None and mtype not in ("SYSTEM_TIME", "GPS_RAW_INT"):
+        if roles is None and mtype not in ("SYSTEM_TIME", "GPS_RAW_INT", "VFR_HUD"):
             self.counters["ignored_type"] += 1
             return []
         if self.require_signed and not signed:
@@ -181,6 +184,8 @@ class Ingest:
         if roles is None:
             if mtype == "GPS_RAW_INT":
                 return self._gnss(msg)
+            if mtype == "VFR_HUD":
+                return self._airspeed(msg)
             self._system_time(msg)
             return []
         out: list[Sample] = []
@@ -251,6 +256,15 @@ class Ingest:
             t_us = imu_us
         self.counters["gnss"] += 1
         return [GnssSample(t_us * 1e-6, gnss_fix_from_gps_raw_int(msg), "GPS_RAW_INT")]
+
+    def _airspeed(self, msg: Any) -> list[Sample]:
+        """VFR_HUD -> AirspeedSample at the newest IMU time; the estimator checks the value."""
+        imu_us = self._streams["imu"].last_t_us
+        if imu_us is None:
+            self.counters["airspeed_unstamped"] += 1
+            return []
+        self.counters["airspeed"] += 1
+        return [AirspeedSample(imu_us * 1e-6, float(msg.airspeed), "VFR_HUD")]
 
     def _system_time(self, msg: Any) -> None:
         """SYSTEM_TIME from the source: time_boot_ms going back is a reboot, so follow the new clock."""
