@@ -76,8 +76,8 @@ def observe(
     airspeed_var: float,
     sideslip_sigma_rad: float,
 ) -> Observation:
-    """Residuals [TAS - |v|, 0 - v_b,y]; None of the slopes is defined at v = 0 (the control starts
-    the velocity from the airspeed first)."""
+    """Residuals [TAS - |v|, 0 - v_b,y]. |v| has no slope at v = 0: the control starts the velocity
+    from the airspeed before it observes."""
     c_bn = quat_to_dcm(quat_wxyz)
     v_n = np.asarray(velocity_ned_m_s, dtype=float)
     speed = float(np.linalg.norm(v_n))
@@ -158,7 +158,9 @@ class AirspeedControl:
         self.learn_scale(pitot_tas, ctx.accel_ned_m_s2, ctx.inputs.yaw_rate_rad_s, ctx.inputs.interval_s)
         tas = self.scale * pitot_tas
         status.active = ctx.airspeed_on = True
-        if self.last_fused_s is None or t - self.last_fused_s > self.timeout_s:
+        v = x.velocity_ned_m_s
+        stale = self.last_fused_s is None or t - self.last_fused_s > self.timeout_s
+        if stale or math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) < 0.5 * self.min_m_s:
             self._start(ctx, tas)
         obs = observe(x.quat_wxyz, x.velocity_ned_m_s, tas, self.airspeed_var, self.sideslip_sigma_rad)
         if ctx.gate_and_fuse(status, obs, self.gate, MASK_TILT_ONLY):

@@ -158,3 +158,19 @@ def test_given_our_sitl_plane_without_gnss_when_the_aid_is_on_then_tilt_holds_be
     assert on.roll_pitch_max_deg < 0.7 * off.roll_pitch_max_deg
     assert on.consistency_2sigma >= 0.9
     assert result.counters["airspeed_starts"] >= 1 and result.counters["airspeed_accepted"] > 1000
+
+
+def test_given_the_aid_running_when_the_velocity_state_is_near_zero_then_it_restarts_not_divides() -> None:
+    """GIVEN the aid fused a moment ago WHEN something has left the velocity state at rest THEN the
+    next step starts the velocity from the airspeed again (|v| has no slope at 0: no NaN in H)."""
+    h = _fixed_wing()
+    control = h.s.airspeed
+    assert control is not None
+    t = h.ctx.inputs.time_s
+    control.step(h.ctx, (t, 22.0))
+    h.s.nominal.velocity_ned_m_s = (0.0, 0.0, 0.0)
+    ctx = h.step(t + 0.08)
+    control.step(ctx, (t + 0.08, 22.0))
+    assert h.s.counters["airspeed_starts"] == 2
+    assert all(np.isfinite(obs.jacobian).all() for obs, _ in h.fused)
+    assert math.hypot(*h.s.nominal.velocity_ned_m_s) > 20.0
