@@ -31,7 +31,7 @@ from mav_ahrs.core.kalman import AidStatus
 from mav_ahrs.core.params import Coefficients, EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_euler
 from mav_ahrs.core.state import MAG_BIAS, POS_D, VEL_D
-from mav_ahrs.core.step_context import FilterStepContext, gnss_in_use, track_motion
+from mav_ahrs.core.step_context import FilterStepContext, end_step, gnss_in_use
 from mav_ahrs.core.strapdown import propagate_nominal
 from mav_ahrs.core.validity import flags
 from mav_ahrs.core.wmm import geomagnetic_field
@@ -44,7 +44,6 @@ REBOOT_TILT_SIGMA_RAD = math.radians(10.0)  # attitude uncertainty added at an a
 REBOOT_YAW_SIGMA_RAD = math.radians(30.0)
 TIME_RESET_S = 1.0  # a step back in time larger than this is an autopilot reboot, not a glitch
 MAG_ABSURD_GAUSS = 20.0
-MAX_AIRSPEED_M_S = 150.0  # beyond any airframe this estimator is for: a wrong unit or a bad packet
 BARO_MIN_PA, BARO_MAX_PA = 1000.0, 120000.0
 
 
@@ -230,8 +229,8 @@ class Estimator:
                     s.last_time_jump_s = s.disrupted_s = t
                     if s.aligned:
                         covariance.inflate_attitude(s, REBOOT_TILT_SIGMA_RAD, REBOOT_YAW_SIGMA_RAD)
-                    s.last_mag_s = s.last_baro_s = None
-                    s.pending_mag = s.pending_baro = None
+                    s.last_mag_s = s.last_baro_s = s.last_airspeed_s = s.last_gnss_s = None
+                    s.pending_mag = s.pending_baro = s.pending_airspeed = None
                     return False
                 return self._bad(c, "imu_rejected_time", t)
         c["imu_accepted"] += 1
@@ -340,19 +339,16 @@ class Estimator:
     def push_airspeed(self, t_s: float, eas_m_s: float) -> bool:
         """An equivalent airspeed (VFR_HUD); the newest is fused at the next step (aid_sources.airspeed)."""
         s = self._s
-        c = s.counters
-        try:
-            t, v = float(t_s), float(eas_m_s)
-        except (TypeError, ValueError):
-            return self._bad(c, "airspeed_rejected", t_s)
-        if not (math.isfinite(t) and math.isfinite(v) and 0.0 <= v <= MAX_AIRSPEED_M_S) or (
-            s.last_airspeed_s is not None and t < s.last_airspeed_s
-        ):
-            return self._bad(c, "airspeed_rejected", t)
+        assert s.airspeed is not None
+        verdict, t = s.airspeed.admit(s.last_airspeed_s, t_s, eas_m_s)
+        if verdict == "rejected":
+            return self._bad(s.counters, "airspeed_rejected", t)
+        s.counters[f"airspeed_{verdict}"] += 1
+        if verdict == "ignored":
+            return False
         s.last_airspeed_s = t
-        c["airspeed_accepted"] += 1
         if s.aligned:
-            s.pending_airspeed = (t, v)
+            s.pending_airspeed = (t, float(eas_m_s))
         return True
 
     def gnss_in_use(self) -> bool:
@@ -412,7 +408,7 @@ class Estimator:
         baro, s.pending_baro = s.pending_baro, None
         s.baro.step(ctx, baro)
         s.horizontal.step(ctx)
-        track_motion(s, inputs.time_s, ctx.velocity_aided())
+        end_step(s, ctx)
         covariance.check(s, inputs.time_s)
 
     def _close_interval(self) -> StepInputs:

@@ -44,6 +44,7 @@ COUNTER_NAMES = (
     "gnss_rejected_time",
     "gnss_overwritten",
     "airspeed_accepted",
+    "airspeed_ignored",
     "airspeed_rejected",
     "airspeed_starts",
     "filter_steps",
@@ -123,6 +124,8 @@ class EstimatorState:
     accel_ned_m_s2: Vec3 = (0.0, 0.0, 0.0)  # mean over the last filter interval, gravity removed
     # Horizontal acceleration that the aided (post-update) velocity shows, low-passed (m/s^2).
     motion_accel_m_s2: float = 0.0
+    # The last filter step's velocity was air-relative (drag or airspeed aid, no GNSS).
+    air_relative_velocity: bool = False
     last_aided_velocity: tuple[float, Vec3] | None = None
     last_mag_s: float | None = None
     sigma_cache: tuple[float, float, float] | None = None

@@ -374,8 +374,8 @@ class EstimatorParams:
         for name in ("drag_linear_per_s", "drag_quadratic_per_m", "gravity_motion_inflation"):
             if not 0.0 <= getattr(self, name) <= 10.0:
                 raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")
-        if not 0.0 <= self.airspeed_min_m_s <= 100.0:
-            raise ValueError(f"airspeed_min_m_s: {self.airspeed_min_m_s} is outside [0, 100]")
+        if not 1.0 <= self.airspeed_min_m_s <= 100.0:
+            raise ValueError(f"airspeed_min_m_s: {self.airspeed_min_m_s} is outside [1, 100]")
         if not 0.0 <= self.mag_delay_s <= 0.5:
             raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
         if not 0.0 <= self.baro_delay_s <= 0.5:

@@ -100,6 +100,10 @@ class FilterStepContext:
     def gnss_in_use(self) -> bool:
         return gnss_in_use(self._s, self._params)
 
+    @property
+    def velocity_was_air_relative(self) -> bool:
+        return self._s.air_relative_velocity
+
     def velocity_aided(self) -> bool:
         return self.gnss_in_use() or self.drag_on or self.airspeed_on
 
@@ -161,3 +165,10 @@ def track_motion(s: EstimatorState, t: float, velocity_aided: bool, tau_s: float
     dt = t - last[0]
     a = math.hypot(v[0] - last[1][0], v[1] - last[1][1]) / dt
     s.motion_accel_m_s2 += min(1.0, dt / tau_s) * (a - s.motion_accel_m_s2)
+
+
+def end_step(s: EstimatorState, ctx: FilterStepContext) -> None:
+    """What the next step must know of this one: the aided velocity's motion, and whether it was
+    air-relative."""
+    track_motion(s, ctx.inputs.time_s, ctx.velocity_aided())
+    s.air_relative_velocity = ctx.drag_on or ctx.airspeed_on

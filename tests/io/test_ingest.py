@@ -521,3 +521,13 @@ def test_vfr_hud_airspeed_is_an_airspeed_sample_at_the_newest_imu_time() -> None
     assert isinstance(sample, AirspeedSample)
     assert (sample.t_s, sample.eas_m_s, sample.source) == (pytest.approx(2.5), pytest.approx(21.5), "VFR_HUD")
     assert ingest.counters["airspeed"] == 1
+
+
+def test_a_nan_vfr_hud_airspeed_is_no_airspeed_not_a_sample() -> None:
+    # GIVEN a PX4-style VFR_HUD whose airspeed is NaN (no airspeed sensor is its source)
+    ingest = Ingest(IngestConfig())
+    ap = Autopilot()
+    ingest.feed(ap.raw_imu(1_000_000))
+    # WHEN it arrives THEN no sample, and it is counted as unavailable (not as a fault)
+    assert ingest.feed(ap.wire(ap.mav.vfr_hud_encode(math.nan, 3.0, 90, 40, 10.0, 0.0))) == []
+    assert ingest.counters["airspeed_unavailable"] == 1 and ingest.counters["airspeed"] == 0

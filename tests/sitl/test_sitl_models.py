@@ -362,9 +362,10 @@ def test_held_baro_and_mag_values(tmp_path: Path) -> None:
 def test_baro_reads_the_height_of_delay_s_before_its_timestamp() -> None:
     from sitl.atmosphere import altitude_from_pressure
 
-    for baro in ({"delay_s": 0.1}, {"delay_s": 0.1, "true_rate_hz": 10.0}):
+    for baro in ({"delay_s": 0.1, "true_rate_hz": 0.0}, {"delay_s": 0.1, "true_rate_hz": 10.0}):
         run = simulate("held_baro", seed=1, ideal=True, overrides={"baro": baro})
         b, tr = run.baro, run.truth
+        assert (b.fresh is not None and not b.fresh.all()) == (baro["true_rate_hz"] > 0)  # both branches
         made = b.sample_t_s if b.sample_t_s is not None else b.t_s
         sensed = altitude_from_pressure(b.pressure_pa)
         climbing = np.abs(np.interp(made, tr.t_s, -tr.vel_ned_m_s[:, 2])) > 0.5

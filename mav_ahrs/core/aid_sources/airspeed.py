@@ -51,6 +51,8 @@ GAS_CONSTANT_AIR_J_KG_K = 287.053
 ISA_LAPSE_K_M = 0.0065
 ISA_SEA_LEVEL_K = 288.15
 SAMPLE_MAX_AGE_S = 0.5  # an older sample describes another part of the flight
+MAX_AIRSPEED_M_S = 150.0  # beyond any airframe this estimator is for: a wrong unit or a bad packet
+TIME_RESET_S = 1.0  # as the estimator's: a step back larger than this is an autopilot reboot
 SCALE_TAU_S = 20.0  # the pitot scale's low-pass over turning time
 SCALE_MIN_RATE_RAD_S = 0.15  # a turn: below this |a| / |omega| is too noisy
 SCALE_MIN_ACCEL_M_S2 = 2.0
@@ -80,7 +82,7 @@ def observe(
     from the airspeed before it observes."""
     c_bn = quat_to_dcm(quat_wxyz)
     v_n = np.asarray(velocity_ned_m_s, dtype=float)
-    speed = float(np.linalg.norm(v_n))
+    speed = max(float(np.linalg.norm(v_n)), 1e-3)  # the control restarts a velocity this small
     lateral_row = c_bn.T[1, :]
     h = np.zeros((2, ERROR_STATE_SIZE))
     h[0, VEL] = v_n / speed
@@ -120,6 +122,21 @@ class AirspeedControl:
     def vehicle_model(self) -> str:
         return self.detected if self.configured == "auto" else self.configured
 
+    def admit(self, last_s: float | None, t_s: object, eas_m_s: object) -> tuple[str, float]:
+        """'accepted', 'ignored' (not a fixed-wing; NaN, which PX4 sends for "no airspeed sensor")
+        or 'rejected' (a bad time, a negative or absurd value: a fault), and the time as a float."""
+        try:
+            t, v = float(t_s), float(eas_m_s)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return "rejected", math.nan
+        if not math.isfinite(t) or (last_s is not None and last_s - TIME_RESET_S <= t < last_s):
+            return "rejected", t  # a big step back is a reboot, and is taken
+        if self.vehicle_model != "fixed_wing" or math.isnan(v):
+            return "ignored", t
+        if not 0.0 <= v <= MAX_AIRSPEED_M_S:
+            return "rejected", t
+        return "accepted", t
+
     def precheck(
         self, enabled: bool, gnss_in_use: bool, t_s: float, sample: tuple[float, float] | None
     ) -> str:
@@ -144,8 +161,8 @@ class AirspeedControl:
         t = ctx.inputs.time_s
         status = ctx.status("airspeed")
         why = self.precheck(ctx.params.enable_airspeed_aid, ctx.gnss_in_use(), t, sample)
+        recent = self.last_fused_s is not None and 0.0 <= t - self.last_fused_s <= self.timeout_s
         if why:
-            recent = self.last_fused_s is not None and t - self.last_fused_s <= self.timeout_s
             # Between two samples the aid still carries the velocity (a 10 Hz pitot, 12.5 Hz steps).
             ctx.airspeed_on = recent and why == "no recent airspeed"
             status.active = ctx.airspeed_on
@@ -155,22 +172,30 @@ class AirspeedControl:
         assert sample is not None
         x = ctx.nominal
         pitot_tas = true_airspeed_m_s(sample[1], x.height_m)
-        self.learn_scale(pitot_tas, ctx.accel_ned_m_s2, ctx.inputs.yaw_rate_rad_s, ctx.inputs.interval_s)
         tas = self.scale * pitot_tas
         status.active = ctx.airspeed_on = True
         v = x.velocity_ned_m_s
-        stale = self.last_fused_s is None or t - self.last_fused_s > self.timeout_s
-        if stale or math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) < 0.5 * self.min_m_s:
+        # A non-finite or near-rest velocity has no |v| slope to fuse against: start again.
+        if not recent or not math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) >= 0.5 * self.min_m_s:
             self._start(ctx, tas)
         obs = observe(x.quat_wxyz, x.velocity_ned_m_s, tas, self.airspeed_var, self.sideslip_sigma_rad)
         if ctx.gate_and_fuse(status, obs, self.gate, MASK_TILT_ONLY):
             self.last_fused_s = t
+            v_d = x.velocity_ned_m_s[2]
+            horizontal_tas = math.sqrt(max(pitot_tas * pitot_tas - v_d * v_d, 0.0))  # a_h = V_h omega
+            inputs = ctx.inputs
+            self.learn_scale(horizontal_tas, ctx.accel_ned_m_s2, inputs.yaw_rate_rad_s, inputs.interval_s)
 
     def _start(self, ctx: AidContext, tas_m_s: float) -> None:
-        """The velocity along the nose at the airspeed, its correlations forgotten."""
+        """The horizontal velocity along the nose at the airspeed (the baro-aided climb rate kept),
+        its correlations forgotten."""
         x = ctx.nominal
         nose = quat_to_dcm(x.quat_wxyz)[:, 0]
-        x.velocity_ned_m_s = (float(nose[0] * tas_m_s), float(nose[1] * tas_m_s), float(nose[2] * tas_m_s))
-        ctx.reset_states(VEL, ctx.params.airspeed_noise_m_s**2 + (0.1 * tas_m_s) ** 2)
+        v_d = x.velocity_ned_m_s[2] if math.isfinite(x.velocity_ned_m_s[2]) else 0.0
+        heading = math.atan2(float(nose[1]), float(nose[0]))
+        v_h = math.sqrt(max(tas_m_s * tas_m_s - v_d * v_d, 0.0))
+        x.velocity_ned_m_s = (v_h * math.cos(heading), v_h * math.sin(heading), v_d)
+        variance = ctx.params.airspeed_noise_m_s**2 + (0.1 * tas_m_s) ** 2
+        ctx.reset_states(slice(VEL.start, VEL.start + 2), variance)
         self.gate = GateRecovery(ctx.params.airspeed_gate_sigma, recovery_s=10.0)
         ctx.counters["airspeed_starts"] += 1

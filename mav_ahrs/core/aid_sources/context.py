@@ -83,6 +83,11 @@ class AidContext(Protocol):
 
     def gnss_in_use(self) -> bool: ...
 
+    @property
+    def velocity_was_air_relative(self) -> bool:
+        """The last step's velocity came from the drag or airspeed aid (the air's, not the ground's)."""
+        ...
+
     def velocity_aided(self) -> bool: ...
 
     def attitude_sigmas(self) -> tuple[float, float, float]:

@@ -176,6 +176,10 @@ class GnssControl:
             # (Re)start: take the fix's horizontal position rather than fuse a jump of kilometres.
             x.latitude_rad, x.longitude_rad = lat, lon
             ctx.reset_states(slice(POS.start, POS.start + 2), self.position_var(fix))
+            if ctx.velocity_was_air_relative:  # the wind is in it: take the ground's velocity instead
+                vd = x.velocity_ned_m_s[2]
+                x.velocity_ned_m_s = (fix.velocity_ned_m_s[0], fix.velocity_ned_m_s[1], vd)
+                ctx.reset_states(slice(VEL.start, VEL.start + 2), self.velocity_var(fix))
         north, east = horizontal_offset_m(x, ctx.earth, lat, lon)
         age_s = max(0.0, t - t_fix)  # the fix waited for this filter step
         if ctx.gnss_in_use():

@@ -87,7 +87,8 @@ class HorizontalConstraintControl:
             offset_n,
             offset_e,
             (100.0 * sigma_v) ** 2 if ctx.velocity_aided() else sigma_v**2,
-            p.horizontal_position_sigma_m**2,
+            # A plane flies kilometres from home: holding it there would drag its air velocity back.
+            (100.0 if ctx.airspeed_on else 1.0) ** 2 * p.horizontal_position_sigma_m**2,
         )
         sm, _ = ctx.gate(status, obs, 1.0)
         ctx.fuse(obs, sm, MASK_HORIZONTAL)

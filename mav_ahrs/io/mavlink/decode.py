@@ -79,6 +79,7 @@ COUNTER_NAMES = (
     "gnss_unstamped",  # a GNSS fix before any IMU time to stamp it with
     "airspeed",  # VFR_HUD airspeeds emitted
     "airspeed_unstamped",  # a VFR_HUD before any IMU time to stamp it with
+    "airspeed_unavailable",  # a VFR_HUD airspeed of NaN (PX4: no airspeed sensor)
     "ignored_type",
     "source_changes",  # provisional source lock replaced by an autopilot heartbeat
     # Clock validation (live: ``feed(msg, now=...)``): named rejections, never a new time base.
@@ -263,8 +264,12 @@ class Ingest:
         if imu_us is None:
             self.counters["airspeed_unstamped"] += 1
             return []
+        eas = float(msg.airspeed)
+        if not math.isfinite(eas):  # PX4's "no airspeed sensor is the source": not a fault
+            self.counters["airspeed_unavailable"] += 1
+            return []
         self.counters["airspeed"] += 1
-        return [AirspeedSample(imu_us * 1e-6, float(msg.airspeed), "VFR_HUD")]
+        return [AirspeedSample(imu_us * 1e-6, eas, "VFR_HUD")]
 
     def _system_time(self, msg: Any) -> None:
         """SYSTEM_TIME from the source: time_boot_ms going back is a reboot, so follow the new clock."""

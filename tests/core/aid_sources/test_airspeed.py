@@ -132,18 +132,48 @@ def test_given_a_pitot_reading_low_when_the_plane_turns_then_the_scale_is_learne
     assert control.scale == pytest.approx(1.0 / 0.95, rel=0.01)
 
 
-@pytest.mark.parametrize("bad", [math.nan, math.inf, -1.0, 500.0, "fast"])
+@pytest.mark.parametrize("bad", [math.inf, -1.0, 500.0, "fast"])
 def test_given_a_bad_airspeed_when_pushed_then_it_is_refused_and_counted(bad: object) -> None:
-    """GIVEN an aligned-or-not estimator WHEN a non-finite, negative, absurd or non-numeric airspeed
-    arrives THEN push_airspeed refuses it, counts it, and flags the bad input; nothing is pending."""
+    """GIVEN a fixed-wing estimator WHEN an infinite, negative, absurd or non-numeric airspeed, or a
+    time going back, arrives THEN push_airspeed refuses it, counts it, and nothing is pending."""
     from mav_ahrs.core.estimator import Estimator
+    from mav_ahrs.core.params import EstimatorParams
 
-    est = Estimator()
+    est = Estimator(EstimatorParams(vehicle_model="fixed_wing"))
     assert est.push_airspeed(1.0, 20.0) and est.counters["airspeed_accepted"] == 1
     assert not est.push_airspeed(2.0, bad)  # type: ignore[arg-type]
     assert est.counters["airspeed_rejected"] == 1 and est._s.pending_airspeed is None
     assert not est.push_airspeed(0.5, 20.0)  # time going back
     assert est.counters["airspeed_rejected"] == 2
+    assert est.push_airspeed(1.0, 20.0)  # the same stamp again (VFR_HUD takes the IMU's): no fault
+
+
+def test_given_no_airspeed_to_use_when_pushed_then_it_is_ignored_not_a_fault() -> None:
+    """GIVEN a multirotor (whose VFR_HUD airspeed is no input) and a fixed-wing sent NaN (PX4: no
+    airspeed sensor) WHEN they are pushed THEN they are ignored and counted, and BAD_INPUT stays clear."""
+    from mav_ahrs.core.estimator import Estimator
+    from mav_ahrs.core.health import HealthFlags
+    from mav_ahrs.core.params import EstimatorParams
+
+    for params, value in ((EstimatorParams(vehicle_model="multirotor"), 20.0), (EstimatorParams(), 7.0),
+                          (EstimatorParams(vehicle_model="fixed_wing"), math.nan)):  # fmt: skip
+        est = Estimator(params)
+        for k in range(5):
+            assert not est.push_airspeed(1.0 + k, value)
+        assert est.counters["airspeed_ignored"] == 5 and est.counters["airspeed_rejected"] == 0
+        assert not est.flags() & HealthFlags.BAD_INPUT and est._s.last_bad_input_s == -math.inf
+
+
+def test_given_an_autopilot_reboot_when_its_clock_restarts_then_airspeeds_are_taken_again() -> None:
+    """GIVEN a fixed-wing estimator that took airspeeds at t = 100 s WHEN the stamps restart at 2 s
+    (a reboot: more than TIME_RESET_S back) THEN the new samples are accepted, not refused as faults."""
+    from mav_ahrs.core.estimator import Estimator
+    from mav_ahrs.core.params import EstimatorParams
+
+    est = Estimator(EstimatorParams(vehicle_model="fixed_wing"))
+    assert est.push_airspeed(100.0, 20.0)
+    assert est.push_airspeed(2.0, 20.0) and est.push_airspeed(2.1, 20.0)
+    assert est.counters["airspeed_rejected"] == 0
 
 
 def test_given_our_sitl_plane_without_gnss_when_the_aid_is_on_then_tilt_holds_better_in_long_turns() -> None:

@@ -57,6 +57,26 @@ def test_given_no_gnss_in_use_when_a_fix_a_kilometre_away_comes_then_its_positio
     assert h.ctx.gnss_in_use()
 
 
+@pytest.mark.parametrize("air_relative", [False, True])
+def test_given_an_air_relative_velocity_when_gnss_restarts_then_the_ground_velocity_is_taken(
+    air_relative: bool,
+) -> None:
+    """GIVEN GNSS not in use and a velocity of 22 m/s north that the drag or airspeed aid carried
+    (air-relative: the wind is in it) WHEN a fix says 18 m/s north, 3 m/s east THEN the horizontal
+    velocity is the fix's, not fused ungated against a wind-sized residual; with a velocity that no
+    air-relative aid carried it is fused as before (and stays between the two)."""
+    h = Harness()
+    assert h.s.gnss is not None
+    h.s.nominal.velocity_ned_m_s = (22.0, 0.0, -1.0)
+    h.s.air_relative_velocity = air_relative
+    h.s.gnss.step(h.ctx, (99.95, _fix(v=(18.0, 3.0, None))))
+    v = h.s.nominal.velocity_ned_m_s
+    if air_relative:
+        assert v[:2] == pytest.approx((18.0, 3.0), abs=0.05) and v[2] == -1.0
+    else:
+        assert not v[0] == pytest.approx(18.0, abs=0.05)
+
+
 def test_given_gnss_in_use_when_a_fix_50_m_s_off_comes_then_the_gate_refuses_it() -> None:
     """GIVEN GNSS in use and the vehicle still WHEN a fix says 50 m/s north THEN it is rejected by the
     innovation gate, and the velocity does not move."""
