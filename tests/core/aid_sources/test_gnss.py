@@ -74,7 +74,7 @@ def test_given_an_air_relative_velocity_when_gnss_restarts_then_the_ground_veloc
     if air_relative:
         assert v[:2] == pytest.approx((18.0, 3.0), abs=0.05) and v[2] == -1.0
     else:
-        assert not v[0] == pytest.approx(18.0, abs=0.05)
+        assert abs(v[0] - 18.0) > 0.05  # fused, not taken: between the two
 
 
 def test_given_gnss_in_use_when_a_fix_50_m_s_off_comes_then_the_gate_refuses_it() -> None:
