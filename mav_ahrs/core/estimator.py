@@ -22,8 +22,9 @@ from mav_ahrs.core import baro as baro_model
 from mav_ahrs.core import covariance
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core import kernels as kernel_backends
-from mav_ahrs.core.aid_sources import drag, gnss
+from mav_ahrs.core.aid_sources import gnss
 from mav_ahrs.core.aid_sources.context import StepInputs
+from mav_ahrs.core.aid_sources.vehicle import vehicle_model_from_mav_type
 from mav_ahrs.core.estimator_state import AID_NAMES, COUNTER_NAMES, EstimatorOutput, EstimatorState
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.initialisation import fresh_state, initialise
@@ -86,11 +87,9 @@ class Estimator:
 
     def set_vehicle_type(self, mav_type: int | None) -> None:
         """The autopilot's HEARTBEAT MAV_TYPE: picks the vehicle-model aid when vehicle_model='auto'."""
-        self._vehicle_model_detected = drag.vehicle_model_from_mav_type(mav_type)
-        assert self._s.drag is not None
-        self._s.drag.detected = self._vehicle_model_detected
-        assert self._s.airspeed is not None
-        self._s.airspeed.detected = self._vehicle_model_detected
+        self._vehicle_model_detected = vehicle_model_from_mav_type(mav_type)
+        assert self._s.vehicle is not None
+        self._s.vehicle.detected = self._vehicle_model_detected
 
     def set_armed(self, armed: bool) -> None:
         """The autopilot's arming state: the drag aid needs thrust along body z."""
@@ -98,13 +97,13 @@ class Estimator:
             # Motor current changes the compass offset (interference): a new window for the learner.
             self._s.mag.learner.clear()
         self._armed = armed
-        assert self._s.drag is not None and self._s.airspeed is not None
-        self._s.drag.armed = self._s.airspeed.armed = armed
+        assert self._s.vehicle is not None
+        self._s.vehicle.armed = armed
 
     @property
     def vehicle_model(self) -> str:
-        assert self._s.drag is not None
-        return self._s.drag.vehicle_model
+        assert self._s.vehicle is not None
+        return self._s.vehicle.model
 
     def reset_mag_bias(self) -> None:
         """Forget the hard-iron estimate: the compass input has changed (a new calibration applied).

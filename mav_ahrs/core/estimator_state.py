@@ -15,6 +15,7 @@ from mav_ahrs.core.aid_sources import (
     horizontal_constraint,
     mag_heading,
 )
+from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.kalman import AidStatus
@@ -143,6 +144,7 @@ class EstimatorState:
     mag: mag_heading.MagHeadingControl | None = None
     baro: baro_height.BaroHeightControl | None = None
     gnss: gnss.GnssControl | None = None
+    vehicle: Vehicle | None = None  # shared by the drag and airspeed controls
     drag: drag.DragControl | None = None
     airspeed: airspeed.AirspeedControl | None = None
     horizontal: horizontal_constraint.HorizontalConstraintControl | None = None

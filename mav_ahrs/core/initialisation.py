@@ -16,6 +16,7 @@ from mav_ahrs.core.aid_sources import (
     horizontal_constraint,
     mag_heading,
 )
+from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.alignment import AlignmentResult
 from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.kernels import Kernels
@@ -34,12 +35,9 @@ def fresh_state(
     s.mag = mag_heading.MagHeadingControl(p)
     s.baro = baro_height.BaroHeightControl(p)
     s.gnss = gnss.GnssControl(p)
-    s.drag = drag.DragControl(p)
-    s.drag.detected = vehicle_model
-    s.drag.armed = armed
-    s.airspeed = airspeed.AirspeedControl(p)
-    s.airspeed.detected = vehicle_model
-    s.airspeed.armed = armed
+    s.vehicle = Vehicle(p.vehicle_model, vehicle_model, armed)
+    s.drag = drag.DragControl(p, s.vehicle)
+    s.airspeed = airspeed.AirspeedControl(p, s.vehicle)
     s.horizontal = horizontal_constraint.HorizontalConstraintControl()
     s.nominal.latitude_rad = coeffs.latitude_rad
     s.nominal.longitude_rad = math.radians(p.longitude_deg) if p.longitude_deg is not None else 0.0

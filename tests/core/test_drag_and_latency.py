@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from mav_ahrs.core.aid_sources import drag
+from mav_ahrs.core.aid_sources.vehicle import vehicle_model_from_mav_type
 from mav_ahrs.core.latency import LagEstimator
 from mav_ahrs.core.rotation import euler_to_quat, quat_from_rotvec, quat_multiply
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, VEL
@@ -55,12 +56,12 @@ def test_drag_control_needs_a_multirotor_armed_and_no_gnss() -> None:
     c = drag.DragControl(EstimatorParams())
     v = (1.0, 0.0, 0.0)
     assert c.precheck(False, v) == "not a multirotor"
-    c.detected = drag.vehicle_model_from_mav_type(2)  # MAV_TYPE_QUADROTOR
+    c.vehicle.detected = vehicle_model_from_mav_type(2)  # MAV_TYPE_QUADROTOR
     assert c.precheck(False, v) == "disarmed"  # never said: a detected multirotor may be on the ground
-    c.armed = True
+    c.vehicle.armed = True
     assert c.precheck(False, v) == "" and c.precheck(True, v) == "GNSS in use"
-    assert drag.vehicle_model_from_mav_type(1) == "fixed_wing"
-    assert drag.vehicle_model_from_mav_type(0) == "other"
+    assert vehicle_model_from_mav_type(1) == "fixed_wing"
+    assert vehicle_model_from_mav_type(0) == "other"
 
 
 def test_lag_learner_finds_a_known_lag_and_keeps_the_default_without_evidence() -> None:

@@ -40,6 +40,7 @@ import math
 import numpy as np
 
 from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.baro import pressure_from_altitude
 from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
@@ -96,10 +97,8 @@ def observe(
 class AirspeedControl:
     """Whether the airspeed aid runs (enabled, a fixed-wing, no GNSS, flying), its start and gate."""
 
-    def __init__(self, params: EstimatorParams) -> None:
-        self.configured = params.vehicle_model
-        self.detected = "other"
-        self.armed: bool | None = None  # None: never said (a configured fixed-wing is then trusted)
+    def __init__(self, params: EstimatorParams, vehicle: Vehicle | None = None) -> None:
+        self.vehicle = vehicle if vehicle is not None else Vehicle(params.vehicle_model)
         self.min_m_s = params.airspeed_min_m_s
         self.timeout_s = params.airspeed_timeout_s
         self.airspeed_var = params.airspeed_noise_m_s**2
@@ -118,10 +117,6 @@ class AirspeedControl:
             return  # not a steady coordinated turn (a pull-up, a gust)
         self.scale += min(1.0, dt_s / SCALE_TAU_S) * (ratio - self.scale)
 
-    @property
-    def vehicle_model(self) -> str:
-        return self.detected if self.configured == "auto" else self.configured
-
     def admit(self, last_s: float | None, t_s: object, eas_m_s: object) -> tuple[str, float]:
         """'accepted', 'ignored' (not a fixed-wing; NaN, which PX4 sends for "no airspeed sensor")
         or 'rejected' (a bad time, a negative or absurd value: a fault), and the time as a float."""
@@ -131,7 +126,7 @@ class AirspeedControl:
             return "rejected", math.nan
         if not math.isfinite(t) or (last_s is not None and last_s - TIME_RESET_S <= t < last_s):
             return "rejected", t  # a big step back is a reboot, and is taken
-        if self.vehicle_model != "fixed_wing" or math.isnan(v):
+        if self.vehicle.model != "fixed_wing" or math.isnan(v):
             return "ignored", t
         if not 0.0 <= v <= MAX_AIRSPEED_M_S:
             return "rejected", t
@@ -143,12 +138,11 @@ class AirspeedControl:
         """Empty if the aid runs this step, else why not."""
         if not enabled:
             return "disabled"
-        if self.vehicle_model != "fixed_wing":
+        if self.vehicle.model != "fixed_wing":
             return "not a fixed-wing"
         if gnss_in_use:
             return "GNSS in use"
-        # An uncalibrated pitot at rest reads 11 m/s on ArduPilot's SITL plane before arming.
-        if self.armed is False or (self.armed is None and self.configured == "auto"):
+        if self.vehicle.disarmed:  # ArduPilot's SITL pitot reads 11 m/s at rest before arming
             return "disarmed"
         if sample is None or t_s - sample[0] > SAMPLE_MAX_AGE_S:
             return "no recent airspeed"

@@ -32,23 +32,11 @@ import math
 import numpy as np
 
 from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
-
-# MAV_TYPE values (common.xml) of vehicles lifted by rotors whose thrust is along body z.
-MULTIROTOR_MAV_TYPES = frozenset({2, 3, 4, 13, 14, 15, 29, 35})
-FIXED_WING_MAV_TYPES = frozenset({1})
-
-
-def vehicle_model_from_mav_type(mav_type: int | None) -> str:
-    """'multirotor', 'fixed_wing' or 'other' for a HEARTBEAT's MAV_TYPE."""
-    if mav_type in MULTIROTOR_MAV_TYPES:
-        return "multirotor"
-    if mav_type in FIXED_WING_MAV_TYPES:
-        return "fixed_wing"
-    return "other"
 
 
 def observe(
@@ -84,10 +72,8 @@ class DragControl:
     """Whether the drag aid runs: enabled, a multirotor (configured, or from its HEARTBEAT), armed
     (where the autopilot says), without GNSS."""
 
-    def __init__(self, params: EstimatorParams) -> None:
-        self.configured = params.vehicle_model
-        self.detected = "other"
-        self.armed: bool | None = None  # None: never said (only a configured multirotor is then trusted)
+    def __init__(self, params: EstimatorParams, vehicle: Vehicle | None = None) -> None:
+        self.vehicle = vehicle if vehicle is not None else Vehicle(params.vehicle_model)
         self.linear_per_s = params.drag_linear_per_s
         self.quadratic_per_m = params.drag_quadratic_per_m
         self.noise_var = params.drag_noise_m_s2**2
@@ -102,18 +88,12 @@ class DragControl:
         a = min(1.0, max(0.0, dt) / self.offset_tau_s)
         self.offset_m_s2 = (self.offset_m_s2[0] + a * residual[0], self.offset_m_s2[1] + a * residual[1])
 
-    @property
-    def vehicle_model(self) -> str:
-        return self.detected if self.configured == "auto" else self.configured
-
     def precheck(self, gnss_in_use: bool, velocity_ned_m_s: Vec3) -> str:
-        if self.vehicle_model != "multirotor":
+        if self.vehicle.model != "multirotor":
             return "not a multirotor"
         if gnss_in_use:
             return "GNSS in use"
-        # No thrust, f_b,xy is the ground's tilt, not drag. An arming state never said counts as
-        # disarmed for a detected multirotor (a log before its first ARM record).
-        if self.armed is False or (self.armed is None and self.configured == "auto"):
+        if self.vehicle.disarmed:  # no thrust: f_b,xy is the ground's tilt, not drag
             return "disarmed"
         if not all(map(math.isfinite, velocity_ned_m_s)):
             return "non-finite velocity"

@@ -17,7 +17,7 @@ from mav_ahrs.core.state import ATT, GYRO_BIAS, MAG_BIAS, VEL
 def _fixed_wing(**changes: object) -> Harness:
     h = Harness(dataclasses.replace(Harness().params, vehicle_model="fixed_wing", **changes))
     assert h.s.airspeed is not None
-    h.s.airspeed.armed = True
+    h.s.airspeed.vehicle.armed = True
     return h
 
 
@@ -74,7 +74,7 @@ def test_given_a_vehicle_not_flying_on_airspeed_when_the_step_runs_then_the_aid_
     h = Harness(dataclasses.replace(Harness().params, vehicle_model=configured))
     control = h.s.airspeed
     assert control is not None
-    control.armed = armed
+    control.vehicle.armed = armed
     if gnss:
         h.use_gnss()
     t = h.ctx.inputs.time_s
@@ -204,3 +204,18 @@ def test_given_the_aid_running_when_the_velocity_state_is_near_zero_then_it_rest
     assert h.s.counters["airspeed_starts"] == 2
     assert all(np.isfinite(obs.jacobian).all() for obs, _ in h.fused)
     assert math.hypot(*h.s.nominal.velocity_ned_m_s) > 20.0
+
+
+def test_given_a_saved_state_when_restored_then_both_model_aids_still_see_one_vehicle() -> None:
+    """GIVEN an estimator's state saved and restored WHEN the autopilot then says it is armed THEN the
+    drag and airspeed controls see it alike: they share one Vehicle, also after the copy."""
+    from mav_ahrs.core.estimator import Estimator
+    from mav_ahrs.core.params import EstimatorParams
+
+    est = Estimator(EstimatorParams(vehicle_model="fixed_wing"))
+    est.set_state(est.get_state())
+    est.set_armed(True)
+    s = est._s
+    assert s.drag is not None and s.airspeed is not None
+    assert s.drag.vehicle is s.airspeed.vehicle and s.airspeed.vehicle.armed is True
+    assert est.vehicle_model == "fixed_wing"

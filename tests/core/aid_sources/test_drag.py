@@ -18,7 +18,7 @@ K1, K2 = 0.25, 0.035
 def _multirotor(**changes: object) -> Harness:
     h = Harness(dataclasses.replace(Harness().params, vehicle_model="multirotor", **changes))
     assert h.s.drag is not None
-    h.s.drag.armed = True
+    h.s.drag.vehicle.armed = True
     return h
 
 
@@ -58,7 +58,7 @@ def test_given_a_vehicle_that_is_not_flying_on_drag_when_the_step_runs_then_the_
     h = Harness(dataclasses.replace(Harness().params, vehicle_model=configured))
     control = h.s.drag
     assert control is not None
-    control.armed = armed
+    control.vehicle.armed = armed
     if gnss:
         h.use_gnss()
     assert control.precheck(h.ctx.gnss_in_use(), (0.0, 0.0, 0.0)) == reason
