@@ -242,18 +242,28 @@ def test_mag_heading_jacobian() -> None:
     mag = np.array([0.18, -0.07, 0.41])
     declination = math.radians(8.0)
     obs = mag_heading.observe(tuple(x["q"]), tuple(mag), tuple(x["bm"]), declination, 0.01)
-    roll0, pitch0, _ = euler(x["q"])
+    roll0, pitch0, yaw0 = euler(x["q"])
+    cr, sr, cp, sp = math.cos(roll0), math.sin(roll0), math.cos(pitch0), math.sin(pitch0)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+
+    def levelled_heading(m_body: np.ndarray) -> float:
+        # Eq. 4 with the filter's (nominal) roll and pitch held, as the measurement is formed.
+        m_h = ry @ rx @ m_body
+        return math.atan2(-m_h[1], m_h[0])
+
+    # The field the compass sees, in NED, linearised about the nominal state.
+    m_ned = dcm(x["q"]) @ (mag - x["bm"])
 
     def residual(y: dict[str, np.ndarray]) -> float:
-        # Eq. 4 with the filter's (nominal) roll and pitch held, as the measurement is formed.
-        cr, sr, cp, sp = math.cos(roll0), math.sin(roll0), math.cos(pitch0), math.sin(pitch0)
-        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-        m_h = ry @ rx @ (mag - y["bm"])
-        psi = math.atan2(-m_h[1], m_h[0]) + declination
-        return (psi - euler(y["q"])[2] + math.pi) % (2 * math.pi) - math.pi
+        # Measured minus predicted: the prediction is the same levelling of the field a vehicle at
+        # attitude y would read, so a tilt error reaches the heading through the dip.
+        r = levelled_heading(mag - y["bm"]) - levelled_heading(dcm(y["q"]).T @ m_ned)
+        return (r + math.pi) % (2 * math.pi) - math.pi
 
-    assert obs.residual[0] == pytest.approx(residual(x), abs=1e-12)
+    assert obs.residual[0] == pytest.approx(
+        (levelled_heading(mag - x["bm"]) + declination - yaw0 + math.pi) % (2 * math.pi) - math.pi, abs=1e-12
+    )
     np.testing.assert_allclose(obs.jacobian, residual_fd(residual, x), atol=1e-5)
 
 

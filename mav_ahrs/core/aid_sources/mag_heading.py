@@ -3,8 +3,12 @@
 Fusion: the calibrated field m = m_meas - b_m is levelled with the filter's roll and pitch,
 m_h = Ry(pitch) Rx(roll) m, and heading is psi_m = atan2(-m_h,y, m_h,x) + declination (eq. 4:
 psi = -arctan(h_y / h_x), written with atan2 for all quadrants). Residual = wrap(psi_m - psi).
-Jacobian: d psi / d phi = [tan(pitch) cos(psi), tan(pitch) sin(psi), 1] for a NED-frame attitude
-error, and d residual / d b_m = [m_h,y, -m_h,x, 0] Ry Rx / |m_h,xy|^2.
+Jacobian for a NED-frame attitude error phi (C_true = Exp(phi) C_nom): the measured heading is
+levelled with the *nominal* tilt, so a tilt error reaches it through the dip,
+d residual / d phi = [-m_D m_N / H^2, -m_D m_E / H^2, 1] (field m in NED, H its horizontal
+magnitude; |first two| = tan(dip), about 2 at mid latitudes). It is not the Euler-yaw Jacobian
+[tan(pitch) cos(psi), tan(pitch) sin(psi), 1], which holds only for a heading levelled with the
+true tilt. d residual / d b_m = [m_h,y, -m_h,x, 0] Ry Rx / |m_h,xy|^2.
 
 Control: rejected when the field norm or inclination differs from the reference (a disturbance,
 not the earth's field), when pitch is too steep for a heading, or by the gate; heading then runs
@@ -78,8 +82,13 @@ def observe(
     heading = math.atan2(-m_h[1], m_h[0]) + declination_rad
     residual = wrap_pi(heading - (yaw - yaw_rate_rad_s * age_s))
     h = np.zeros((1, ERROR_STATE_SIZE))
-    tan_pitch = math.tan(pitch)
-    h[0, ATT] = [tan_pitch * math.cos(yaw), tan_pitch * math.sin(yaw), 1.0]
+    # The heading is tilt-compensated with the nominal roll and pitch, so a tilt error phi_N, phi_E
+    # moves it through the field's dip: residual = phi_D - (m_D / H^2)(m_N phi_N + m_E phi_E).
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    m_n = cy * m_h[0] - sy * m_h[1]
+    m_e = sy * m_h[0] + cy * m_h[1]
+    dip = float(m_h[2]) / max(horizontal_sq, 1e-12)
+    h[0, ATT] = [-dip * m_n, -dip * m_e, 1.0]
     h[0, MAG_BIAS] = np.array([m_h[1], -m_h[0], 0.0]) @ c_bh_b / max(horizontal_sq, 1e-12)
     return Observation(
         residual=np.array([residual]),

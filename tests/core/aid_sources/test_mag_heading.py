@@ -10,7 +10,15 @@ import pytest
 from aid_harness import Harness, learns_mag_bias
 
 from mav_ahrs.core.aid_sources import mag_heading
-from mav_ahrs.core.rotation import Quat, Vec3, euler_to_quat, quat_conjugate, quat_rotate
+from mav_ahrs.core.rotation import (
+    Quat,
+    Vec3,
+    euler_to_quat,
+    quat_conjugate,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_rotate,
+)
 from mav_ahrs.core.state import ATT, MAG_BIAS
 
 
@@ -142,3 +150,25 @@ def test_given_a_reference_far_off_the_wmm_when_samples_come_then_the_hard_iron_
     yaw_sigma_min = math.asin(off / (wmm_norm * math.cos(wmm_incl)))
     assert cov[ATT.start + 2, ATT.start + 2] >= yaw_sigma_min**2 > 0.05**2
     assert h.fused == []
+
+
+@pytest.mark.parametrize("rpy_deg", [(0.0, 0.0, 30.0), (12.0, -8.0, 130.0), (-25.0, 30.0, -70.0)])
+def test_given_a_tilt_error_when_the_heading_is_tilt_compensated_then_the_jacobian_carries_the_dip(
+    rpy_deg: tuple[float, float, float],
+) -> None:
+    # GIVEN a compass in a 0.5 G field dipping 64 deg, and a nominal attitude
+    q_nom = euler_to_quat(*(math.radians(a) for a in rpy_deg))
+    declination, inclination = math.radians(7.0), math.radians(64.0)
+    h = mag_heading.observe(q_nom, _reads(q_nom, declination, 0.5, inclination), (0.0, 0.0, 0.0),
+                            declination, 1e-4).jacobian[0, ATT]  # fmt: skip
+    eps = 1e-6
+    for i in range(3):
+        # WHEN the true attitude is off by a small rotation about NED axis i (C = Exp(phi) C_nom)
+        phi = [0.0, 0.0, 0.0]
+        phi[i] = eps
+        q_true = quat_multiply(quat_from_rotvec(*phi), q_nom)
+        obs = mag_heading.observe(q_nom, _reads(q_true, declination, 0.5, inclination), (0.0, 0.0, 0.0),
+                                  declination, 1e-4)  # fmt: skip
+        # THEN the residual moves as H says: a tilt error leaks in through tan(dip), not tan(pitch)
+        assert math.isclose(obs.residual[0] / eps, h[i], abs_tol=1e-4), (i, obs.residual[0] / eps, h[i])
+    assert math.isclose(math.hypot(h[0], h[1]), math.tan(inclination), rel_tol=1e-9)
