@@ -328,7 +328,7 @@ def simulate(
     dist = realise_disturbances(sc.mag_disturbances, field_true, r_dist)
     t_mag = _sample_times(mag_rate_hz, dur)
     m_ned, _ = earth_field(t_mag, field_true, dist)
-    m_body = rot.rotate_inverse(_interp_quat(tr, t_mag), m_ned)
+    m_body = rot.rotate_inverse(_interp_quat(tr, np.maximum(t_mag - mag_cfg.delay_s, tr.t[0])), m_ned)
     mag_err = draw_mag_errors(mag_cfg, r_mag_p)
     motor = np.asarray(mag_cfg.motor_mgauss_per_a, dtype=float) * 1e-3
     mag_extra = None

@@ -3,7 +3,7 @@
 A measurement that describes the vehicle some time L before its stamp looks, to a filter that
 assumes another lag, like an error that grows with how fast the measured quantity changes: a GNSS
 velocity 0.2 s late rotates by 2 deg in a 10 deg/s turn, a compass 0.1 s late reads 1 deg behind.
-ArduPilot's SITL delivers GPS_RAW_INT 0.17-0.30 s and the RAW_IMU compass 0.1 s behind the IMU
+ArduPilot's SITL delivers GPS_RAW_INT 0.17-0.30 s and the RAW_IMU compass 50 ms behind the IMU
 stamp they arrive with; real receivers and buses differ again, so the lag is learned, not guessed.
 
 Each observation scores every candidate lag by its squared, noise-normalised residual, forgotten

@@ -171,10 +171,13 @@ class EstimatorParams:
     """1-sigma noise of the tilt-compensated magnetic heading (about 3 deg)."""
     mag_error_correlation_s: float = 4.0
     """Time over which magnetic-heading errors (residual soft iron, tilt coupling) stay correlated."""
-    mag_delay_s: float = 0.0
+    mag_delay_s: float = 0.05
     """Magnetometer latency behind the IMU stamp it arrives with, until the data have taught it
     (mav_ahrs.core.latency, 0-0.3 s, learned while GNSS is in use). ArduPilot SITL's RAW_IMU
-    compass measures 0.1 s (heading against SIM_STATE in 10 deg/s turns: 1 deg at that rate)."""
+    compass measures 50 ms (heading from the compass with the true tilt against SIM_STATE's yaw in
+    10 deg/s turns: the rate-proportional error vanishes at 0.05 s on cruise and plane); ArduPilot's
+    EKF3 assumes 60 ms (magDelay_ms). Was 0: no-GNSS heading RMSE cruise 1.20 -> 0.95 deg, plane
+    1.41 -> 1.21, vibe 2.25 -> 2.06."""
     mag_gate_sigma: float = 3.0
     """Innovation gate for the magnetic heading, in sigmas."""
     mag_norm_tolerance: float = 0.1

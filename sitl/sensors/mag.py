@@ -44,6 +44,10 @@ class MagConfig:
     # Motor/ESC current interference, body frame, mG per amp of battery current (ArduPilot SITL
     # SIM_MAG_MOT): the field offset grows with throttle.
     motor_mgauss_per_a: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # Each reading describes the field this long before its timestamp. ArduPilot SITL's RAW_IMU
+    # compass reads 50 ms behind SIM_STATE (heading from the compass with the true tilt, against
+    # the true yaw in 10 deg/s turns); ArduPilot's EKF3 assumes 60 ms (magDelay_ms).
+    delay_s: float = 0.05
 
 
 def ideal_mag_config(cfg: MagConfig) -> MagConfig:
@@ -59,6 +63,7 @@ def ideal_mag_config(cfg: MagConfig) -> MagConfig:
         soft_iron_offdiag_sigma=0.0,
         soft_iron=None,
         motor_mgauss_per_a=(0.0, 0.0, 0.0),
+        delay_s=0.0,
     )
 
 

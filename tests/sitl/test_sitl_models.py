@@ -378,6 +378,31 @@ def test_baro_reads_the_height_of_delay_s_before_its_timestamp() -> None:
         assert np.abs(truth_h - np.interp(b.t_s, tr.t_s, tr.alt_m)).max() < 0.005
 
 
+def test_compass_reads_the_field_of_the_attitude_delay_s_before_its_timestamp() -> None:
+    # ArduPilot SITL's RAW_IMU compass lags SIM_STATE by 50 ms; ours does too, by default.
+    assert simulate("static", seed=1, duration_s=1.0).sensor_config.mag.delay_s == pytest.approx(0.05)
+    run = simulate("maneuver", seed=1, overrides={"mag": {"delay_s": 0.1}})
+    m, tr = run.mag, run.truth
+    field_ned = run.site.mag_field_ned_gauss
+    if run.site.mag_field_true_ned_gauss is not None:
+        field_ned = run.site.mag_field_true_ned_gauss
+    k = np.clip(np.searchsorted(tr.t_s, m.t_s), 1, len(tr.t_s) - 1)
+    turning = np.abs(tr.gyro_rad_s[k, 2]) > math.radians(10.0)
+    assert turning.sum() > 20
+
+    def angle_to_field_at(lag_s: float) -> np.ndarray:
+        j = np.clip(np.searchsorted(tr.t_s, m.t_s - lag_s), 0, len(tr.t_s) - 1)
+        pred = np.array([rot.rotate(rot.quat_conj(q), field_ned) for q in tr.quat_wxyz[j]])
+        cos = np.sum(pred * m.field_true_gauss, axis=1) / (
+            np.linalg.norm(pred, axis=1) * np.linalg.norm(m.field_true_gauss, axis=1)
+        )
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))[turning]
+
+    late, now = angle_to_field_at(0.1), angle_to_field_at(0.0)
+    assert np.median(late) < 0.1  # the field of 0.1 s before (to the truth grid's 5 ms)
+    assert np.median(now) > 0.5  # not the field at the stamp: >= 10 deg/s for 0.1 s
+
+
 # ---------------------------------------------------------------- 7. motor vibration
 def test_motor_vibration_behind_the_20hz_filter_aliases() -> None:
     run = simulate("vibe_motor", seed=1)
