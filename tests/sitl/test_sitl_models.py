@@ -86,9 +86,11 @@ def test_old_scenarios_keep_their_streams() -> None:
         assert run.new_models == () and default_messages(run) == DEFAULT_MESSAGES, name
         assert run.gnss is None and run.airspeed is None and run.power_t_s is None
     # Pinned with the simulator as it was before the opt-in models (commit 31bb7f6): the maneuver tlog,
-    # but for its HEARTBEAT's MAV_TYPE (GENERIC since the drag aid: a kinematic path is no quadrotor).
-    run = simulate("maneuver", seed=1)
+    # but for its HEARTBEAT's MAV_TYPE (GENERIC since the drag aid: a kinematic path is no quadrotor),
+    # and with the compass delay (on by default since ArduPilot's compass showed one) set back to 0.
+    run = simulate("maneuver", seed=1, overrides={"mag": {"delay_s": 0.0}})
     assert hashlib.sha256(encode_bytes(run)).hexdigest()[:16] == "73f1a2add603d29f"
+    assert hashlib.sha256(encode_bytes(simulate("maneuver", seed=1))).hexdigest()[:16] != "73f1a2add603d29f"
     assert heartbeat_type(run) == 0
     assert heartbeat_type(simulate("copter_drag", seed=1, duration_s=12.0)) == 2  # rotor-drag physics
 
