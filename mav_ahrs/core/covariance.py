@@ -21,7 +21,20 @@ from mav_ahrs.core.rotation import (
     quat_normalize,
     quat_to_euler,
 )
-from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, GYRO_BIAS, MAG_BIAS, POS, VEL, VEL_D
+from mav_ahrs.core.state import (
+    ACCEL_BIAS,
+    ATT,
+    ERROR_STATE_SIZE,
+    GYRO_BIAS,
+    GYRO_SCALE_Z,
+    MAG_BIAS,
+    POS,
+    VEL,
+    VEL_D,
+)
+
+# The z gyro's scale estimate is held within this fraction (a wild update cannot flip a turn).
+GYRO_SCALE_Z_LIMIT = 0.1
 
 
 def propagate(
@@ -31,12 +44,14 @@ def propagate(
     dt: float,
     f_ned: Vec3 | None = None,
     mean_rate_sq: float = 0.0,
+    body_rate_z_rad_s: float = 0.0,
 ) -> None:
-    """P <- Phi P Phi^T + Q over ``dt`` at the mean specific force ``f_ned`` (None: at rest)."""
+    """P <- Phi P Phi^T + Q over ``dt`` at the mean specific force ``f_ned`` (None: at rest) and the
+    mean body z rate (which makes the z gyro's scale factor show)."""
     assert s.earth is not None
     if f_ned is None:
         f_ned = (0.0, 0.0, -s.earth.gravity_m_s2)
-    f = error_dynamics(s.nominal, s.earth, f_ned, coeffs)
+    f = error_dynamics(s.nominal, s.earth, f_ned, coeffs, body_rate_z_rad_s)
     phi = transition_matrix(f, dt, coeffs)
     cov = phi @ s.filt.covariance @ phi.T
     cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(params, dt, mean_rate_sq)
@@ -64,6 +79,8 @@ def inject(s: EstimatorState, dx: FloatArray, kernels: Kernels) -> None:
     x.gyro_bias_rad_s = _add(x.gyro_bias_rad_s, dx[GYRO_BIAS])
     x.accel_bias_m_s2 = _add(x.accel_bias_m_s2, dx[ACCEL_BIAS])
     x.mag_bias_gauss = _add(x.mag_bias_gauss, dx[MAG_BIAS])
+    scale = x.gyro_scale_z + float(dx[GYRO_SCALE_Z.start])
+    x.gyro_scale_z = min(max(scale, -GYRO_SCALE_Z_LIMIT), GYRO_SCALE_Z_LIMIT)
     # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).
     if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
         kernels.reset_attitude(s.filt.covariance, ATT.start, *phi)

@@ -8,8 +8,9 @@ error defined as *true minus nominal* and the attitude error on the left in NED
     d(dr)/dt   = F_rr dr + dv                                         (NED metres)
     d(dv)/dt   = -[f^n x] phi - C db_a - [(2 w_ie + w_en) x] dv
                  + [v x] (2 dw_ie + dw_en) + dg - C n_a
-    d(phi)/dt  = -[w_in x] phi - C db_g - (dw_ie + dw_en) - C n_g
+    d(phi)/dt  = -[w_in x] phi - C db_g - C e_z w_z ds_z - (dw_ie + dw_en) - C n_g
     d(db)/dt   = -db / tau + w           (first-order Gauss-Markov, eqs. 1-2)
+    d(ds_z)/dt = w_s                     (z gyro scale factor, reads (1 + s) w_z: random walk)
     d(dm)/dt   = w_m                     (hard iron: random walk)
 
 where dw_ie, dw_en are the changes of earth and transport rate with position and velocity error,
@@ -31,6 +32,7 @@ from mav_ahrs.core.state import (
     ATT,
     ERROR_STATE_SIZE,
     GYRO_BIAS,
+    GYRO_SCALE_Z,
     MAG_BIAS,
     POS,
     VEL,
@@ -44,9 +46,13 @@ _F_TEMPLATE[POS, VEL] = _I3
 
 
 def error_dynamics(
-    x: NominalState, earth: LocalEarth, specific_force_ned: Vec3, coeffs: Coefficients
+    x: NominalState,
+    earth: LocalEarth,
+    specific_force_ned: Vec3,
+    coeffs: Coefficients,
+    body_rate_z_rad_s: float = 0.0,
 ) -> FloatArray:
-    """Continuous-time F (18 x 18) at the nominal state.
+    """Continuous-time F (19 x 19) at the nominal state and the interval's mean body z rate.
 
     Written out element by element (the products of the skew matrices with the sparse rate
     Jacobians below): numpy on 3 x 3 blocks is overhead-bound, and this runs at the filter rate.
@@ -117,7 +123,7 @@ def error_dynamics(
     f[a + 2, a] = iy
     f[a + 2, a + 1] = -ix
 
-    _bias_blocks(f, x, coeffs)
+    _bias_blocks(f, x, coeffs, body_rate_z_rad_s)
     return f
 
 
@@ -133,11 +139,15 @@ def _specific_force_block(f: FloatArray, specific_force_ned: Vec3) -> None:
     f[v + 2, a + 1] = -fn
 
 
-def _bias_blocks(f: FloatArray, x: NominalState, coeffs: Coefficients) -> None:
-    """-C_b^n into the velocity (accel bias) and attitude (gyro bias) rows; the biases' own decay."""
+def _bias_blocks(f: FloatArray, x: NominalState, coeffs: Coefficients, body_rate_z_rad_s: float) -> None:
+    """-C_b^n into the velocity (accel bias) and attitude (gyro bias) rows, -C_b^n e_z w_z / (1 + s)
+    into the attitude rows' scale column (w_z = (w_meas - b_z) / (1 + s)); the biases' own decay."""
     c_bn = quat_to_dcm(x.quat_wxyz)
     f[VEL, ACCEL_BIAS] = -c_bn
     f[ATT, GYRO_BIAS] = -c_bn
+    inv_scale = 1.0 / (1.0 + x.gyro_scale_z)
+    f[ATT, GYRO_BIAS.start + 2] *= inv_scale
+    f[ATT, GYRO_SCALE_Z.start] = -c_bn[:, 2] * (body_rate_z_rad_s * inv_scale)
     idx = _BIAS_DIAG
     f[GYRO_BIAS.start + idx, GYRO_BIAS.start + idx] = -np.asarray(coeffs.gyro_bias_inv_tau)
     f[ACCEL_BIAS.start + idx, ACCEL_BIAS.start + idx] = -np.asarray(coeffs.accel_bias_inv_tau)
@@ -181,5 +191,6 @@ def process_noise_diagonal(params: EstimatorParams, dt_s: float, mean_rate_sq: f
         q[ACCEL_BIAS.start + i] = gauss_markov_discrete(
             params.accel_bias_sigma_m_s2[i], params.accel_bias_tau_s[i], dt_s
         )[1]
+    q[GYRO_SCALE_Z] = params.gyro_scale_z_noise_per_sqrt_s**2 * dt_s
     q[MAG_BIAS] = params.mag_bias_noise_gauss_sqrt_s**2 * dt_s
     return q

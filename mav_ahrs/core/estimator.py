@@ -366,7 +366,7 @@ class Estimator:
         s = self._s
         x = s.nominal
         bg, ba = x.gyro_bias_rad_s, x.accel_bias_m_s2
-        rate = (gyro[0] - bg[0], gyro[1] - bg[1], gyro[2] - bg[2])
+        rate = (gyro[0] - bg[0], gyro[1] - bg[1], (gyro[2] - bg[2]) / (1.0 + x.gyro_scale_z))
         force = (accel[0] - ba[0], accel[1] - ba[1], accel[2] - ba[2])
         assert s.earth is not None
         s.prev_dtheta, s.prev_dvel, f_ned = propagate_nominal(
@@ -380,6 +380,7 @@ class Estimator:
         fs = s.interval_fned_sum
         s.interval_fned_sum = (fs[0] + f_ned[0] * dt, fs[1] + f_ned[1] * dt, fs[2] + f_ned[2] * dt)
         s.interval_rate_sq_sum += (rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2]) * dt
+        s.interval_rate_z_sum += rate[2] * dt
         # Yaw rate in NED for the hard-iron observability test.
         w, qx, qy, qz = x.quat_wxyz
         s.interval_yaw_rate_sum += (
@@ -420,7 +421,10 @@ class Estimator:
         n = s.interval_n
         fs = s.interval_fned_sum
         f_ned_mean = (fs[0] / dt, fs[1] / dt, fs[2] / dt)
-        covariance.propagate(s, self.params, self.coeffs, dt, f_ned_mean, s.interval_rate_sq_sum / dt)
+        mean_rate_sq, mean_rate_z = s.interval_rate_sq_sum / dt, s.interval_rate_z_sum / dt
+        if mean_rate_sq > self.params.gyro_scale_z_learn_max_rate_rad_s**2:
+            mean_rate_z = 0.0  # too fast to tell a scale error from sampling and filter lag
+        covariance.propagate(s, self.params, self.coeffs, dt, f_ned_mean, mean_rate_sq, mean_rate_z)
         assert s.earth is not None
         s.accel_ned_m_s2 = (f_ned_mean[0], f_ned_mean[1], f_ned_mean[2] + s.earth.gravity_m_s2)
         mean_accel = (s.interval_accel_sum[0] / n, s.interval_accel_sum[1] / n, s.interval_accel_sum[2] / n)
@@ -432,6 +436,7 @@ class Estimator:
         s.interval_fned_sum = (0.0, 0.0, 0.0)
         s.interval_yaw_rate_sum = 0.0
         s.interval_rate_sq_sum = 0.0
+        s.interval_rate_z_sum = 0.0
         s.counters["filter_steps"] += 1
         s.filt.time_s = t
         s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)

@@ -115,6 +115,7 @@ class EstimatorState:
     interval_n: int = 0
     interval_yaw_rate_sum: float = 0.0
     interval_rate_sq_sum: float = 0.0
+    interval_rate_z_sum: float = 0.0  # body z rate integrated over the interval (rad)
     pending_mag: tuple[float, Vec3] | None = None
     pending_baro: tuple[float, float] | None = None
     pending_gnss: tuple[float, gnss.GnssFix] | None = None

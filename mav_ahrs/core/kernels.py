@@ -1,6 +1,6 @@
 """The filter step's small-matrix kernels: compiled with numba when it is installed, numpy otherwise.
 
-The error-state update works on 18 x 18 matrices with one to three measurement rows. In numpy each
+The error-state update works on 19 x 19 matrices with one to three measurement rows. In numpy each
 of its dozen operations costs a microsecond or two of call overhead, more than the arithmetic; a
 compiled loop does the whole update in a few. Both implementations compute the same thing (tested
 against each other to 1e-12, and the estimator end to end), and the numpy one is the reference.
@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from mav_ahrs.core.state import ATT, ERROR_STATE_SIZE
 
 FloatArray = NDArray[np.float64]
 
@@ -73,7 +75,7 @@ def _reset_attitude_np(p: FloatArray, att: int, phi0: float, phi1: float, phi2: 
 
 # ---------------------------------------------------------------------------- compiled
 def _ph_t_loops(p: Any, h: Any) -> Any:
-    """P H^T, skipping H's zeros: the Jacobians have a few non-zeros in 18."""
+    """P H^T, skipping H's zeros: the Jacobians have a few non-zeros in 19."""
     m, n = h.shape
     ph_t = np.zeros((n, m))
     for i in range(n):
@@ -242,10 +244,10 @@ def compiled() -> Compiled | None:
 def _warm(k: Compiled) -> None:
     """Compile now, for the array types the filter passes (one and three measurement rows)."""
     for m in (1, 3):
-        p = np.eye(18)
-        h = np.zeros((m, 18))
+        p = np.eye(ERROR_STATE_SIZE)
+        h = np.zeros((m, ERROR_STATE_SIZE))
         h[:, :m] = np.eye(m)
         r = np.ones(m)
         s, _ = k[0](p, h, r, r, r, 1.0)
-        k[1](p, h, s, r, r, np.ones(18))
-    k[2](np.eye(18), 6, 0.0, 0.0, 0.0)
+        k[1](p, h, s, r, r, np.ones(ERROR_STATE_SIZE))
+    k[2](np.eye(ERROR_STATE_SIZE), ATT.start, 0.0, 0.0, 0.0)

@@ -34,6 +34,9 @@ _POSITIVE = (
     "accel_bias_sigma_m_s2",
     "gyro_bias_initial_sigma_rad_s",
     "accel_bias_initial_sigma_m_s2",
+    "gyro_scale_z_initial_sigma",
+    "gyro_scale_z_noise_per_sqrt_s",
+    "gyro_scale_z_learn_max_rate_rad_s",
     "filter_rate_hz",
     "alignment_duration_s",
     "attitude_valid_confirm_s",
@@ -130,6 +133,21 @@ class EstimatorParams:
     In-run wander is sigma * sqrt(2 / tau) per sqrt(s)."""
     gyro_bias_initial_sigma_rad_s: float = 0.01
     """Initial gyro-bias uncertainty when alignment could not average a stationary gyro."""
+    gyro_scale_z_initial_sigma: float = 0.005
+    """Initial uncertainty of the z gyro's scale factor (fraction). Observable in sustained yaw
+    turns, where an unmodelled one turns into a bias that flips with the turn's direction:
+    ArduPilot SITL's z gyro reads 0.9963 of the true rate on the plane log, 0.998 on cruise
+    (regressed on SIM_STATE in steady turns). Adding the state: cruise total RMSE 0.77 -> 0.69 deg,
+    plane 0.64 -> 0.58. 0.5 %, not the 1-3 % of a consumer MEMS data sheet: 1 % gains 0.01-0.03 deg
+    there but costs the real Pixhawk log's no-GNSS pitch 2.61 -> 2.74 deg."""
+    gyro_scale_z_noise_per_sqrt_s: float = 1.0e-5
+    """Random walk of the z gyro's scale factor (fraction per sqrt(s)): slow, thermal."""
+    gyro_scale_z_learn_max_rate_rad_s: float = 0.8
+    """The scale factor learns only while the body rotates slower than this (46 deg/s). Faster, a
+    rate-proportional heading error is as much the autopilot's sampling and low-pass lag as scale:
+    on a real Pixhawk log (50 Hz IMU, ACRO flips) it learned +2.1 % at 6 sigma from its prior, on
+    the vibe log +0.2 % from 120 deg/s swings (truth 0.0 %). With this limit: +0.9 % and the
+    Pixhawk log's roll / pitch RMSE against EKF1 2.15 / 1.79 deg (2.22 / 1.80 without it)."""
     accel_bias_initial_sigma_m_s2: float = 0.1
     """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
 
@@ -379,6 +397,8 @@ class EstimatorParams:
                 raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")
         if not 1.0 <= self.airspeed_min_m_s <= 100.0:
             raise ValueError(f"airspeed_min_m_s: {self.airspeed_min_m_s} is outside [1, 100]")
+        if self.gyro_scale_z_initial_sigma > 0.1:
+            raise ValueError(f"gyro_scale_z_initial_sigma: {self.gyro_scale_z_initial_sigma} is above 0.1")
         if not 0.0 <= self.mag_delay_s <= 0.5:
             raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
         if not 0.0 <= self.baro_delay_s <= 0.5:

@@ -1,8 +1,9 @@
 """The error-state layout (one table, named slices) and the nominal state.
 
-Error state (18): position error in NED metres, velocity error, attitude error phi (NED rotation
-vector, C_true = Exp(phi) C_nominal), gyro bias error, accelerometer bias error, magnetometer
-hard-iron error. Slices are generated from ``ERROR_STATE_LAYOUT``; never index P by bare numbers.
+Error state (19): position error in NED metres, velocity error, attitude error phi (NED rotation
+vector, C_true = Exp(phi) C_nominal), gyro bias error, accelerometer bias error, the z gyro's
+scale-factor error, magnetometer hard-iron error. Slices are generated from
+``ERROR_STATE_LAYOUT``; never index P by bare numbers.
 
 There is no barometer-offset state: without GNSS the absolute height is *defined* by the baro,
 so a baro offset would be unobservable and only inflate the covariance.
@@ -22,6 +23,7 @@ ERROR_STATE_LAYOUT: tuple[tuple[str, int], ...] = (
     ("attitude_rad", 3),
     ("gyro_bias_rad_s", 3),
     ("accel_bias_m_s2", 3),
+    ("gyro_scale_z", 1),
     ("mag_bias_gauss", 3),
 )
 
@@ -41,6 +43,7 @@ VEL = SLICES["velocity_ned_m_s"]
 ATT = SLICES["attitude_rad"]
 GYRO_BIAS = SLICES["gyro_bias_rad_s"]
 ACCEL_BIAS = SLICES["accel_bias_m_s2"]
+GYRO_SCALE_Z = SLICES["gyro_scale_z"]
 MAG_BIAS = SLICES["mag_bias_gauss"]
 ERROR_STATE_SIZE = MAG_BIAS.stop
 # Scalar indices used by the outputs.
@@ -60,6 +63,8 @@ class NominalState:
     gyro_bias_rad_s: Vec3 = (0.0, 0.0, 0.0)
     accel_bias_m_s2: Vec3 = (0.0, 0.0, 0.0)
     mag_bias_gauss: Vec3 = (0.0, 0.0, 0.0)
+    gyro_scale_z: float = 0.0
+    """Fractional scale error of the z gyro: it reads (1 + s) w_z + b_z."""
 
 
 @dataclass(slots=True)

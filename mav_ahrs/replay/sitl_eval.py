@@ -128,13 +128,17 @@ def gnss_samples(run: Any) -> list[GnssSample]:
 
 
 def run_scenario(
-    run: Any, params: EstimatorParams, on_sample: Callable[[int, EstimatorOutput], None] | None = None
+    run: Any,
+    params: EstimatorParams,
+    on_sample: Callable[[int, EstimatorOutput], None] | None = None,
+    estimator: Estimator | None = None,
 ) -> BatchResult:
     """The run's streams as the service gets them from the SITL feeder: IMU, mag, baro, GNSS where
-    the scenario has it, and the vehicle type and arming of its HEARTBEAT."""
+    the scenario has it, and the vehicle type and arming of its HEARTBEAT. ``estimator``: a fresh one
+    made from ``params`` to run them through (None: one is made here)."""
     from sitl.mavlink_out import heartbeat_type
 
-    est = Estimator(params)
+    est = estimator if estimator is not None else Estimator(params)
     est.set_vehicle_type(heartbeat_type(run))
     stationary = [(a, b) for lab, a, b in run.windows if lab == "stationary" and a == 0.0]
     return run_batch(

@@ -67,7 +67,8 @@ def dcm(q: np.ndarray) -> np.ndarray:
     )
 
 
-# Whole state as a dict of numpy arrays: lat, lon, h, v(3), q(4), bg(3), ba(3), bm(3).
+# Whole state as a dict of numpy arrays: lat, lon, h, v(3), q(4), bg(3), ba(3), sg (the z gyro's
+# scale error, it reads (1 + sg) w_z + b_z), bm(3).
 def nominal() -> dict[str, np.ndarray]:
     q = qexp(np.array([0.3, -0.4, 2.0]))
     return {
@@ -76,6 +77,7 @@ def nominal() -> dict[str, np.ndarray]:
         "q": q,
         "bg": np.array([0.01, -0.02, 0.005]),
         "ba": np.array([0.1, 0.05, -0.2]),
+        "sg": np.array([0.004]),
         "bm": np.array([0.05, -0.03, 0.02]),
     }
 
@@ -90,6 +92,7 @@ def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     c = dcm(x["q"])
     f_b = ACCEL_MEAS - x["ba"]
     w_ib = GYRO_MEAS - x["bg"]
+    w_ib[2] /= 1.0 + x["sg"][0]
     g = np.array([0.0, 0.0, E.normal_gravity(lat, h)])
     v_dot = c @ f_b - np.cross(2 * w_ie + w_en, x["v"]) + g
     pos_dot = np.array([vn / (rm + h), ve / ((rn + h) * math.cos(lat)), -vd])
@@ -100,6 +103,7 @@ def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "q": q_dot,
         "bg": -x["bg"] * np.asarray(COEFFS.gyro_bias_inv_tau),
         "ba": -x["ba"] * np.asarray(COEFFS.accel_bias_inv_tau),
+        "sg": np.zeros(1),
         "bm": np.zeros(3),
     }
 
@@ -120,6 +124,7 @@ def inject(x: dict[str, np.ndarray], dx: np.ndarray) -> dict[str, np.ndarray]:
     y["q"] = qmul(qexp(dx[SLICES["attitude_rad"]]), x["q"])
     y["bg"] = x["bg"] + dx[SLICES["gyro_bias_rad_s"]]
     y["ba"] = x["ba"] + dx[SLICES["accel_bias_m_s2"]]
+    y["sg"] = x["sg"] + dx[SLICES["gyro_scale_z"]]
     y["bm"] = x["bm"] + dx[SLICES["mag_bias_gauss"]]
     return y
 
@@ -136,6 +141,7 @@ def difference(xt: dict[str, np.ndarray], xn: dict[str, np.ndarray]) -> np.ndarr
     d[SLICES["attitude_rad"]] = qlog(qmul(xt["q"], xn["q"] * np.array([1, -1, -1, -1])))
     d[SLICES["gyro_bias_rad_s"]] = xt["bg"] - xn["bg"]
     d[SLICES["accel_bias_m_s2"]] = xt["ba"] - xn["ba"]
+    d[SLICES["gyro_scale_z"]] = xt["sg"] - xn["sg"]
     d[SLICES["mag_bias_gauss"]] = xt["bm"] - xn["bm"]
     return d
 
@@ -175,6 +181,7 @@ def as_nominal_state(x: dict[str, np.ndarray]) -> NominalState:
         gyro_bias_rad_s=tuple(x["bg"]),
         accel_bias_m_s2=tuple(x["ba"]),
         mag_bias_gauss=tuple(x["bm"]),
+        gyro_scale_z=float(x["sg"][0]),
     )
 
 
@@ -185,8 +192,9 @@ def test_error_dynamics_matches_finite_differences() -> None:
     earth = E.local_earth(state.latitude_rad, state.height_m)
     f_ned = dcm(xn["q"]) @ (ACCEL_MEAS - xn["ba"])
     # WHEN F is evaluated analytically and by perturbing the nonlinear model
-    f_analytic = error_dynamics(state, earth, tuple(f_ned), COEFFS)
-    eps = np.array([100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] * 3)
+    rate_z = (GYRO_MEAS[2] - xn["bg"][2]) / (1.0 + xn["sg"][0])
+    f_analytic = error_dynamics(state, earth, tuple(f_ned), COEFFS, rate_z)
+    eps = np.array([100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] + [1e-4] * 3)
     f_numeric = np.zeros_like(f_analytic)
     for i in range(ERROR_STATE_SIZE):
         e = np.zeros(ERROR_STATE_SIZE)
@@ -201,6 +209,8 @@ def test_error_dynamics_matches_finite_differences() -> None:
     assert np.abs(f_analytic[v, a]).max() > 5.0  # specific-force coupling ~ g
     # and a height error feeds a vertical-velocity error of the same sign: the unstable vertical channel
     assert f_analytic[v.start + 2, SLICES["position_ned_m"].start + 2] > 3e-6
+    # and a z gyro scale error turns the attitude in proportion to the z rate
+    assert np.abs(f_analytic[a, SLICES["gyro_scale_z"]]).max() > 0.5 * abs(rate_z)
 
 
 def residual_fd(residual_fn, x: dict[str, np.ndarray]) -> np.ndarray:

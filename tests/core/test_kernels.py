@@ -11,20 +11,21 @@ import pytest
 
 from mav_ahrs import Estimator
 from mav_ahrs.core import kernels
+from mav_ahrs.core.state import ERROR_STATE_SIZE as N
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _problem(rng: np.random.Generator, m: int) -> tuple[np.ndarray, ...]:
-    a = rng.normal(size=(18, 18))
-    p = a @ a.T + 0.1 * np.eye(18)
-    h = np.zeros((m, 18))
-    cols = rng.choice(18, size=6, replace=False)  # sparse, as the aids' Jacobians are
+    a = rng.normal(size=(N, N))
+    p = a @ a.T + 0.1 * np.eye(N)
+    h = np.zeros((m, N))
+    cols = rng.choice(N, size=6, replace=False)  # sparse, as the aids' Jacobians are
     h[:, cols] = rng.normal(size=(m, 6))
     r = rng.uniform(0.01, 1.0, size=m)
     r_gate = r * rng.uniform(0.1, 1.0, size=m)
     residual = rng.normal(size=m)
-    mask = (rng.random(18) > 0.3).astype(float)
+    mask = (rng.random(N) > 0.3).astype(float)
     return p, h, r, r_gate, residual, mask
 
 
@@ -63,7 +64,7 @@ def test_joseph_reference_is_the_textbook_joseph_form() -> None:
     p, h, r, _, residual, mask = _problem(rng, 3)
     s = h @ p @ h.T + np.diag(r)
     k = p @ h.T @ np.linalg.inv(s) * mask[:, None]
-    i_kh = np.eye(18) - k @ h
+    i_kh = np.eye(N) - k @ h
     expected = i_kh @ p @ i_kh.T + k @ np.diag(r) @ k.T
     dx = kernels.NUMPY.joseph(p, h, s, r, residual, mask)
     np.testing.assert_allclose(p, expected, rtol=1e-10, atol=1e-10)

@@ -45,7 +45,7 @@ from mav_ahrs.core.baro import pressure_from_altitude
 from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
-from mav_ahrs.core.state import ATT, ERROR_STATE_SIZE, GYRO_BIAS, VEL
+from mav_ahrs.core.state import ATT, ERROR_STATE_SIZE, GYRO_BIAS, GYRO_SCALE_Z, VEL
 
 SEA_LEVEL_DENSITY_KG_M3 = 1.225  # ISA
 GAS_CONSTANT_AIR_J_KG_K = 287.053
@@ -63,6 +63,7 @@ SCALE_LIMITS = (0.8, 1.25)
 MASK_TILT_ONLY = MASK_NO_MAG_BIAS.copy()
 MASK_TILT_ONLY[ATT.start + 2] = 0.0
 MASK_TILT_ONLY[GYRO_BIAS.start + 2] = 0.0
+MASK_TILT_ONLY[GYRO_SCALE_Z] = 0.0
 
 
 def true_airspeed_m_s(eas_m_s: float, height_m: float) -> float:
