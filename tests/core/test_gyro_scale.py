@@ -45,7 +45,8 @@ def test_given_no_rotation_about_z_when_the_filter_runs_then_the_scale_stays_unl
 def test_given_turns_faster_than_the_learning_limit_when_fused_then_the_scale_is_not_taught() -> None:
     # GIVEN the same turns, with the learning limit set below their rate (about 0.2 rad/s)
     run = simulate("fw_turns", seed=1)
-    params = params_for_site(run, **SCENARIO_PARAMS.get("fw_turns", {}), gyro_scale_z_learn_max_rate_rad_s=0.05)
+    overrides = {**SCENARIO_PARAMS.get("fw_turns", {}), "gyro_scale_z_learn_max_rate_rad_s": 0.05}
+    params = params_for_site(run, **overrides)
     est = Estimator(params)
     # WHEN the whole flight is fused
     run_scenario(run, params, estimator=est)
