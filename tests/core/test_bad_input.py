@@ -7,10 +7,10 @@ import math
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from still_vehicle import PARAMS, still_estimator
 
-from mav_ahrs import Estimator, EstimatorParams, HealthFlags
+from mav_ahrs import Estimator, HealthFlags
 
-PARAMS = EstimatorParams(latitude_deg=-35.36, longitude_deg=149.17, altitude_m=584.0)
 weird_float = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.floats(-1e6, 1e6),
@@ -21,14 +21,7 @@ sane_accel = st.floats(-12.0, 12.0)
 
 
 def _align() -> Estimator:
-    est = Estimator(PARAMS)
-    for k in range(1, 601):
-        t = k * 0.005
-        est.push_imu(t, (0.001, -0.002, 0.0005), (0.1, -0.05, -9.79))
-        if k % 4 == 0:
-            est.push_mag(t, (0.23, 0.05, -0.53))
-        if k % 8 == 0:
-            est.push_baro(t, 94500.0)
+    est = still_estimator(3.0)
     assert est.aligned
     return est
 

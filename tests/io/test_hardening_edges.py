@@ -23,26 +23,18 @@ from conftest import HOST, MAV_AHRS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
+from still_vehicle import still_estimator
 
-from mav_ahrs import Estimator, EstimatorParams, HealthFlags
+from mav_ahrs import HealthFlags
 from mav_ahrs.config import FACTORY_KEY_ENV, ConfigError, config_to_toml, load_config
 from mav_ahrs.io.mavlink.encode import NonFiniteOutput, OutputEncoder, wire_times
 
 # ---------------------------------------------------------------------------------------- encoders
-PARAMS = EstimatorParams(latitude_deg=-35.36, longitude_deg=149.17, altitude_m=584.0)
 _FLT_MAX = 3.4028234663852886e38
 
 
 def _aligned() -> Any:
-    est = Estimator(PARAMS)
-    for k in range(1, 801):
-        t = k * 0.005
-        est.push_imu(t, (0.001, -0.002, 0.0005), (0.1, -0.05, -9.79))
-        if k % 4 == 0:
-            est.push_mag(t, (0.23, 0.05, -0.53))
-        if k % 8 == 0:
-            est.push_baro(t, 94500.0)
-    return est.output()
+    return still_estimator(4.0).output()
 
 
 ALIGNED = _aligned()

@@ -9,8 +9,9 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
+from still_vehicle import PARAMS, still_estimator
 
-from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
+from mav_ahrs import Estimator, EstimatorOutput, HealthFlags
 from mav_ahrs.io.mavlink.encode import (
     SYSTEM_STATUS_FOR,
     NonFiniteOutput,
@@ -19,23 +20,12 @@ from mav_ahrs.io.mavlink.encode import (
     health_bits,
 )
 
-PARAMS = EstimatorParams(latitude_deg=-35.36, longitude_deg=149.17, altitude_m=584.0)
 AHRS = 0x200000
 F = HealthFlags
 
 
 def _run_estimator(seconds: float) -> EstimatorOutput:
-    est = Estimator(PARAMS)
-    for k in range(1, round(seconds / 0.005) + 1):
-        t = k * 0.005
-        est.push_imu(t, (0.001, -0.002, 0.0005), (0.1, -0.05, -9.79))
-        if k % 4 == 0:
-            est.push_mag(t, (0.23, 0.05, -0.53))
-        if k % 8 == 0:
-            est.push_baro(t, 94500.0)
-        if k % 4 == 0:
-            est.output()  # at an output rate, as the service asks: the validity timers run on it
-    return est.output()
+    return still_estimator(seconds, output_every=4).output()
 
 
 ALIGNED = _run_estimator(4.0)

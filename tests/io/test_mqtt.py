@@ -36,8 +36,9 @@ from conftest import (
     strict_json,
     subscribed,
 )
+from still_vehicle import still_estimator
 
-from mav_ahrs import Estimator, EstimatorOutput, EstimatorParams, HealthFlags
+from mav_ahrs import EstimatorOutput, HealthFlags
 from mav_ahrs.config import load_config
 from mav_ahrs.io.mqtt import (
     MqttPublisher,
@@ -77,20 +78,10 @@ def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
     return asyncio.run(guarded())
 
 
-PARAMS = EstimatorParams(latitude_deg=-35.36, longitude_deg=149.17, altitude_m=584.0)
-
-
 @functools.cache
 def aligned_output() -> EstimatorOutput:
     """A real solution: an estimator aligned on 3 s of constant (still, level-ish) samples."""
-    est = Estimator(PARAMS)
-    for k in range(1, 601):
-        t = 0.005 * k
-        est.push_imu(t, (0.001, -0.002, 0.0005), (0.1, -0.05, -9.79))
-        if k % 4 == 0:
-            est.push_mag(t, (0.23, 0.05, -0.53))
-        if k % 8 == 0:
-            est.push_baro(t, 94500.0)
+    est = still_estimator(3.0)
     assert est.aligned
     return est.output()
 

@@ -87,8 +87,8 @@ def observe(
     cy, sy = math.cos(yaw), math.sin(yaw)
     m_n = cy * m_h[0] - sy * m_h[1]
     m_e = sy * m_h[0] + cy * m_h[1]
-    dip = float(m_h[2]) / max(horizontal_sq, 1e-12)
-    h[0, ATT] = [-dip * m_n, -dip * m_e, 1.0]
+    down_per_h2 = float(m_h[2]) / max(horizontal_sq, 1e-12)  # tan(dip) / H
+    h[0, ATT] = [-down_per_h2 * m_n, -down_per_h2 * m_e, 1.0]
     h[0, MAG_BIAS] = np.array([m_h[1], -m_h[0], 0.0]) @ c_bh_b / max(horizontal_sq, 1e-12)
     return Observation(
         residual=np.array([residual]),
