@@ -212,21 +212,31 @@ def test_mavsdk_behind_mavproxy_gets_our_attitude_beside_the_autopilots(routed: 
     assert (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1000.0) == pytest.approx(50.0, rel=0.1)
 
     # AND Telemetry's attitude_quaternion is every ATTITUDE_QUATERNION of the system, ours and the
-    # autopilot's interleaved: each sample is one of the two sources' messages, value for value
+    # autopilot's interleaved: each sample is one of the two sources' messages, value for value. The four
+    # subscriptions open and close a few messages apart, so a sample stamped outside the span the other
+    # stream saw cannot be matched; inside it, every one must be.
     def key(t_ms: int, q: tuple[float, ...]) -> tuple[int, tuple[float, ...]]:
         return t_ms, tuple(round(c, 5) for c in q)
 
+    def seen_by_direct(t_ms: int, stamps_ms: Any) -> bool:
+        return len(stamps_ms) > 0 and int(np.min(stamps_ms)) <= t_ms <= int(np.max(stamps_ms))
+
     ours_by_key = {key(q["time_boot_ms"], (q["q1"], q["q2"], q["q3"], q["q4"])) for q in ours_q}
     ap_by_key = {key(q["time_boot_ms"], (q["q1"], q["q2"], q["q3"], q["q4"])) for q in ap_q}
+    ap_stamps = np.array([q["time_boot_ms"] for q in ap_q])
+    half_roll = math.radians(EKF_Q_ROLL_DEG) / 2.0
+    ap_value = key(0, (math.cos(half_roll), math.sin(half_roll), 0.0, 0.0))[1]
     tel_ours: list[tuple[int, tuple[float, float, float, float]]] = []
     tel_ap = 0
     for _, q in got["quats"]:
-        k = key(q.timestamp_us // 1000, (q.w, q.x, q.y, q.z))
-        if k in ours_by_key:
-            tel_ours.append((q.timestamp_us // 1000, (q.w, q.x, q.y, q.z)))
-        elif k in ap_by_key:
+        t_ms = q.timestamp_us // 1000
+        k = key(t_ms, (q.w, q.x, q.y, q.z))
+        if k[1] == ap_value:  # the stand-in's constant 30 deg roll: the autopilot's
+            assert k in ap_by_key or not seen_by_direct(t_ms, ap_stamps), k
             tel_ap += 1
-        else:
+        elif k in ours_by_key:
+            tel_ours.append((t_ms, (q.w, q.x, q.y, q.z)))
+        elif seen_by_direct(t_ms, stamps):
             raise AssertionError(f"Telemetry quaternion {k} is neither ours nor the autopilot's")
     assert len(tel_ours) > 0.9 * len(ours_q), (len(tel_ours), len(ours_q))
     assert tel_ap > 0.5 * EKF_HZ * 6.0, tel_ap  # mixed in: the autopilot's own ATTITUDE_QUATERNION
@@ -261,6 +271,8 @@ def test_mavsdk_behind_mavproxy_gets_our_attitude_beside_the_autopilots(routed: 
             continue
         assert abs(e.roll_deg - EKF_Q_ROLL_DEG) > 0.01 or abs(e.pitch_deg) > 0.01
         src = ours_att.get(e.timestamp_us // 1000)
+        if src is None and not seen_by_direct(e.timestamp_us // 1000, np.array(list(ours_att))):
+            continue  # before or after the span mavlink_direct's ATTITUDE subscription was open
         assert src is not None, (
             f"Telemetry Euler {e.roll_deg, e.pitch_deg, e.yaw_deg} not from a known ATTITUDE"
         )
