@@ -66,6 +66,7 @@ _POSITIVE = (
     "mag_learner_max_rms_gauss",
     "mag_learner_field_prior_fraction",
     "mag_hard_iron_suspect_fraction",
+    "mag_hard_iron_suspect_horizontal_fraction",
     "baro_noise_m",
     "baro_gate_sigma",
     "baro_timeout_s",
@@ -247,6 +248,10 @@ class EstimatorParams:
     than this fraction, before the learner has accepted a fit, carries an unknown hard iron of at
     least that difference: the hard-iron sigma grows to it and the yaw sigma by what it can turn
     the heading, so HEADING_VALID does not claim a heading the compass cannot give yet."""
+    mag_hard_iron_suspect_horizontal_fraction: float = 0.3
+    """The same for the horizontal field, which is what the heading is read from: a horizontal
+    strength off the WMM's by more than this fraction (ArduPilot SITL's uncompensated 144 mG hard iron
+    at Helsinki: 57 % below; a real Pixhawk: 4 %) is an unknown hard iron of at least that much."""
     mag_field_gauss: float | None = None
     """Reference field strength. None: WMM from the site, else measured at alignment."""
     mag_inclination_deg: float | None = None

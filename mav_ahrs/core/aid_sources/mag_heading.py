@@ -282,7 +282,7 @@ class MagHeadingControl:
             else "disabled"
         )
         if suspect and not reason:
-            reason = "hard iron unknown (field strength off the WMM)"
+            reason = "hard iron unknown (field off the WMM)"
         return reason
 
     def _fuse(
@@ -327,25 +327,41 @@ class MagHeadingControl:
 
     def _hard_iron_suspect(self, ctx: AidContext) -> bool:
         """Before any accepted fit: a field reference that the data have moved far off the WMM's
-        strength (mag_hard_iron_suspect_fraction) means an uncompensated hard iron of at least the
-        difference (a passing disturbance does not move the reference). The hard-iron sigma grows
-        to that difference and the yaw sigma to the heading error it can cause, and the heading is
-        not fused until the learner has a fit."""
+        (a passing disturbance does not move the reference) means an uncompensated hard iron:
+
+        * its strength off by more than mag_hard_iron_suspect_fraction of the WMM's: the hard iron is
+          at least the difference;
+        * its horizontal part off by more than mag_hard_iron_suspect_horizontal_fraction of the
+          WMM's: the hard iron's horizontal part is at least the difference, and the heading, which is
+          the horizontal field's direction, can be off by up to asin(that / the horizontal field read).
+
+        The hard-iron sigma grows to the distance between the two fields (the least hard iron that
+        explains it, whatever the yaw) and the yaw sigma to the heading error that hard iron can
+        cause, and the heading is not fused until the learner has a fit."""
         assert ctx.wmm_field is not None
         wmm_norm, wmm_incl = ctx.wmm_field
-        ref = self.reference_norm_gauss
-        if ref is None:
+        ref, ref_incl = self.reference_norm_gauss, self.reference_inclination_rad
+        if ref is None or ref_incl is None:
             return False
+        p = ctx.params
         off = abs(ref - wmm_norm)
-        if off <= ctx.params.mag_hard_iron_suspect_fraction * wmm_norm:
+        wmm_horizontal, ref_horizontal = wmm_norm * math.cos(wmm_incl), ref * math.cos(ref_incl)
+        off_horizontal = abs(ref_horizontal - wmm_horizontal)
+        if (
+            off <= p.mag_hard_iron_suspect_fraction * wmm_norm
+            and off_horizontal <= p.mag_hard_iron_suspect_horizontal_fraction * wmm_horizontal
+        ):
             return False
         if not self.hard_iron_suspect_checked:
             self.hard_iron_suspect_checked = True
             ctx.counters["mag_hard_iron_suspect"] += 1
-            ctx.reset_states(MAG_BIAS, off * off)
+            least = math.hypot(off_horizontal, ref * math.sin(ref_incl) - wmm_norm * math.sin(wmm_incl))
+            ctx.reset_states(MAG_BIAS, least * least)
             cov = ctx.covariance
-            horizontal = wmm_norm * math.cos(wmm_incl)
-            turn = math.asin(min(1.0, off / max(horizontal, 1e-6)))
+            turn = max(
+                math.asin(min(1.0, off / max(wmm_horizontal, 1e-6))),
+                math.asin(min(1.0, off_horizontal / max(ref_horizontal, 1e-6))),
+            )
             a = ATT.start + 2
             cov[a, a] = max(cov[a, a], turn * turn)
             ctx.covariance_changed()
@@ -383,7 +399,10 @@ class MagHeadingControl:
         soft_change = float(np.max(np.abs(new_soft - learner.soft_iron)))
         horizontal = math.sqrt(max(f.field_gauss**2 - f.vertical_gauss**2, 1e-6))
         excess = max(0.0, f.rms_gauss**2 - learner.config.noise_gauss**2)
-        if not (d2 <= 25.0 and soft_change <= 0.02):
+        # A hard iron suspected before the first fit: the heading so far is of the uncorrected
+        # compass, and the field reference is of the uncorrected field; the fit replaces both.
+        suspected_first = not had_fit and self.hard_iron_suspect_checked
+        if suspected_first or not (d2 <= 25.0 and soft_change <= 0.02):
             self._take_fit(ctx, learner, m, (new_b, new_soft, cov_b), excess / horizontal**2, horizontal)
             return
         if float(np.trace(held)) <= 2.0 * float(np.trace(cov_b)):
@@ -428,7 +447,8 @@ class MagHeadingControl:
         sig_b = math.sqrt(max(float(cov_b[0, 0]), float(cov_b[1, 1])))
         heading_var = (sig_b / horizontal) ** 2 + ctx.params.mag_heading_noise_rad**2
         a = ATT.start + 2
-        if turn * turn > 9.0 * (float(cov[a, a]) + heading_var):
+        yaw_unknown = float(cov[a, a]) > ctx.params.heading_valid_sigma_rad**2
+        if yaw_unknown or turn * turn > 9.0 * (float(cov[a, a]) + heading_var):
             ctx.turn_heading(turn)
             cov = ctx.covariance
             cov[a, :] = 0.0

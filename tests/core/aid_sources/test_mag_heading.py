@@ -18,6 +18,7 @@ from mav_ahrs.core.rotation import (
     quat_from_rotvec,
     quat_multiply,
     quat_rotate,
+    quat_to_euler,
 )
 from mav_ahrs.core.state import ATT, MAG_BIAS
 
@@ -142,7 +143,7 @@ def test_given_a_reference_far_off_the_wmm_when_samples_come_then_the_hard_iron_
     for t in (99.98, 100.06):
         mag.step(h.step(t + 0.02), (t, _sample(h)[1]))
         status = h.s.status["mag_heading"]
-        assert status.rejected and status.reject_reason == "hard iron unknown (field strength off the WMM)"
+        assert status.rejected and status.reject_reason == "hard iron unknown (field off the WMM)"
     assert h.s.counters["mag_hard_iron_suspect"] == 1
     off = 0.4 * wmm_norm
     np.testing.assert_allclose(np.diag(cov)[MAG_BIAS], off * off, rtol=1e-9)
@@ -150,6 +151,73 @@ def test_given_a_reference_far_off_the_wmm_when_samples_come_then_the_hard_iron_
     yaw_sigma_min = math.asin(off / (wmm_norm * math.cos(wmm_incl)))
     assert cov[ATT.start + 2, ATT.start + 2] >= yaw_sigma_min**2 > 0.05**2
     assert h.fused == []
+
+
+def test_given_a_horizontal_field_far_below_the_wmms_when_samples_come_then_the_heading_is_unknown() -> None:
+    """GIVEN a field reference of the WMM's strength whose horizontal part is 40 % of the WMM's (ArduPilot
+    SITL's uncompensated hard iron at Helsinki reads 43 %: the norm test alone passes it) WHEN a sample
+    comes THEN it is refused ("hard iron unknown"), the hard iron's P is reset to the squared distance
+    between the two fields, and the yaw variance to (pi/2)^2: a hard iron of at least 0.6 H on a
+    field read as 0.4 H can turn the heading by any angle."""
+    h = Harness()
+    mag = h.s.mag
+    assert mag is not None and h.s.wmm_field is not None
+    wmm_norm, wmm_incl = h.s.wmm_field
+    wmm_h, wmm_v = wmm_norm * math.cos(wmm_incl), wmm_norm * math.sin(wmm_incl)
+    ref_incl = math.acos(0.4 * math.cos(wmm_incl))
+    mag.set_reference(wmm_norm, ref_incl)
+    mag.step(h.step(100.0), (99.98, _sample(h)[1]))
+    status = h.s.status["mag_heading"]
+    assert status.rejected and status.reject_reason == "hard iron unknown (field off the WMM)"
+    assert h.s.counters["mag_hard_iron_suspect"] == 1
+    cov = h.s.filt.covariance
+    least_sq = (0.4 * wmm_h - wmm_h) ** 2 + (wmm_norm * math.sin(ref_incl) - wmm_v) ** 2
+    np.testing.assert_allclose(np.diag(cov)[MAG_BIAS], least_sq, rtol=1e-9)
+    assert cov[ATT.start + 2, ATT.start + 2] == pytest.approx((math.pi / 2.0) ** 2)
+    assert h.fused == []
+
+
+def test_given_a_dip_6_deg_off_the_wmms_when_samples_come_then_no_hard_iron_is_suspected() -> None:
+    """GIVEN a field reference of the WMM's strength whose dip is 6 deg steeper than the WMM's 63 deg
+    (the real Pixhawk log's dip is 6 deg off; here that puts the horizontal field 21 % below the WMM's,
+    within mag_hard_iron_suspect_horizontal_fraction) WHEN a sample comes THEN no hard iron is
+    suspected."""
+    h = Harness()
+    mag = h.s.mag
+    assert mag is not None and h.s.wmm_field is not None
+    wmm_norm, wmm_incl = h.s.wmm_field
+    mag.set_reference(wmm_norm, wmm_incl + math.radians(6.0))
+    mag.step(h.step(100.0), (99.98, _sample(h)[1]))
+    assert h.s.counters["mag_hard_iron_suspect"] == 0
+    assert h.s.status["mag_heading"].reject_reason != "hard iron unknown (field off the WMM)"
+
+
+@pytest.mark.parametrize(("yaw_sigma_deg", "reset"), [(90.0, True), (10.0, False)])
+def test_given_a_learned_fit_when_the_yaw_is_unknown_then_the_heading_is_reset_to_the_compass(
+    yaw_sigma_deg: float, reset: bool
+) -> None:
+    """GIVEN a level vehicle whose estimate says yaw 0 while the compass reads yaw 20 deg, and a yaw
+    sigma of 90 deg (unknown: beyond heading_valid_sigma_rad) or 10 deg WHEN the learner's fit is taken
+    THEN with the unknown yaw the heading is reset to the compass's, its variance to what the fit gives,
+    although 20 deg is within 3 sigma; with the known one (20 < 3 x 10 deg) it is left to the fusion."""
+    h = Harness()
+    mag = h.s.mag
+    assert mag is not None and mag.learner is not None
+    a = ATT.start + 2
+    h.s.filt.covariance[a, a] = math.radians(yaw_sigma_deg) ** 2
+    _, m = _sample(h, yaw_deg=20.0)
+    norm, incl = _site_field(h)
+    fit = (np.zeros(3), np.eye(3), np.eye(3) * 1e-6)
+    mag._take_fit(h.ctx, mag.learner, m, fit, 0.0, norm * math.cos(incl))
+    _, _, yaw = quat_to_euler(h.s.nominal.quat_wxyz)
+    if reset:
+        assert math.degrees(yaw) == pytest.approx(20.0, abs=1e-6)
+        heading_var = (1e-3 / (norm * math.cos(incl))) ** 2 + h.params.mag_heading_noise_rad**2
+        assert h.s.filt.covariance[a, a] == pytest.approx(heading_var, rel=1e-9)
+        assert h.s.counters["mag_learner_yaw_resets"] == 1
+    else:
+        assert yaw == pytest.approx(0.0, abs=1e-12)
+        assert h.s.counters["mag_learner_yaw_resets"] == 0
 
 
 @pytest.mark.parametrize("rpy_deg", [(0.0, 0.0, 30.0), (12.0, -8.0, 130.0), (-25.0, 30.0, -70.0)])
