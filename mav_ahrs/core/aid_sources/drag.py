@@ -23,6 +23,13 @@ sample log) or a tilted ground adds a body-fixed offset that no wind or velocity
 turns with the vehicle. It is learned outside the filter as the slow mean of the residual
 (``offset_tau_s``), as a consider-style correction: fast enough for a take-off, too slow to eat
 the velocity information the residual carries.
+
+Drag gives no yaw: in still air, the whole trajectory turned about the local down axis gives the
+same body velocities and specific forces. The linearised filter finds yaw information in it all
+the same, once the velocity corrections have moved the nominal trajectory off the one its
+Jacobians assume (ArduPilot SITL's uncalibrated-compass flight: the yaw variance fell 55-fold in
+60 s of drag with the compass refused, to a yaw 27 deg off and a sigma of 11 deg). So the yaw gets
+no gain from it (MASK_NO_YAW); its correlation with the velocity stays in P.
 """
 
 from __future__ import annotations
@@ -37,6 +44,9 @@ from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
+
+MASK_NO_YAW = MASK_NO_MAG_BIAS.copy()
+MASK_NO_YAW[ATT.start + 2] = 0.0
 
 
 def observe(
@@ -120,5 +130,5 @@ class DragControl:
             self.noise_var,
             self.offset_m_s2,
         )
-        if ctx.gate_and_fuse(status, obs, self.gate, MASK_NO_MAG_BIAS):
+        if ctx.gate_and_fuse(status, obs, self.gate, MASK_NO_YAW):
             self.learn_offset(ctx.inputs.time_s, (float(obs.residual[0]), float(obs.residual[1])))

@@ -7,10 +7,11 @@ import math
 
 import numpy as np
 import pytest
-from aid_harness import Harness, learns_mag_bias
+from aid_harness import Harness, learns_mag_bias, mask_keeps
 
 from mav_ahrs.core.aid_sources import drag
-from mav_ahrs.core.rotation import euler_to_quat
+from mav_ahrs.core.rotation import euler_to_quat, quat_from_rotvec, quat_multiply
+from mav_ahrs.core.state import ATT, GYRO_BIAS, VEL
 
 K1, K2 = 0.25, 0.035
 
@@ -79,6 +80,40 @@ def test_given_an_armed_multirotor_without_gnss_when_the_step_runs_then_it_fuses
     assert h.ctx.drag_on and h.s.status["drag"].fused
     ((_, mask),) = h.fused
     assert not learns_mag_bias(mask)
+
+
+@pytest.mark.parametrize("turn_deg", [30.0, -75.0, 160.0])
+def test_given_a_flight_turned_about_the_down_axis_when_observed_then_drag_reads_the_same(
+    turn_deg: float,
+) -> None:
+    """GIVEN a tilted multirotor, its velocity and its accelerometer reading WHEN the whole flight is
+    turned about the local down axis (attitude and velocity alike) THEN the drag residual is the same:
+    drag cannot tell yaw, so the aid gives it no gain (and leaves tilt, velocity and the gyro biases
+    theirs)."""
+    q = euler_to_quat(math.radians(8.0), math.radians(-5.0), math.radians(40.0))
+    v = np.array([4.0, -2.0, 0.5])
+    accel = (-0.7, 0.4, -9.7)
+    turn = math.radians(turn_deg)
+    rz = np.array(
+        [[math.cos(turn), -math.sin(turn), 0.0], [math.sin(turn), math.cos(turn), 0.0], [0.0, 0.0, 1.0]]
+    )
+    q_turned = quat_multiply(quat_from_rotvec(0.0, 0.0, turn), q)
+    base = drag.observe(q, tuple(v), (0.0, 0.0, 0.0), accel, K1, K2, 0.01)
+    turned = drag.observe(q_turned, tuple(rz @ v), (0.0, 0.0, 0.0), accel, K1, K2, 0.01)
+    np.testing.assert_allclose(turned.residual, base.residual, atol=1e-12)
+    assert abs(base.residual[0]) > 0.1  # not a trivial zero
+    h = _multirotor()
+    assert h.s.drag is not None
+    h.s.drag.step(h.ctx)
+    ((_, mask),) = h.fused
+    keeps = mask_keeps(mask)
+    assert ATT.start + 2 not in keeps
+    assert {
+        ATT.start,
+        ATT.start + 1,
+        *range(VEL.start, VEL.stop),
+        *range(GYRO_BIAS.start, GYRO_BIAS.stop),
+    } <= keeps
 
 
 def test_given_the_aid_disabled_when_the_step_runs_then_it_stays_off_for_a_multirotor() -> None:
