@@ -133,6 +133,27 @@ def test_uncalibrated_hard_iron_is_learned_while_turning() -> None:
     assert np.abs(result.mag_bias_gauss[still]).max() < 1e-3
 
 
+def test_an_untold_hard_iron_as_large_as_the_horizontal_field_hides_the_heading_until_learned() -> None:
+    # GIVEN ArduPilot SITL's compass-log errors at Helsinki (a 170 mG hard iron against a 148 mG
+    # horizontal field, soft iron, motor current), and default params (a calibrated compass assumed)
+    run = sim("hardiron_untold")
+    result = solve("hardiron_untold")
+    t = result.t_s
+    err = heading_error_deg(run, result)
+    sigma = np.degrees(result.sigma_rpy_rad[:, 2])
+    # THEN the compass is suspected once, and before the turns (hover and climb, 5-30 s; measured
+    # up to 83 deg off) the heading is never claimed valid and its error mostly within 2 sigma
+    # (measured 0.91; before the horizontal-field check 0.79 over the whole run)
+    assert result.counters["mag_hard_iron_suspect"] == 1
+    early = (t > 5.0) & (t < 30.0)
+    assert err[early].max() > 30.0  # the compass really is that far off
+    assert not has(result.flags, HealthFlags.HEADING_VALID)[early].any()
+    assert np.mean(err[early] < 2.0 * sigma[early]) > 0.8
+    # AND after the turns the heading is right (measured RMSE 1.0-1.35, max 3.0-3.8 deg over 3 seeds)
+    late = t > 60.0
+    assert np.sqrt(np.mean(err[late] ** 2)) < 3.0 and err[late].max() < 8.0
+
+
 def test_hard_iron_does_not_soak_up_heading_when_not_rotating() -> None:
     # GIVEN a still vehicle with a factory seed of the hard iron that is 50 mG wrong
     run = sim("static", duration_s=120.0)
