@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.aid_sources.context import MASK_NO_YAW, AidContext
 from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.baro import pressure_from_altitude
 from mav_ahrs.core.kalman import GateRecovery, Observation
@@ -60,8 +60,7 @@ SCALE_MIN_ACCEL_M_S2 = 2.0
 SCALE_LIMITS = (0.8, 1.25)
 # Heading stays the compass's: what is left of a pitot scale error would turn the yaw and the gyro's
 # z bias in every turn (the residual scale, not the heading, is what the turn shows).
-MASK_TILT_ONLY = MASK_NO_MAG_BIAS.copy()
-MASK_TILT_ONLY[ATT.start + 2] = 0.0
+MASK_TILT_ONLY = MASK_NO_YAW.copy()
 MASK_TILT_ONLY[GYRO_BIAS.start + 2] = 0.0
 MASK_TILT_ONLY[GYRO_SCALE_Z] = 0.0
 

@@ -38,15 +38,12 @@ import math
 
 import numpy as np
 
-from mav_ahrs.core.aid_sources.context import MASK_NO_MAG_BIAS, AidContext
+from mav_ahrs.core.aid_sources.context import MASK_NO_YAW, AidContext
 from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.kalman import GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
-
-MASK_NO_YAW = MASK_NO_MAG_BIAS.copy()
-MASK_NO_YAW[ATT.start + 2] = 0.0
 
 
 def observe(
