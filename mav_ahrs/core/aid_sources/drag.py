@@ -22,7 +22,11 @@ A thrust axis that is not the IMU's z (a board mounted 2 deg off: 0.34 m/s^2 in 
 sample log) or a tilted ground adds a body-fixed offset that no wind or velocity explains: it
 turns with the vehicle. It is learned outside the filter as the slow mean of the residual
 (``offset_tau_s``), as a consider-style correction: fast enough for a take-off, too slow to eat
-the velocity information the residual carries.
+the velocity information the residual carries. It is learned only near hover (body air speed below
+``offset_learn_max_speed_m_s``): the drag model's own error grows with the speed, and in a turn it
+is not body-fixed. Learned in every phase, ArduPilot SITL's cruise flight (no GNSS) took the model
+error of one 40 m orbit as an offset and carried it into the next, flown the other way: roll 0.6 deg
+off for 40 s at sigma 0.3 deg (roll within 2 sigma 0.88; gated, 0.98).
 
 Drag gives no yaw: in still air, the whole trajectory turned about the local down axis gives the
 same body velocities and specific forces. The linearised filter finds yaw information in it all
@@ -87,11 +91,14 @@ class DragControl:
         self.gate = GateRecovery(params.drag_gate_sigma, recovery_s=10.0)
         self.offset_m_s2 = (0.0, 0.0)
         self.offset_tau_s = 30.0
+        self.offset_learn_max_speed_m_s = 2.0
         self.last_s: float | None = None
 
-    def learn_offset(self, t_s: float, residual: tuple[float, float]) -> None:
+    def learn_offset(self, t_s: float, residual: tuple[float, float], body_speed_m_s: float) -> None:
         dt = t_s - self.last_s if self.last_s is not None else 0.0
         self.last_s = t_s
+        if body_speed_m_s >= self.offset_learn_max_speed_m_s:
+            return
         a = min(1.0, max(0.0, dt) / self.offset_tau_s)
         self.offset_m_s2 = (self.offset_m_s2[0] + a * residual[0], self.offset_m_s2[1] + a * residual[1])
 
@@ -127,5 +134,7 @@ class DragControl:
             self.noise_var,
             self.offset_m_s2,
         )
+        v_b = quat_to_dcm(x.quat_wxyz).T @ np.asarray(x.velocity_ned_m_s)
         if ctx.gate_and_fuse(status, obs, self.gate, MASK_NO_YAW):
-            self.learn_offset(ctx.inputs.time_s, (float(obs.residual[0]), float(obs.residual[1])))
+            residual = (float(obs.residual[0]), float(obs.residual[1]))
+            self.learn_offset(ctx.inputs.time_s, residual, math.hypot(v_b[0], v_b[1]))

@@ -138,3 +138,22 @@ def test_given_a_thrust_axis_off_the_imu_z_when_fused_then_the_offset_is_learned
     obs, _ = h.fused[-1]
     assert control.offset_m_s2[0] == pytest.approx(3.0 / control.offset_tau_s * obs.residual[0])
     assert control.offset_m_s2[0] > 0.0
+
+
+def test_given_a_multirotor_at_cruise_speed_when_fused_then_no_offset_is_learned() -> None:
+    """GIVEN a multirotor flying north at 8 m/s whose accelerometer reads 0.5 m/s^2 less drag than
+    the model expects WHEN two steps 3 s apart are fused THEN the offset stays zero: at speed the
+    residual is the drag model's own error, not a body-fixed offset."""
+    h = _multirotor()
+    control = h.s.drag
+    assert control is not None
+    v = 8.0
+    h.s.nominal.velocity_ned_m_s = (v, 0.0, 0.0)
+    fx = -(K1 + K2 * v) * v + 0.5
+    for t in (100.0, 103.0):
+        control.step(h.step(t, mean_accel_m_s2=(fx, 0.0, -h.gravity)))
+        h.s.nominal.velocity_ned_m_s = (v, 0.0, 0.0)
+    obs, _ = h.fused[-1]
+    assert abs(obs.residual[0]) > 0.1  # a residual it could have learned
+    assert control.offset_m_s2 == (0.0, 0.0)
+
