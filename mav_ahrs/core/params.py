@@ -46,6 +46,7 @@ _POSITIVE = (
     "gravity_noise_m_s2",
     "drag_noise_m_s2",
     "drag_gate_sigma",
+    "drag_wind_sigma_m_s",
     "airspeed_noise_m_s",
     "airspeed_sideslip_sigma_rad",
     "airspeed_gate_sigma",
@@ -313,6 +314,9 @@ class EstimatorParams:
     """1-sigma error of the drag model per filter step (turbulence, thrust changes, vibration)."""
     drag_gate_sigma: float = 5.0
     """Innovation gate for the drag aid, in sigmas."""
+    drag_wind_sigma_m_s: float = 4.0
+    """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off: the
+    velocity the drag aid carries is the air's, and on the ground it was the ground's."""
     airspeed_noise_m_s: float = 1.0
     """1-sigma error of the true airspeed (pitot noise, position error, the EAS -> TAS density)."""
     airspeed_sideslip_sigma_rad: float = 0.1

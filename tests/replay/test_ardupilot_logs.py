@@ -310,10 +310,22 @@ def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
 def test_copter_without_gnss_holds_tilt_by_rotor_drag() -> None:
     # GIVEN the cruise log's 40 m orbits at 10-12 m/s (20 deg of bank for a minute at a time) and
     # WHEN replayed with the GNSS aid off: THEN the rotor-drag aid keeps the tilt (measured: tilt
-    # 0.52, heading 0.97 deg; 5.5 and 4.7 without the drag aid, the gravity aid reading the orbit's
-    # centripetal acceleration as tilt)
+    # 0.35, heading 0.97 deg, roll within 2 sigma 0.99; 5.5 and 4.7 deg without the drag aid, the
+    # gravity aid reading the orbit's centripetal acceleration as tilt; roll 2 sigma 0.88 while the
+    # drag offset was learned at speed too)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, _ = evaluate_ardupilot("cruise", overrides=("estimator.enable_gnss_aid=false",))
-    assert ours.tilt_rmse_deg < 0.8 and ours.yaw_rmse_deg < 2.0
-    assert ours.within_2sigma[0] > 0.75 and ours.within_2sigma[1] > 0.85
+    assert ours.tilt_rmse_deg < 0.6 and ours.yaw_rmse_deg < 2.0
+    assert min(ours.within_2sigma) > 0.92
+
+
+def test_copter_without_gnss_lifts_off_into_the_wind() -> None:
+    # GIVEN the vibe log: a 7 m/s wind with turbulence, IMU1 vibration and an uncalibrated gyro and
+    # accelerometer. WHEN replayed with the GNSS aid off: THEN the take-off does not read the wind's
+    # drag as tilt, because the wind's variance joins the velocity at lift-off (measured: tilt 0.79,
+    # heading 1.37 deg; 0.97 and 2.12 without, pitch 3.8 deg off at sigma 0.6 deg in the climb)
+    from mav_ahrs.replay.ardupilot import evaluate_ardupilot
+
+    ours, _ = evaluate_ardupilot("vibe", overrides=("estimator.enable_gnss_aid=false",))
+    assert ours.tilt_rmse_deg < 0.9 and ours.yaw_rmse_deg < 1.8

@@ -8,7 +8,11 @@ coefficients). Fused, it makes the velocity observable, and through the velocity
 tilted gravity vector.
 
 Without GNSS there is no ground reference, so the horizontal velocity state is then read as the
-air-relative velocity: a steady wind adds no acceleration, and gusts are process noise.
+air-relative velocity: a steady wind adds no acceleration, and gusts are process noise. On the
+ground that state was the ground's velocity; at lift-off (the height ``LIFTOFF_HEIGHT_M`` above
+where the aid started) it becomes the air's, which differs by the unknown wind, so the wind's
+variance (``drag_wind_sigma_m_s``) is added to it. Without that, ArduPilot SITL's vibe flight
+(7 m/s wind) read the wind's drag at take-off as a 3.8 deg pitch error at sigma 0.6 deg.
 
 Default coefficients: k1 = 0.25 1/s and k2 = 0.035 1/m, a least-squares fit to ArduPilot's SITL
 quad (body x and y alike, residual 0.015 m/s^2 in still air); a real airframe has its own
@@ -49,6 +53,8 @@ from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
 
+LIFTOFF_HEIGHT_M = 1.0  # above the height where the aid started: airborne, in the wind
+
 
 def observe(
     quat_wxyz: Quat,
@@ -88,6 +94,9 @@ class DragControl:
         self.linear_per_s = params.drag_linear_per_s
         self.quadratic_per_m = params.drag_quadratic_per_m
         self.noise_var = params.drag_noise_m_s2**2
+        self.wind_var = params.drag_wind_sigma_m_s**2
+        self.start_height_m: float | None = None  # where the aid started, until lift-off
+        self.airborne = False
         self.gate = GateRecovery(params.drag_gate_sigma, recovery_s=10.0)
         self.offset_m_s2 = (0.0, 0.0)
         self.offset_tau_s = 30.0
@@ -101,6 +110,22 @@ class DragControl:
             return
         a = min(1.0, max(0.0, dt) / self.offset_tau_s)
         self.offset_m_s2 = (self.offset_m_s2[0] + a * residual[0], self.offset_m_s2[1] + a * residual[1])
+
+    def watch_liftoff(self, ctx: AidContext) -> None:
+        """At lift-off, add the wind's variance to the horizontal velocity (its cross terms stay:
+        the air velocity is the ground velocity less an independent wind)."""
+        if self.airborne:
+            return
+        height_m = ctx.nominal.height_m
+        if self.start_height_m is None:
+            self.start_height_m = height_m
+        elif height_m - self.start_height_m > LIFTOFF_HEIGHT_M:
+            self.airborne = True
+            p = ctx.covariance
+            p[VEL.start, VEL.start] += self.wind_var
+            p[VEL.start + 1, VEL.start + 1] += self.wind_var
+            ctx.covariance_changed()
+            ctx.counters["drag_liftoffs"] += 1
 
     def precheck(self, gnss_in_use: bool, velocity_ned_m_s: Vec3) -> str:
         if self.vehicle.model != "multirotor":
@@ -122,8 +147,10 @@ class DragControl:
         ctx.drag_on = ctx.params.enable_drag_aid and not self.precheck(ctx.gnss_in_use(), x.velocity_ned_m_s)
         if not ctx.drag_on:  # not a stale "fused" in the health record while another aid carries the velocity
             status.active = status.fused = False
+            self.start_height_m, self.airborne = None, False
             return
         status.active = True
+        self.watch_liftoff(ctx)
         obs = observe(
             x.quat_wxyz,
             x.velocity_ned_m_s,

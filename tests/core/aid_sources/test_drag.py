@@ -157,3 +157,25 @@ def test_given_a_multirotor_at_cruise_speed_when_fused_then_no_offset_is_learned
     assert abs(obs.residual[0]) > 0.1  # a residual it could have learned
     assert control.offset_m_s2 == (0.0, 0.0)
 
+
+def test_given_the_aid_started_on_the_ground_when_it_lifts_off_then_the_wind_variance_is_added_once() -> None:
+    """GIVEN an armed multirotor whose drag aid started on the ground WHEN it climbs 0.5 m, then 1.5 m,
+    then 3 m THEN only the step past 1 m adds drag_wind_sigma_m_s^2 to the north and east velocity
+    variances (the velocity becomes the air's), the vertical one is untouched, and it counts one lift-off."""
+    h = _multirotor()
+    control = h.s.drag
+    assert control is not None
+    p = h.s.filt.covariance
+    north, east, down = VEL.start, VEL.start + 1, VEL.start + 2
+    added = []
+    for t, climb in ((100.0, 0.0), (100.1, 0.5), (100.2, 1.5), (100.3, 3.0)):
+        h.s.nominal.height_m = 400.0 + climb
+        before = p[north, north], p[east, east], p[down, down]
+        control.watch_liftoff(h.step(t))
+        added.append((p[north, north] - before[0], p[east, east] - before[1], p[down, down] - before[2]))
+    wind_var = h.params.drag_wind_sigma_m_s**2
+    assert added[0] == added[1] == (0.0, 0.0, 0.0)
+    assert added[2] == pytest.approx((wind_var, wind_var, 0.0))
+    assert added[3] == (0.0, 0.0, 0.0)
+    assert h.s.counters["drag_liftoffs"] == 1
+
