@@ -48,7 +48,7 @@ COUNTER_NAMES = (
     "airspeed_ignored",
     "airspeed_rejected",
     "airspeed_starts",
-    "drag_liftoffs",
+    "drag_wind_added",
     "filter_steps",
     "covariance_resets",
     "mag_hard_iron_suspect",

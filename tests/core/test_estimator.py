@@ -154,6 +154,20 @@ def test_an_untold_hard_iron_as_large_as_the_horizontal_field_hides_the_heading_
     assert np.sqrt(np.mean(err[late] ** 2)) < 3.0 and err[late].max() < 8.0
 
 
+def test_a_gnss_outage_in_flight_hands_the_velocity_to_drag_with_the_wind_unknown() -> None:
+    # GIVEN the copter_drag flight (wind 3.6 m/s, gusts) with its GNSS lost for 90 s in flight
+    run = sim("copter_gnss_outage")
+    result = solve("copter_gnss_outage")
+    t = result.t_s
+    err = heading_error_deg(run, result)
+    outage = (t > 50.0) & (t < 140.0)
+    # THEN the drag aid takes over once, adding the wind's variance to what was the ground velocity
+    assert result.counters["drag_wind_added"] == 1
+    # AND the heading holds through the outage (measured 2.6 deg RMSE, max 5.1; 8.7 and 14.4 when drag
+    # fused the ground velocity as the air's)
+    assert np.sqrt(np.mean(err[outage] ** 2)) < 5.0 and err[outage].max() < 10.0
+
+
 def test_hard_iron_does_not_soak_up_heading_when_not_rotating() -> None:
     # GIVEN a still vehicle with a factory seed of the hard iron that is 50 mG wrong
     run = sim("static", duration_s=120.0)

@@ -12,7 +12,9 @@ air-relative velocity: a steady wind adds no acceleration, and gusts are process
 ground that state was the ground's velocity; at lift-off (the height ``LIFTOFF_HEIGHT_M`` above
 where the aid started) it becomes the air's, which differs by the unknown wind, so the wind's
 variance (``drag_wind_sigma_m_s``) is added to it. Without that, ArduPilot SITL's vibe flight
-(7 m/s wind) read the wind's drag at take-off as a 3.8 deg pitch error at sigma 0.6 deg.
+(7 m/s wind) read the wind's drag at take-off as a 3.8 deg pitch error at sigma 0.6 deg. The same
+happens at once when the aid takes over from GNSS (the fix lost in flight): the velocity was the
+ground's until then.
 
 Default coefficients: k1 = 0.25 1/s and k2 = 0.035 1/m, a least-squares fit to ArduPilot's SITL
 quad (body x and y alike, residual 0.015 m/s^2 in still air); a real airframe has its own
@@ -97,6 +99,7 @@ class DragControl:
         self.wind_var = params.drag_wind_sigma_m_s**2
         self.start_height_m: float | None = None  # where the aid started, until lift-off
         self.airborne = False
+        self.off_reason = ""  # why the aid was off at the last step ("": it ran)
         self.gate = GateRecovery(params.drag_gate_sigma, recovery_s=10.0)
         self.offset_m_s2 = (0.0, 0.0)
         self.offset_tau_s = 30.0
@@ -111,21 +114,23 @@ class DragControl:
         a = min(1.0, max(0.0, dt) / self.offset_tau_s)
         self.offset_m_s2 = (self.offset_m_s2[0] + a * residual[0], self.offset_m_s2[1] + a * residual[1])
 
-    def watch_liftoff(self, ctx: AidContext) -> None:
-        """At lift-off, add the wind's variance to the horizontal velocity (its cross terms stay:
-        the air velocity is the ground velocity less an independent wind)."""
+    def watch_liftoff(self, ctx: AidContext, from_gnss: bool = False) -> None:
+        """At lift-off, or at once when taking over from GNSS (``from_gnss``), add the wind's
+        variance to the horizontal velocity (its cross terms stay: the air velocity is the ground
+        velocity less an independent wind)."""
         if self.airborne:
             return
         height_m = ctx.nominal.height_m
-        if self.start_height_m is None:
+        if self.start_height_m is None and not from_gnss:
             self.start_height_m = height_m
-        elif height_m - self.start_height_m > LIFTOFF_HEIGHT_M:
+            return
+        if from_gnss or height_m - (self.start_height_m or 0.0) > LIFTOFF_HEIGHT_M:
             self.airborne = True
             p = ctx.covariance
             p[VEL.start, VEL.start] += self.wind_var
             p[VEL.start + 1, VEL.start + 1] += self.wind_var
             ctx.covariance_changed()
-            ctx.counters["drag_liftoffs"] += 1
+            ctx.counters["drag_wind_added"] += 1
 
     def precheck(self, gnss_in_use: bool, velocity_ned_m_s: Vec3) -> str:
         if self.vehicle.model != "multirotor":
@@ -144,13 +149,16 @@ class DragControl:
         outlier in the mean then)."""
         x = ctx.nominal
         status = ctx.status("drag")
-        ctx.drag_on = ctx.params.enable_drag_aid and not self.precheck(ctx.gnss_in_use(), x.velocity_ned_m_s)
+        enabled = ctx.params.enable_drag_aid
+        why = self.precheck(ctx.gnss_in_use(), x.velocity_ned_m_s) if enabled else "disabled"
+        ctx.drag_on = not why
         if not ctx.drag_on:  # not a stale "fused" in the health record while another aid carries the velocity
             status.active = status.fused = False
-            self.start_height_m, self.airborne = None, False
+            self.start_height_m, self.airborne, self.off_reason = None, False, why
             return
         status.active = True
-        self.watch_liftoff(ctx)
+        self.watch_liftoff(ctx, from_gnss=self.off_reason == "GNSS in use")
+        self.off_reason = ""
         obs = observe(
             x.quat_wxyz,
             x.velocity_ned_m_s,

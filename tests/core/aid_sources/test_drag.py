@@ -161,7 +161,7 @@ def test_given_a_multirotor_at_cruise_speed_when_fused_then_no_offset_is_learned
 def test_given_the_aid_started_on_the_ground_when_it_lifts_off_then_the_wind_variance_is_added_once() -> None:
     """GIVEN an armed multirotor whose drag aid started on the ground WHEN it climbs 0.5 m, then 1.5 m,
     then 3 m THEN only the step past 1 m adds drag_wind_sigma_m_s^2 to the north and east velocity
-    variances (the velocity becomes the air's), the vertical one is untouched, and it counts one lift-off."""
+    variances (the velocity becomes the air's), the vertical one is untouched, and it is counted once."""
     h = _multirotor()
     control = h.s.drag
     assert control is not None
@@ -177,5 +177,28 @@ def test_given_the_aid_started_on_the_ground_when_it_lifts_off_then_the_wind_var
     assert added[0] == added[1] == (0.0, 0.0, 0.0)
     assert added[2] == pytest.approx((wind_var, wind_var, 0.0))
     assert added[3] == (0.0, 0.0, 0.0)
-    assert h.s.counters["drag_liftoffs"] == 1
+    assert h.s.counters["drag_wind_added"] == 1
 
+
+def test_given_gnss_in_use_in_flight_when_the_fix_is_lost_then_the_wind_variance_is_added_at_once() -> None:
+    """GIVEN an armed multirotor at height with GNSS in use (the drag aid off) WHEN GNSS stops being
+    in use THEN the drag aid's first step adds the wind's variance at once, with no climb (the
+    velocity was the ground's, from now on it is the air's): after that step's drag fusion the
+    velocity variance is wider than with a near-zero drag_wind_sigma_m_s, and it is counted once."""
+
+    def lose_fix(wind_sigma_m_s: float) -> tuple[float, int, bool]:
+        h = _multirotor(drag_wind_sigma_m_s=wind_sigma_m_s)
+        control = h.s.drag
+        assert control is not None
+        h.s.nominal.height_m = 430.0
+        h.use_gnss()
+        control.step(h.step(100.0))
+        assert not h.ctx.drag_on and control.off_reason == "GNSS in use"
+        control.step(h.step(100.0 + h.params.gnss_timeout_s + 0.5))
+        north_var = float(h.s.filt.covariance[VEL.start, VEL.start])
+        return north_var, h.s.counters["drag_wind_added"], h.ctx.drag_on
+
+    windy, added, on = lose_fix(4.0)
+    calm, calm_added, _ = lose_fix(1e-3)
+    assert on and added == calm_added == 1
+    assert windy > 10.0 * calm
