@@ -24,6 +24,7 @@ from mav_ahrs.core.rotation import (
 from mav_ahrs.core.state import (
     ACCEL_BIAS,
     ATT,
+    DECLINATION,
     ERROR_STATE_SIZE,
     GYRO_BIAS,
     GYRO_SCALE_Z,
@@ -79,6 +80,7 @@ def inject(s: EstimatorState, dx: FloatArray, kernels: Kernels) -> None:
     x.gyro_bias_rad_s = _add(x.gyro_bias_rad_s, dx[GYRO_BIAS])
     x.accel_bias_m_s2 = _add(x.accel_bias_m_s2, dx[ACCEL_BIAS])
     x.mag_bias_gauss = _add(x.mag_bias_gauss, dx[MAG_BIAS])
+    s.declination_correction_rad += float(dx[DECLINATION.start])
     scale = x.gyro_scale_z + float(dx[GYRO_SCALE_Z.start])
     x.gyro_scale_z = min(max(scale, -GYRO_SCALE_Z_LIMIT), GYRO_SCALE_Z_LIMIT)
     # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).

@@ -30,6 +30,7 @@ from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_dcm
 from mav_ahrs.core.state import (
     ACCEL_BIAS,
     ATT,
+    DECLINATION,
     ERROR_STATE_SIZE,
     GYRO_BIAS,
     GYRO_SCALE_Z,
@@ -52,7 +53,7 @@ def error_dynamics(
     coeffs: Coefficients,
     body_rate_z_rad_s: float = 0.0,
 ) -> FloatArray:
-    """Continuous-time F (19 x 19) at the nominal state and the interval's mean body z rate.
+    """Continuous-time F (20 x 20) at the nominal state and the interval's mean body z rate.
 
     Written out element by element (the products of the skew matrices with the sparse rate
     Jacobians below): numpy on 3 x 3 blocks is overhead-bound, and this runs at the filter rate.
@@ -193,4 +194,5 @@ def process_noise_diagonal(params: EstimatorParams, dt_s: float, mean_rate_sq: f
         )[1]
     q[GYRO_SCALE_Z] = params.gyro_scale_z_noise_per_sqrt_s**2 * dt_s
     q[MAG_BIAS] = params.mag_bias_noise_gauss_sqrt_s**2 * dt_s
+    q[DECLINATION] = params.mag_declination_noise_rad_sqrt_s**2 * dt_s
     return q

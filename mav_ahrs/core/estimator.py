@@ -31,7 +31,7 @@ from mav_ahrs.core.initialisation import fresh_state, initialise
 from mav_ahrs.core.kalman import AidStatus
 from mav_ahrs.core.params import Coefficients, EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_euler
-from mav_ahrs.core.state import MAG_BIAS, POS_D, VEL_D
+from mav_ahrs.core.state import DECLINATION, MAG_BIAS, POS_D, VEL_D
 from mav_ahrs.core.step_context import FilterStepContext, end_step, gnss_in_use
 from mav_ahrs.core.strapdown import propagate_nominal
 from mav_ahrs.core.validity import flags
@@ -167,6 +167,13 @@ class Estimator:
                 s.mag.reference_inclination_rad = math.radians(fm.inclination_deg)
         decl = math.radians(p.declination_deg if p.declination_deg is not None else fm.declination_deg)
         turn = math.remainder(decl - s.declination_rad, 2.0 * math.pi)
+        if decl != s.declination_rad:  # a new prior: what was learned against the old one is gone
+            turn = math.remainder(turn - s.declination_correction_rad, 2.0 * math.pi)
+            s.declination_correction_rad = 0.0
+            cov = s.filt.covariance
+            cov[DECLINATION, :] = 0.0
+            cov[:, DECLINATION] = 0.0
+            covariance.set_diag(cov, DECLINATION, [math.radians(p.mag_declination_sigma_deg) ** 2])
         s.declination_rad, s.declination_known = decl, True
         if s.aligned and turn != 0.0:
             covariance.turn_heading(s, turn)

@@ -138,8 +138,9 @@ class EstimatorState:
     origin_lat_rad: float = 0.0
     origin_lon_rad: float = 0.0
     power_on_height_m: float = 0.0
-    declination_rad: float = 0.0
+    declination_rad: float = 0.0  # the WMM's (or the configured one): the prior
     declination_known: bool = False
+    declination_correction_rad: float = 0.0  # learned in flight (the DECLINATION state's nominal)
     # A site learned after start (set_site): latitude, longitude (deg), altitude (m), decimal year.
     learned_site: tuple[float, float, float, float] | None = None
     gravity: gravity.GravityControl | None = None

@@ -22,7 +22,7 @@ from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.kernels import Kernels
 from mav_ahrs.core.params import Coefficients, EstimatorParams
 from mav_ahrs.core.rotation import Vec3, euler_to_quat, quat_conjugate, quat_rotate
-from mav_ahrs.core.state import ACCEL_BIAS, ATT, GYRO_BIAS, GYRO_SCALE_Z, MAG_BIAS, POS, VEL
+from mav_ahrs.core.state import ACCEL_BIAS, ATT, DECLINATION, GYRO_BIAS, GYRO_SCALE_Z, MAG_BIAS, POS, VEL
 from mav_ahrs.core.wmm import geomagnetic_field
 
 
@@ -128,6 +128,7 @@ def _initial_covariance(s: EstimatorState, a: AlignmentResult, p: EstimatorParam
     covariance.set_diag(cov, GYRO_BIAS, [bg_sigma**2] * 3)
     covariance.set_diag(cov, ACCEL_BIAS, [p.accel_bias_initial_sigma_m_s2**2] * 3)
     covariance.set_diag(cov, GYRO_SCALE_Z, [p.gyro_scale_z_initial_sigma**2])
+    covariance.set_diag(cov, DECLINATION, [math.radians(p.mag_declination_sigma_deg) ** 2])
     covariance.set_diag(cov, MAG_BIAS, [p.mag_bias_initial_sigma_gauss**2] * 3)
 
 

@@ -63,6 +63,8 @@ _POSITIVE = (
     "mag_reference_new_s",
     "mag_reference_first_s",
     "mag_bias_noise_gauss_sqrt_s",
+    "mag_declination_sigma_deg",
+    "mag_declination_noise_rad_sqrt_s",
     "mag_learner_max_sigma_gauss",
     "mag_learner_max_rms_gauss",
     "mag_learner_field_prior_fraction",
@@ -218,6 +220,12 @@ class EstimatorParams:
     """Uncertainty of that seed: 30 mG suits a calibrated compass; say 0.2 G for an uncalibrated one."""
     mag_bias_noise_gauss_sqrt_s: float = 1.0e-5
     """Random-walk noise of the hard-iron states (slow drift from current and temperature)."""
+    mag_declination_sigma_deg: float = 1.0
+    """1-sigma of the declination prior (the WMM's, or ``declination_deg``): the WMM models the core
+    field only, and the crust adds local deviations of a degree and more. The filter learns the
+    difference where GNSS makes the yaw observable without the compass (turns, accelerations)."""
+    mag_declination_noise_rad_sqrt_s: float = 1.0e-5
+    """Random-walk noise of the declination correction (the field's direction changes along a flight)."""
     mag_bias_learn_min_rate_rad_s: float = 0.1
     """Hard-iron states learn only while the low-passed rotation rate exceeds this (observability)."""
     enable_mag_learner: bool = True

@@ -1,8 +1,9 @@
 """The error-state layout (one table, named slices) and the nominal state.
 
-Error state (19): position error in NED metres, velocity error, attitude error phi (NED rotation
+Error state (20): position error in NED metres, velocity error, attitude error phi (NED rotation
 vector, C_true = Exp(phi) C_nominal), gyro bias error, accelerometer bias error, the z gyro's
-scale-factor error, magnetometer hard-iron error. Slices are generated from
+scale-factor error, the declination's error (true minus the WMM's plus the learned correction),
+magnetometer hard-iron error. Slices are generated from
 ``ERROR_STATE_LAYOUT``; never index P by bare numbers.
 
 There is no barometer-offset state: without GNSS the absolute height is *defined* by the baro,
@@ -24,6 +25,7 @@ ERROR_STATE_LAYOUT: tuple[tuple[str, int], ...] = (
     ("gyro_bias_rad_s", 3),
     ("accel_bias_m_s2", 3),
     ("gyro_scale_z", 1),
+    ("declination_rad", 1),
     ("mag_bias_gauss", 3),
 )
 
@@ -44,6 +46,7 @@ ATT = SLICES["attitude_rad"]
 GYRO_BIAS = SLICES["gyro_bias_rad_s"]
 ACCEL_BIAS = SLICES["accel_bias_m_s2"]
 GYRO_SCALE_Z = SLICES["gyro_scale_z"]
+DECLINATION = SLICES["declination_rad"]
 MAG_BIAS = SLICES["mag_bias_gauss"]
 ERROR_STATE_SIZE = MAG_BIAS.stop
 # Scalar indices used by the outputs.

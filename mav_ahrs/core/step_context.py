@@ -76,7 +76,7 @@ class FilterStepContext:
 
     @property
     def declination_rad(self) -> float:
-        return self._s.declination_rad
+        return self._s.declination_rad + self._s.declination_correction_rad
 
     @property
     def wmm_field(self) -> tuple[float, float] | None:

@@ -68,7 +68,7 @@ def dcm(q: np.ndarray) -> np.ndarray:
 
 
 # Whole state as a dict of numpy arrays: lat, lon, h, v(3), q(4), bg(3), ba(3), sg (the z gyro's
-# scale error, it reads (1 + sg) w_z + b_z), bm(3).
+# scale error, it reads (1 + sg) w_z + b_z), dl (the declination's correction to the WMM's), bm(3).
 def nominal() -> dict[str, np.ndarray]:
     q = qexp(np.array([0.3, -0.4, 2.0]))
     return {
@@ -78,6 +78,7 @@ def nominal() -> dict[str, np.ndarray]:
         "bg": np.array([0.01, -0.02, 0.005]),
         "ba": np.array([0.1, 0.05, -0.2]),
         "sg": np.array([0.004]),
+        "dl": np.array([0.003]),
         "bm": np.array([0.05, -0.03, 0.02]),
     }
 
@@ -104,6 +105,7 @@ def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "bg": -x["bg"] * np.asarray(COEFFS.gyro_bias_inv_tau),
         "ba": -x["ba"] * np.asarray(COEFFS.accel_bias_inv_tau),
         "sg": np.zeros(1),
+        "dl": np.zeros(1),
         "bm": np.zeros(3),
     }
 
@@ -125,6 +127,7 @@ def inject(x: dict[str, np.ndarray], dx: np.ndarray) -> dict[str, np.ndarray]:
     y["bg"] = x["bg"] + dx[SLICES["gyro_bias_rad_s"]]
     y["ba"] = x["ba"] + dx[SLICES["accel_bias_m_s2"]]
     y["sg"] = x["sg"] + dx[SLICES["gyro_scale_z"]]
+    y["dl"] = x["dl"] + dx[SLICES["declination_rad"]]
     y["bm"] = x["bm"] + dx[SLICES["mag_bias_gauss"]]
     return y
 
@@ -142,6 +145,7 @@ def difference(xt: dict[str, np.ndarray], xn: dict[str, np.ndarray]) -> np.ndarr
     d[SLICES["gyro_bias_rad_s"]] = xt["bg"] - xn["bg"]
     d[SLICES["accel_bias_m_s2"]] = xt["ba"] - xn["ba"]
     d[SLICES["gyro_scale_z"]] = xt["sg"] - xn["sg"]
+    d[SLICES["declination_rad"]] = xt["dl"] - xn["dl"]
     d[SLICES["mag_bias_gauss"]] = xt["bm"] - xn["bm"]
     return d
 
@@ -194,7 +198,7 @@ def test_error_dynamics_matches_finite_differences() -> None:
     # WHEN F is evaluated analytically and by perturbing the nonlinear model
     rate_z = (GYRO_MEAS[2] - xn["bg"][2]) / (1.0 + xn["sg"][0])
     f_analytic = error_dynamics(state, earth, tuple(f_ned), COEFFS, rate_z)
-    eps = np.array([100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] + [1e-4] * 3)
+    eps = np.array([100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] * 2 + [1e-4] * 3)
     f_numeric = np.zeros_like(f_analytic)
     for i in range(ERROR_STATE_SIZE):
         e = np.zeros(ERROR_STATE_SIZE)
@@ -265,10 +269,16 @@ def test_mag_heading_jacobian() -> None:
     # The field the compass sees, in NED, linearised about the nominal state.
     m_ned = dcm(x["q"]) @ (mag - x["bm"])
 
+    def turned_east(m: np.ndarray, angle: float) -> np.ndarray:
+        c, s = math.cos(angle), math.sin(angle)
+        return np.array([c * m[0] - s * m[1], s * m[0] + c * m[1], m[2]])
+
     def residual(y: dict[str, np.ndarray]) -> float:
         # Measured minus predicted: the prediction is the same levelling of the field a vehicle at
-        # attitude y would read, so a tilt error reaches the heading through the dip.
-        r = levelled_heading(mag - y["bm"]) - levelled_heading(dcm(y["q"]).T @ m_ned)
+        # attitude y would read, so a tilt error reaches the heading through the dip; in state y the
+        # field itself points (dl_y - dl_x) further east than the nominal declination says.
+        field_y = turned_east(m_ned, float(y["dl"][0] - x["dl"][0]))
+        r = levelled_heading(mag - y["bm"]) - levelled_heading(dcm(y["q"]).T @ field_y)
         return (r + math.pi) % (2 * math.pi) - math.pi
 
     assert obs.residual[0] == pytest.approx(

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from mav_ahrs import Estimator, EstimatorParams, HealthFlags
+from mav_ahrs.core.state import DECLINATION
 from mav_ahrs.pipeline.batch import BatchResult, run_batch
 from mav_ahrs.replay.sitl_eval import params_for_site, pure_sins_params, run_scenario, score
 from sitl import simulate
@@ -168,6 +169,22 @@ def test_a_gnss_outage_in_flight_hands_the_velocity_to_drag_with_the_wind_unknow
     assert np.sqrt(np.mean(err[outage] ** 2)) < 5.0 and err[outage].max() < 10.0
 
 
+def test_a_declination_off_the_wmm_is_learned_where_gnss_shows_the_yaw() -> None:
+    # GIVEN the copter_drag flight (GNSS, legs and turns), once in the WMM's field and once in a field
+    # that points 1 deg east of it (a crustal anomaly)
+    learned = {}
+    for name in ("copter_drag", "declination_off"):
+        run = sim(name)
+        params = params_for_site(run)
+        est = Estimator(params)
+        run_scenario(run, params, estimator=est)
+        learned[name] = math.degrees(est.get_state().declination_correction_rad)
+    # THEN the declination correction moves toward the anomaly (measured +0.48 deg in 3 min), and
+    # stays near zero where the WMM is right (measured -0.03 deg)
+    assert learned["declination_off"] > 0.3
+    assert abs(learned["copter_drag"]) < 0.15
+
+
 def test_hard_iron_does_not_soak_up_heading_when_not_rotating() -> None:
     # GIVEN a still vehicle with a factory seed of the hard iron that is 50 mG wrong
     run = sim("static", duration_s=120.0)
@@ -223,6 +240,39 @@ def test_a_learned_site_is_saved_and_restored_with_the_state() -> None:
     # AND restoring a state saved before the site was learned takes the site away again
     restored.set_state(Estimator(p).get_state())
     assert restored.params.latitude_deg is None
+
+
+def test_a_new_declination_prior_forgets_the_correction_learned_against_the_old_one() -> None:
+    # GIVEN an aligned estimator at a site, with a declination correction of 0.3 deg learned
+    run = sim("maneuver", duration_s=30.0)
+    p = params_for_site(run)
+    est = Estimator(p)
+    args = (run.imu.t_s, run.imu.gyro_rad_s, run.imu.accel_m_s2, run.mag.t_s, run.mag.field_gauss)
+    run_batch(None, *args, estimator=est)
+    s = est.get_state()
+    correction = math.radians(0.3)
+    s.declination_correction_rad = correction
+    est.set_state(s)
+    old_decl = s.declination_rad
+    yaw_before = est.output().euler_rad[2]
+    assert p.latitude_deg is not None and p.longitude_deg is not None
+    # WHEN the same site is set again (the same prior) THEN nothing moves
+    est.set_site(p.latitude_deg, p.longitude_deg, p.altitude_m or 0.0, p.decimal_year)
+    assert est.get_state().declination_correction_rad == correction
+    assert est.output().euler_rad[2] == pytest.approx(yaw_before, abs=1e-12)
+    # WHEN a site 5 deg of longitude east is set (a new WMM declination)
+    est.set_site(p.latitude_deg, p.longitude_deg + 5.0, p.altitude_m or 0.0, p.decimal_year)
+    after = est.get_state()
+    # THEN the correction is gone, its variance is the prior's, and the heading turned by the whole
+    # change of the declination in use (the prior's change less the forgotten correction)
+    assert after.declination_correction_rad == 0.0
+    i = DECLINATION.start
+    assert after.filt.covariance[i, i] == pytest.approx(math.radians(p.mag_declination_sigma_deg) ** 2)
+    assert not np.any(after.filt.covariance[i, :i]) and not np.any(after.filt.covariance[i, i + 1 :])
+    turn = math.remainder(after.declination_rad - old_decl - correction, 2 * math.pi)
+    assert abs(turn) > math.radians(0.5)  # the site move really changed the declination
+    yaw_step = math.remainder(est.output().euler_rad[2] - yaw_before, 2 * math.pi)
+    assert yaw_step == pytest.approx(turn, abs=1e-9)
 
 
 def test_deterministic_and_save_restore_reproduces_exactly() -> None:

@@ -10,6 +10,14 @@ magnitude; |first two| = tan(dip), about 2 at mid latitudes). It is not the Eule
 [tan(pitch) cos(psi), tan(pitch) sin(psi), 1], which holds only for a heading levelled with the
 true tilt. d residual / d b_m = [m_h,y, -m_h,x, 0] Ry Rx / |m_h,xy|^2.
 
+The declination is the WMM's plus a learned correction (the DECLINATION state, prior sigma
+``mag_declination_sigma_deg``): the heading is read with the nominal one, so a true declination
+further east reads low (d residual / d delta_D = -1). The compass alone cannot tell it from yaw;
+GNSS can, where the vehicle accelerates, and through P's yaw-declination correlation it is learned.
+On ArduPilot SITL's logs (its field from its own declination table, 0.4 deg west of the WMM's at
+Zurich) it learned -0.40 deg over the cruise flight; total attitude RMSE 0.69 -> 0.60 deg there,
+0.58 -> 0.51 on the plane.
+
 Control: rejected when the field norm or inclination differs from the reference (a disturbance,
 not the earth's field), when pitch is too steep for a heading, or by the gate; heading then runs
 on the gyro (HEADING_GYRO_ONLY after a while, MAG_DISTURBED now). The hard-iron states learn only
@@ -36,7 +44,7 @@ from mav_ahrs.core.kalman import AidStatus, GateRecovery, Observation, correlate
 from mav_ahrs.core.latency import LagEstimator
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Quat, Vec3, quat_conjugate, quat_rotate, quat_to_euler, wrap_pi
-from mav_ahrs.core.state import ATT, ERROR_STATE_SIZE, MAG_BIAS
+from mav_ahrs.core.state import ATT, DECLINATION, ERROR_STATE_SIZE, MAG_BIAS
 
 MAX_PITCH_FOR_HEADING_RAD = math.radians(75.0)
 
@@ -90,6 +98,7 @@ def observe(
     down_per_h2 = float(m_h[2]) / max(horizontal_sq, 1e-12)  # tan(dip) / H
     h[0, ATT] = [-down_per_h2 * m_n, -down_per_h2 * m_e, 1.0]
     h[0, MAG_BIAS] = np.array([m_h[1], -m_h[0], 0.0]) @ c_bh_b / max(horizontal_sq, 1e-12)
+    h[0, DECLINATION] = -1.0  # read with the nominal declination: a true one further east reads low
     return Observation(
         residual=np.array([residual]),
         jacobian=h,
