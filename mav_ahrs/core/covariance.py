@@ -56,6 +56,10 @@ def propagate(
     phi = transition_matrix(f, dt, coeffs)
     cov = phi @ s.filt.covariance @ phi.T
     cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(params, dt, mean_rate_sq)
+    if s.air_relative_velocity:  # gusts: the air's velocity changes where the vehicle's does not
+        q_gust = params.air_velocity_noise_m_s2_sqrt_hz**2 * dt
+        cov[VEL.start, VEL.start] += q_gust
+        cov[VEL.start + 1, VEL.start + 1] += q_gust
     s.filt.covariance = 0.5 * (cov + cov.T)
 
 

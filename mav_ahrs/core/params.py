@@ -47,6 +47,7 @@ _POSITIVE = (
     "drag_noise_m_s2",
     "drag_gate_sigma",
     "drag_wind_sigma_m_s",
+    "air_velocity_noise_m_s2_sqrt_hz",
     "airspeed_noise_m_s",
     "airspeed_sideslip_sigma_rad",
     "airspeed_gate_sigma",
@@ -322,6 +323,10 @@ class EstimatorParams:
     """1-sigma error of the drag model per filter step (turbulence, thrust changes, vibration)."""
     drag_gate_sigma: float = 5.0
     """Innovation gate for the drag aid, in sigmas."""
+    air_velocity_noise_m_s2_sqrt_hz: float = 0.15
+    """Random-walk density of the horizontal air velocity while the drag or airspeed aid carries the
+    velocity: gusts change it with no inertial acceleration. 0.15 is light turbulence (a Dryden gust
+    of 0.5 m/s over L / V = 20 s: sqrt(2 sigma^2 / tau))."""
     drag_wind_sigma_m_s: float = 4.0
     """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off: the
     velocity the drag aid carries is the air's, and on the ground it was the ground's."""

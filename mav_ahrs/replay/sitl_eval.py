@@ -44,6 +44,8 @@ SCENARIO_PARAMS: dict[str, dict[str, Any]] = {
     "hardiron": {"mag_bias_initial_sigma_gauss": 0.2},
     "copter_drag": _DRAG_035,
     "copter_drag_nognss": _DRAG_035,
+    "copter_gnss_outage": _DRAG_035,
+    "declination_off": _DRAG_035,
     "compass_off": _DRAG_030,
     "vibe_motor": _DRAG_030,
 }

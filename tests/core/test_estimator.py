@@ -169,6 +169,21 @@ def test_a_gnss_outage_in_flight_hands_the_velocity_to_drag_with_the_wind_unknow
     assert np.sqrt(np.mean(err[outage] ** 2)) < 5.0 and err[outage].max() < 10.0
 
 
+def test_without_gnss_in_gusts_the_drag_aided_tilt_sigma_covers_its_error() -> None:
+    # GIVEN our SITL's copter_drag flight without GNSS (wind 3.6 m/s with 0.8 m/s gusts), the drag
+    # coefficient configured as the airframe's
+    run = sim("copter_drag_nognss")
+    result = solve("copter_drag_nognss", drag_linear_per_s=0.35, drag_quadratic_per_m=0.0)
+    t = result.t_s
+    err = np.degrees(np.abs((result.euler_rad - run.truth.euler_rad + math.pi) % (2 * math.pi) - math.pi))
+    sigma = np.degrees(result.sigma_rpy_rad)
+    flying = (t > 30.0) & (t < 160.0)
+    # THEN roll and pitch lie within 2 sigma most of the time (measured 0.95 / 0.89; 0.75 / 0.58
+    # when gusts were not in the air velocity's process noise, and the drag aid read them as tilt)
+    inside = np.mean(err[flying, :2] < 2.0 * sigma[flying, :2], axis=0)
+    assert inside.min() > 0.8, inside
+
+
 def test_a_declination_off_the_wmm_is_learned_where_gnss_shows_the_yaw() -> None:
     # GIVEN the copter_drag flight (GNSS, legs and turns), once in the WMM's field and once in a field
     # that points 1 deg east of it (a crustal anomaly)

@@ -310,7 +310,7 @@ def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
 def test_copter_without_gnss_holds_tilt_by_rotor_drag() -> None:
     # GIVEN the cruise log's 40 m orbits at 10-12 m/s (20 deg of bank for a minute at a time) and
     # WHEN replayed with the GNSS aid off: THEN the rotor-drag aid keeps the tilt (measured: tilt
-    # 0.35, heading 0.97 deg, roll within 2 sigma 0.99; 5.5 and 4.7 deg without the drag aid, the
+    # 0.45, heading 1.00 deg, roll within 2 sigma 1.00; 5.5 and 4.7 deg without the drag aid, the
     # gravity aid reading the orbit's centripetal acceleration as tilt; roll 2 sigma 0.88 while the
     # drag offset was learned at speed too)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
@@ -323,8 +323,8 @@ def test_copter_without_gnss_holds_tilt_by_rotor_drag() -> None:
 def test_copter_without_gnss_lifts_off_into_the_wind() -> None:
     # GIVEN the vibe log: a 7 m/s wind with turbulence, IMU1 vibration and an uncalibrated gyro and
     # accelerometer. WHEN replayed with the GNSS aid off: THEN the take-off does not read the wind's
-    # drag as tilt, because the wind's variance joins the velocity at lift-off (measured: tilt 0.79,
-    # heading 1.37 deg; 0.97 and 2.12 without, pitch 3.8 deg off at sigma 0.6 deg in the climb)
+    # drag as tilt, because the wind's variance joins the velocity at lift-off (measured: tilt 0.75,
+    # heading 1.29 deg; 0.97 and 2.12 without, pitch 3.8 deg off at sigma 0.6 deg in the climb)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, _ = evaluate_ardupilot("vibe", overrides=("estimator.enable_gnss_aid=false",))

@@ -202,3 +202,25 @@ def test_given_gnss_in_use_in_flight_when_the_fix_is_lost_then_the_wind_variance
     calm, calm_added, _ = lose_fix(1e-3)
     assert on and added == calm_added == 1
     assert windy > 10.0 * calm
+
+
+def test_given_an_air_relative_velocity_when_p_is_propagated_then_gusts_widen_it() -> None:
+    """GIVEN the same state twice, its velocity once the ground's and once the air's (the drag or
+    airspeed aid carries it) WHEN P is propagated 0.1 s THEN the air's north and east velocity
+    variances grow by air_velocity_noise_m_s2_sqrt_hz^2 * 0.1 more, and nothing else differs."""
+    from mav_ahrs.core import covariance
+    from mav_ahrs.core.params import Coefficients
+
+    grown = []
+    for air in (False, True):
+        h = _multirotor()
+        h.s.air_relative_velocity = air
+        covariance.propagate(h.s, h.params, Coefficients.from_params(h.params), 0.1)
+        grown.append(h.s.filt.covariance.copy())
+    diff = grown[1] - grown[0]
+    q = h.params.air_velocity_noise_m_s2_sqrt_hz**2 * 0.1
+    assert diff[VEL.start, VEL.start] == pytest.approx(q)
+    assert diff[VEL.start + 1, VEL.start + 1] == pytest.approx(q)
+    diff[VEL.start, VEL.start] = diff[VEL.start + 1, VEL.start + 1] = 0.0
+    assert np.abs(diff).max() == 0.0
+
