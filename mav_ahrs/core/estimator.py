@@ -174,6 +174,7 @@ class Estimator:
             cov[DECLINATION, :] = 0.0
             cov[:, DECLINATION] = 0.0
             covariance.set_diag(cov, DECLINATION, [math.radians(p.mag_declination_sigma_deg) ** 2])
+            s.sigma_cache = None
         s.declination_rad, s.declination_known = decl, True
         if s.aligned and turn != 0.0:
             covariance.turn_heading(s, turn)

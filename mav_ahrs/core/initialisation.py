@@ -80,9 +80,10 @@ def initialise(
     s.origin_lat_rad, s.origin_lon_rad = x.latitude_rad, x.longitude_rad
     s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, coeffs.earth_rate_enabled)
     q_level = euler_to_quat(a.roll_rad, a.pitch_rad, 0.0)
+    declination = s.declination_rad + s.declination_correction_rad  # as the mag heading aid reads it
     if a.mean_mag is not None:
         corrected = _sub(a.mean_mag, x.mag_bias_gauss)
-        yaw = mag_heading.tilt_compensated_heading(corrected, a.roll_rad, a.pitch_rad) + s.declination_rad
+        yaw = mag_heading.tilt_compensated_heading(corrected, a.roll_rad, a.pitch_rad) + declination
         if s.mag.reference_norm_gauss is None or s.mag.reference_inclination_rad is None:
             norm, incl = mag_heading.field_norm_and_inclination(q_level, corrected)
             if s.mag.reference_norm_gauss is None:
@@ -108,7 +109,7 @@ def initialise(
     covariance.fuse_unconditionally(s, obs, kernels)
     if a.mean_mag is not None:
         obs = mag_heading.observe(
-            x.quat_wxyz, a.mean_mag, x.mag_bias_gauss, s.declination_rad, p.mag_heading_noise_rad**2
+            x.quat_wxyz, a.mean_mag, x.mag_bias_gauss, declination, p.mag_heading_noise_rad**2
         )
         covariance.fuse_unconditionally(s, obs, kernels)
 
