@@ -163,6 +163,16 @@ def reset_states(cov: FloatArray, states: slice, variance: float) -> None:
         cov[i, i] = variance
 
 
+def forget_declination(s: EstimatorState, variance: float) -> float:
+    """A new declination prior: the correction learned against the old one is dropped (and returned),
+    its state's correlations forgotten, ``variance`` on its diagonal."""
+    dropped = s.declination_correction_rad
+    s.declination_correction_rad = 0.0
+    reset_states(s.filt.covariance, DECLINATION, variance)
+    s.sigma_cache = None
+    return dropped
+
+
 def set_diag(cov: FloatArray, block: slice, values: list[float]) -> None:
     for i, v in enumerate(values):
         cov[block.start + i, block.start + i] = v

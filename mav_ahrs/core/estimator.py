@@ -31,7 +31,7 @@ from mav_ahrs.core.initialisation import fresh_state, initialise
 from mav_ahrs.core.kalman import AidStatus
 from mav_ahrs.core.params import Coefficients, EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Vec3, quat_to_euler
-from mav_ahrs.core.state import DECLINATION, MAG_BIAS, POS_D, VEL_D
+from mav_ahrs.core.state import MAG_BIAS, POS_D, VEL_D
 from mav_ahrs.core.step_context import FilterStepContext, end_step, gnss_in_use
 from mav_ahrs.core.strapdown import propagate_nominal
 from mav_ahrs.core.validity import flags
@@ -107,18 +107,14 @@ class Estimator:
 
     def reset_mag_bias(self) -> None:
         """Forget the hard-iron estimate: the compass input has changed (a new calibration applied).
-
-        The states learned the residual offset of the old input; with the new one they would be wrong
-        until re-learned, which needs rotation. Zero, with the initial uncertainty and no correlations.
-        """
+        The states learned the old input's residual offset, wrong for the new one until re-learned
+        (which needs rotation): zero, with the initial uncertainty and no correlations."""
         s = self._s
         s.nominal.mag_bias_gauss = (0.0, 0.0, 0.0)
         if s.mag is not None:  # the learner's samples and fit were of the old input
             s.mag.learner = s.mag.learner.renewed()
-        cov = s.filt.covariance
-        cov[MAG_BIAS, :] = 0.0
-        cov[:, MAG_BIAS] = 0.0
-        covariance.set_diag(cov, MAG_BIAS, [self.params.mag_bias_initial_sigma_gauss**2] * 3)
+        covariance.reset_states(s.filt.covariance, MAG_BIAS, self.params.mag_bias_initial_sigma_gauss**2)
+        s.sigma_cache = None
 
     def set_site(
         self, latitude_deg: float, longitude_deg: float, altitude_m: float, decimal_year: float
@@ -168,13 +164,8 @@ class Estimator:
         decl = math.radians(p.declination_deg if p.declination_deg is not None else fm.declination_deg)
         turn = math.remainder(decl - s.declination_rad, 2.0 * math.pi)
         if decl != s.declination_rad:  # a new prior: what was learned against the old one is gone
-            turn = math.remainder(turn - s.declination_correction_rad, 2.0 * math.pi)
-            s.declination_correction_rad = 0.0
-            cov = s.filt.covariance
-            cov[DECLINATION, :] = 0.0
-            cov[:, DECLINATION] = 0.0
-            covariance.set_diag(cov, DECLINATION, [math.radians(p.mag_declination_sigma_deg) ** 2])
-            s.sigma_cache = None
+            dropped = covariance.forget_declination(s, math.radians(p.mag_declination_sigma_deg) ** 2)
+            turn = math.remainder(turn - dropped, 2.0 * math.pi)
         s.declination_rad, s.declination_known = decl, True
         if s.aligned and turn != 0.0:
             covariance.turn_heading(s, turn)
