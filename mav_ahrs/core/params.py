@@ -328,8 +328,9 @@ class EstimatorParams:
     velocity: gusts change it with no inertial acceleration. 0.15 is light turbulence (a Dryden gust
     of 0.5 m/s over L / V = 20 s: sqrt(2 sigma^2 / tau))."""
     drag_wind_sigma_m_s: float = 4.0
-    """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off: the
-    velocity the drag aid carries is the air's, and on the ground it was the ground's."""
+    """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off, or when the
+    drag aid takes over from GNSS: the velocity it carries is the air's, and until then it was the
+    ground's. (GNSS lost on the ground after arming: added then, not again at lift-off.)"""
     airspeed_noise_m_s: float = 1.0
     """1-sigma error of the true airspeed (pitot noise, position error, the EAS -> TAS density)."""
     airspeed_sideslip_sigma_rad: float = 0.1
