@@ -84,7 +84,13 @@ def observe(
     h[:, ATT] = slope @ c_t @ skew(v_n)
     h[0, ACCEL_BIAS.start] = 1.0
     h[1, ACCEL_BIAS.start + 1] = 1.0
-    return Observation(residual=residual, jacobian=h, noise_variance=np.full(2, noise_var))
+    body_speed = math.hypot(float(v_b[0]), float(v_b[1]))  # the air's, horizontal, in the body frame
+    return Observation(
+        residual=residual,
+        jacobian=h,
+        noise_variance=np.full(2, noise_var),
+        extra={"body_speed_m_s": body_speed},
+    )
 
 
 class DragControl:
@@ -169,7 +175,6 @@ class DragControl:
             self.noise_var,
             self.offset_m_s2,
         )
-        v_b = quat_to_dcm(x.quat_wxyz).T @ np.asarray(x.velocity_ned_m_s)
         if ctx.gate_and_fuse(status, obs, self.gate, MASK_NO_YAW):
             residual = (float(obs.residual[0]), float(obs.residual[1]))
-            self.learn_offset(ctx.inputs.time_s, residual, math.hypot(v_b[0], v_b[1]))
+            self.learn_offset(ctx.inputs.time_s, residual, obs.extra["body_speed_m_s"])
