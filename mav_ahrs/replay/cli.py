@@ -61,7 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--rate", type=float, default=50.0, help="solution recording rate Hz; 0 = every IMU sample"
     )
     p.add_argument("--window", type=_window, help="metrics over START:END s from the first IMU sample")
-    p.add_argument("--imu", help="IMU stream by label, e.g. IMU[1] (default: instance 0)")
+    p.add_argument(
+        "--imu",
+        help="IMU stream by label, e.g. IMU[1], or a blend of a .bin's, IMU[0]+IMU[1] (default: instance 0, "
+        "or the blend of a .bin's IMUs sampled together)",
+    )
     p.add_argument("--mag", help="magnetometer stream by label, e.g. MAG[1]")
     p.add_argument("--baro", help="barometer stream by label, e.g. BARO[1]")
     p.add_argument(

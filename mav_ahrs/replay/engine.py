@@ -169,6 +169,11 @@ def _tlog_streams(opts: ReplayOptions, tsv: Any) -> tuple[ReplayOptions, dict[st
         label = getattr(opts, role)
         if label is None:
             continue
+        if role == "imu" and "+" in label:
+            raise ValueError(
+                f"IMU blend {label!r}: a blend needs IMUs sampled at the same instants (a DataFlash log's "
+                "IMU instances); a tlog's IMU streams are not"
+            )
         mtype, inst = parse_stream_label(label)
         lab = stream_label(mtype, inst)
         if lab not in have[role]:
@@ -260,6 +265,7 @@ def _replay(
     if opts.kernels == "auto":
         notes.append(auto_kernels(sv, path.stat().st_size))
     setup = setup_from_survey(path, fmt, opts, sv, tlog_unix)
+    notes += setup.imu_notes
     run = ReplayPass(setup, opts, cal, on_output)
     items = itertools.chain(kept, stream)
     if opts.progress is None:
@@ -277,7 +283,7 @@ def _replay(
             run.item(item)
             tick(pos)
         opts.progress(1.0)
-    return _result(path, fmt, opts, source, setup, run, notes + run.notes)
+    return _result(path, fmt, opts, source, setup, run, notes + run.notes + run.blend_notes())
 
 
 PROGRESS_STEP = 0.01  # progress is reported at each 1 % of the log's bytes...
@@ -366,9 +372,9 @@ def _log_notes(
     if trim.get("AHRS_TRIM_X") or trim.get("AHRS_TRIM_Y"):
         notes.append(
             f"AHRS_TRIM_X/Y = {math.degrees(trim.get('AHRS_TRIM_X', 0.0)):.2f} / "
-            f"{math.degrees(trim.get('AHRS_TRIM_Y', 0.0)):.2f} deg: ATT, AHR2 and XKF1 are in the trimmed "
-            "vehicle frame; XKQ and this estimator use the IMU frame, so expect roll / pitch biases of about "
-            "these values against them."
+            f"{math.degrees(trim.get('AHRS_TRIM_Y', 0.0)):.2f} deg: ATT, AHR2 and EKF1 / NKF1 / XKF1 are "
+            "logged in the trimmed vehicle frame; the trim is added back to their roll / pitch here, so that "
+            "they compare with XKQ and this estimator in the IMU frame."
         )
     if not params.site_known:
         notes.append(

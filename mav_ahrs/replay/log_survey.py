@@ -18,6 +18,7 @@ import numpy as np
 from mav_ahrs.core import kernels
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.wmm import decimal_year
+from mav_ahrs.io import imu_blend
 from mav_ahrs.io.logs.records import Item
 from mav_ahrs.io.mavlink.decode import IngestConfig
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position, plausible_position
@@ -32,6 +33,8 @@ SURVEY_MAX_ITEMS = 250_000  # items kept from the survey for the replay (~50 MB 
 @dataclass
 class Survey:
     imu_times: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    imu_accel_sum: dict[str, list[float]] = field(default_factory=lambda: defaultdict(lambda: [0.0] * 3))
+    """Per IMU stream, the sum of its specific force over the survey (the blend's agreement check)."""
     mag_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     baro_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     position: Position | None = None
@@ -64,6 +67,9 @@ def survey(
                 break
         if isinstance(item, ImuSample):
             sv.imu_times[item.source].append(item.t_s)
+            acc = sv.imu_accel_sum[item.source]
+            for k in range(3):
+                acc[k] += item.accel_m_s2[k]
             t_first = item.t_s if t_first is None else t_first
             t_last = item.t_s
         elif isinstance(item, MagSample):
@@ -126,6 +132,39 @@ def _pick(label: str | None, available: Iterable[str], what: str) -> str | None:
     return next((n for n in names if n.endswith("[0]")), names[0])
 
 
+def _sampled_together(sv: Survey, a: str, b: str) -> bool:
+    ta, tb = sv.imu_times.get(a, []), sv.imu_times.get(b, [])
+    n = min(len(ta), len(tb))
+    return n >= 10 and abs(len(ta) - len(tb)) <= 2 and ta[:n] == tb[:n]
+
+
+def _pick_imu(label: str | None, sv: Survey, blend_by_default: bool) -> tuple[str | None, list[str]]:
+    """The IMU stream, and notes. A .bin with IMUs sampled together replays their blend by default
+    (mav_ahrs.io.imu_blend), of those whose tilt agrees with the primary's; ``A+B`` asks for one."""
+    if label is not None and imu_blend.SEPARATOR in label:
+        names = imu_blend.members(label)
+        for name in names:
+            _pick(name, sv.imu_times, "IMU")
+        apart = [n for n in names[1:] if not _sampled_together(sv, names[0], n)]
+        if apart:
+            raise ValueError(f"IMU blend {label!r}: {', '.join(apart)} is not sampled with {names[0]}")
+        return imu_blend.blend_label(names), [f"IMU: {imu_blend.blend_label(names)} blended, as asked"]
+    primary = _pick(label, sv.imu_times, "IMU")
+    if label is not None or primary is None or not blend_by_default:
+        return primary, []
+    together = [n for n in sorted(sv.imu_times) if n != primary and _sampled_together(sv, primary, n)]
+    if not together:
+        return primary, []
+    means = {n: [x / len(sv.imu_times[n]) for x in sv.imu_accel_sum[n]] for n in [primary, *together]}
+    chosen, left_out = imu_blend.agreeing_members(primary, together, means)
+    if len(chosen) == 1:
+        return primary, [f"IMU: {primary} alone ({'; '.join(left_out)})"]
+    label = imu_blend.blend_label(chosen)
+    why = f"; {'; '.join(left_out)}, left out" if left_out else ""
+    note = f"IMU: {label} blended (sampled together, their tilt agrees{why}); --imu {primary} replays one"
+    return label, [note]
+
+
 def _split_overrides(overrides: Iterable[str]) -> tuple[list[str], set[str]]:
     keys = set()
     for text in overrides:
@@ -158,6 +197,7 @@ class ReplaySetup:
     truth: list[Series]
     verdict: Verdict
     median_imu_dt_s: float
+    imu_notes: list[str] = field(default_factory=list)
 
 
 def setup_from_survey(
@@ -192,9 +232,10 @@ def setup_from_survey(
     params = dataclasses.replace(user_params, **base)
     if any(k in user_keys for k in ("estimator.latitude_deg", "estimator.longitude_deg")):
         site_note = "from --set"
-    imu_label = _pick(opts.imu, sv.imu_times, "IMU")
-    # Sparse verdict from the survey.
-    t_imu = np.asarray(sv.imu_times.get(imu_label, []) if imu_label else [], dtype=float)
+    imu_label, imu_notes = _pick_imu(opts.imu, sv, blend_by_default=fmt == "bin")
+    # Sparse verdict from the survey (a blend's instants are its first member's).
+    first = imu_blend.members(imu_label)[0] if imu_label else None
+    t_imu = np.asarray(sv.imu_times.get(first, []) if first else [], dtype=float)
     dt_imu = np.diff(t_imu)
     dt_imu = dt_imu[dt_imu > 0]
     med_imu = float(np.median(dt_imu)) if dt_imu.size else math.inf
@@ -216,4 +257,5 @@ def setup_from_survey(
         truth=truth_series,
         verdict=verdict,
         median_imu_dt_s=med_imu,
+        imu_notes=imu_notes,
     )

@@ -9,6 +9,7 @@ from typing import Any
 from mav_ahrs.calibration.apply import Corrector
 from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import Estimator, EstimatorOutput
+from mav_ahrs.io import imu_blend
 from mav_ahrs.io.logs.records import Event, Item, RefAltitude, RefAttitude
 from mav_ahrs.io.samples import BaroSample, ImuSample, MagSample, Position
 from mav_ahrs.pipeline import OutputHandler, SamplePipeline, SiteHooks, Taps
@@ -46,6 +47,8 @@ class ReplayPass:
         self.est: Estimator | None = None
         self.pipe: SamplePipeline | None = None
         self.peers: Any = None
+        names = imu_blend.members(setup.imu) if setup.imu else ()
+        self.blend = imu_blend.ImuBlend(names) if len(names) > 1 else None
         if not setup.verdict.ok:
             return
         if opts.compare:
@@ -94,19 +97,32 @@ class ReplayPass:
         del site
         self.notes.append(f"a fix was not usable as the site: {exc}")
 
+    def blend_notes(self) -> list[str]:
+        """What the IMU blend could not do whole (partial, late and non-finite members), if anything."""
+        if self.blend is None or not any(self.blend.counts().values()):
+            return []
+        said = ", ".join(f"{k.replace('_', '-')} {v}" for k, v in self.blend.counts().items() if v)
+        return [f"IMU blend {self.blend.label}: instants with a member missing or left out: {said}"]
+
+    def _imu(self, item: ImuSample) -> None:
+        self.imu_t.add(item.t_s)
+        if self.t_first_imu is None:
+            self.t_first_imu = self.mag_t.t0_s = self.baro_t.t0_s = self.imu_t.t0_s = item.t_s
+        self.t_last_imu = item.t_s
+        if self.pipe is not None:
+            self.pipe.push_imu(item)
+
     def item(self, item: Item) -> None:
         """One item of the log, in its order."""
         s = self.setup
         pipe = self.pipe
         if isinstance(item, ImuSample):
-            if item.source != s.imu:
-                return
-            self.imu_t.add(item.t_s)
-            if self.t_first_imu is None:
-                self.t_first_imu = self.mag_t.t0_s = self.baro_t.t0_s = self.imu_t.t0_s = item.t_s
-            self.t_last_imu = item.t_s
-            if pipe is not None:
-                pipe.push_imu(item)
+            if self.blend is not None:
+                if item.source in self.blend.names:
+                    for blended in self.blend.push(item):
+                        self._imu(blended)
+            elif item.source == s.imu:
+                self._imu(item)
         elif isinstance(item, MagSample):
             if item.source != s.mag:
                 return

@@ -98,14 +98,20 @@ def test_pixhawk_bin_agrees_with_the_autopilot_ekf_before_the_crash() -> None:
     print("\n" + format_table(rows, phases_too=True))
     roll, pitch, hdg = (find_row(rows, "EKF1", q) for q in ("roll", "pitch", "heading"))
     assert roll and pitch and hdg
-    # THEN roll and pitch agree with the autopilot's EKF1 within these bounds, our GNSS aid fed by
-    # the log's GPS records (measured: roll RMSE 1.55 max 6.4, pitch 1.13 / 5.5 deg; without the
-    # GPS records 3.4 / 13.8 and 2.3 / 6.7). EKF1 is trimmed by AHRS_TRIM_X = 1.18 deg: on the
-    # ground roll reads +1.3 deg against it (the replay's note says so).
-    assert roll.rmse < 2.0 and roll.max_abs < 8.0
-    assert pitch.rmse < 1.5 and pitch.max_abs < 7.0
-    # AND heading within these (measured: RMSE 6.6, max 13.2 deg)
-    assert hdg.rmse < 8.0 and hdg.max_abs < 16.0
+    # THEN the first two IMUs are blended and the third, whose tilt reads 1.6 deg off, is left out
+    assert any(n.startswith("IMU: IMU[0]+IMU[1] blended") and "IMU[2] reads 1.5" in n for n in r.notes)
+    assert r.verdict.imu_source == "IMU[0]+IMU[1]"
+    # AND every instant had both members (a blend note would name partial, late or non-finite ones)
+    assert not any(n.startswith("IMU blend ") for n in r.notes)
+    # AND roll and pitch agree with the autopilot's EKF1 within these bounds, our GNSS aid fed by the
+    # log's GPS records, EKF1 with AHRS_TRIM added back (measured: roll RMSE 1.30 max 3.9, pitch
+    # 0.94 / 5.0 deg; IMU[0] alone 1.97 / 7.6 and 1.03 / 5.8). Most of what is left is in flight:
+    # roll -1.2 deg, where we learn a y accel bias of -0.2 m/s^2 that EKF1 has no state for.
+    assert roll.rmse < 1.6 and roll.max_abs < 6.0
+    assert pitch.rmse < 1.3 and pitch.max_abs < 7.0
+    # AND heading within these (measured: RMSE 7.7, max 21.5 deg at 142 s, 6.4 / 22.7 with IMU[0]
+    # alone: the two disagree by up to 15 deg for tens of seconds, on the ground too, at 40-70 s)
+    assert hdg.rmse < 9.0 and hdg.max_abs < 25.0
     # AND valid most of the time (measured 0.94 / 0.89): after the log's 2.0 s IMU gap in flight
     # the attitude is invalid until the gravity aid has agreed again for a second (issue 9), and in
     # ACRO at 99-105 s the heading re-confirms after a clipped sample (0.91 before the declination
@@ -114,6 +120,21 @@ def test_pixhawk_bin_agrees_with_the_autopilot_ekf_before_the_crash() -> None:
     # AND the height follows the barometric altitude the autopilot logged (measured RMSE 0.5 m)
     baro = find_row(rows, "BARO[0].Alt", "altitude")
     assert baro and baro.rmse < 1.0
+
+
+@needs_real
+def test_imu_blends_are_asked_for_by_label_and_checked() -> None:
+    log = REAL / "pixhawk_copter33_log171.bin"
+    # a blend the default would not choose is replayed when asked for, and one IMU replays alone
+    r = replay_log(log, ReplayOptions(imu="IMU[0]+IMU[2]", window_s=(0.0, 30.0)))
+    assert r.verdict.imu_source == "IMU[0]+IMU[2]" and any("blended, as asked" in n for n in r.notes)
+    one = replay_log(log, ReplayOptions(imu="IMU[0]", window_s=(0.0, 30.0)))
+    assert one.verdict.imu_source == "IMU[0]" and not any(n.startswith("IMU:") for n in one.notes)
+    # a member the log lacks, or streams a tlog samples at instants of their own, are refused
+    with pytest.raises(ValueError, match="not in the log"):
+        replay_log(log, ReplayOptions(imu="IMU[0]+IMU[7]"))
+    with pytest.raises(ValueError, match="sampled at the same instants"):
+        replay_log(REAL / "ardusub_bluerov2_small.tlog", ReplayOptions(imu="RAW_IMU[0]+SCALED_IMU2"))
 
 
 @needs_real
@@ -140,8 +161,10 @@ def test_ardusub_bin_imu_frame_matches_xkq_and_trim_is_explained() -> None:
     xkq_roll, att_roll = find_row(rows, "XKQ[0]", "roll"), find_row(rows, "ATT", "roll")
     assert xkq_roll and att_roll
     assert xkq_roll.rmse < 0.3  # the EKF's own (untrimmed) quaternion
-    assert 1.2 < att_roll.bias < 1.9  # ATT carries AHRS_TRIM_X = 1.54 deg
-    assert any("AHRS_TRIM_X/Y = 1.54 / 1.55" in n for n in r.notes)
+    # ATT is logged minus AHRS_TRIM_X = 1.54 deg (its bias against us was 1.54); with the trim added
+    # back it agrees as XKQ does
+    assert abs(att_roll.bias) < 0.3 and abs(att_roll.bias - xkq_roll.bias) < 0.05
+    assert any("AHRS_TRIM_X/Y = 1.54 / 1.55" in n and "added back" in n for n in r.notes)
 
 
 def test_sitl_tlog_replays_to_the_offline_evaluation_figures(tmp_path: Path) -> None:

@@ -317,8 +317,11 @@ class DataflashSource(MergedSource):
             if inst != 0:
                 return
             src = base if base in ("ATT", "AHR2", "EKF1", "SIM", "SIM2") else label
+            # The autopilot logs these Euler angles minus AHRS_TRIM (its vehicle frame); added back,
+            # they are in the IMU frame this estimator runs in, as XKQ and the simulator's are.
+            trim_x, trim_y = (0.0, 0.0) if base in ("SIM", "SIM2") else self.trim_rad()
             yield t, RefAttitude(
-                t, src, math.radians(v[col["Roll"]]), math.radians(v[col["Pitch"]]),
+                t, src, math.radians(v[col["Roll"]]) + trim_x, math.radians(v[col["Pitch"]]) + trim_y,
                 math.radians(v[col["Yaw"]]),
             )  # fmt: skip
             if "PD" in col:  # (AHR2.Alt is the GPS height: not a height reference)
@@ -367,6 +370,11 @@ class DataflashSource(MergedSource):
                 self.firmware = text
                 self.mav_type = vehicle_type_from_text(text)
                 yield t, Event(t, "vehicle", str(self.mav_type))
+
+    def trim_rad(self) -> tuple[float, float]:
+        """AHRS_TRIM_X / _Y (rad): the roll and pitch the autopilot subtracts from its logged Euler
+        angles (ArduPilot's getEulerAngles: euler - trim)."""
+        return self.params.get("AHRS_TRIM_X", 0.0), self.params.get("AHRS_TRIM_Y", 0.0)
 
     def _scale(self, fmt: Any, field: str) -> float:
         """SI scale of a field, from FMTU when the log has it (new format), else ArduPilot's units."""
