@@ -31,11 +31,11 @@ def fresh_state(
 ) -> EstimatorState:
     """Unaligned, at the configured site (if any), with the WMM's declination and field."""
     s = EstimatorState()
-    s.gravity = gravity.GravityControl(p)
+    s.vehicle = Vehicle(p.vehicle_model, vehicle_model, armed)
+    s.gravity = gravity.GravityControl(p, s.vehicle)
     s.mag = mag_heading.MagHeadingControl(p)
     s.baro = baro_height.BaroHeightControl(p)
     s.gnss = gnss.GnssControl(p)
-    s.vehicle = Vehicle(p.vehicle_model, vehicle_model, armed)
     s.drag = drag.DragControl(p, s.vehicle)
     s.airspeed = airspeed.AirspeedControl(p, s.vehicle)
     s.horizontal = horizontal_constraint.HorizontalConstraintControl()

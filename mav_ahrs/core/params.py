@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 MagUnit = Literal["gauss", "milligauss", "tesla", "microtesla", "nanotesla"]
-VEHICLE_MODELS = ("auto", "multirotor", "fixed_wing", "other")
+VEHICLE_MODELS = ("auto", "multirotor", "fixed_wing", "handheld", "other")
 MAG_UNIT_TO_GAUSS: dict[str, float] = {
     "gauss": 1.0,
     "milligauss": 1e-3,
@@ -186,6 +186,11 @@ class EstimatorParams:
     """Innovation gate in sigmas."""
     gravity_recovery_s: float = 10.0
     """After this long gate-rejected while |f| is near g, trust gravity again (recovers a bad tilt)."""
+    gravity_lowpass_tau_s: float = 3.0
+    """vehicle_model 'handheld', no velocity aid: the gravity aid fuses the NED specific force
+    low-passed over this (VQF's tauAcc), where oscillation cancels (aid_sources.gravity); 0: off.
+    Our SITL's handheld shake: tilt 1.95 -> 0.89 deg, 2-sigma 0.89 -> 1.00. A vehicle's sustained
+    pushes would read as tilt (unaided maneuver 0.48 -> 1.90 deg): so a configured model only."""
 
     # --- Magnetic heading aid (eq. 4) -------------------------------------------------------
     mag_unit: MagUnit = "gauss"
@@ -314,7 +319,8 @@ class EstimatorParams:
 
     # --- Vehicle model aids (aid_sources.drag) ----------------------------------------------
     vehicle_model: str = "auto"
-    """'auto' (from the autopilot's HEARTBEAT MAV_TYPE), 'multirotor', 'fixed_wing' or 'other'."""
+    """'auto' (HEARTBEAT's MAV_TYPE), 'multirotor', 'fixed_wing', 'other' or 'handheld' (set, never
+    detected): a body whose acceleration averages out in seconds (``gravity_lowpass_tau_s``)."""
     drag_linear_per_s: float = 0.25
     """Rotor (momentum) drag: body-horizontal specific force per m/s of air speed along that axis."""
     drag_quadratic_per_m: float = 0.035
@@ -422,6 +428,8 @@ class EstimatorParams:
             raise ValueError(f"airspeed_min_m_s: {self.airspeed_min_m_s} is outside [1, 100]")
         if self.gyro_scale_z_initial_sigma > 0.1:
             raise ValueError(f"gyro_scale_z_initial_sigma: {self.gyro_scale_z_initial_sigma} is above 0.1")
+        if not 0.0 <= self.gravity_lowpass_tau_s <= 60.0:
+            raise ValueError(f"gravity_lowpass_tau_s: {self.gravity_lowpass_tau_s} is outside [0, 60]")
         if not 0.0 <= self.mag_delay_s <= 0.5:
             raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
         if not 0.0 <= self.baro_delay_s <= 0.5:

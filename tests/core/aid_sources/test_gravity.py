@@ -105,3 +105,39 @@ def test_given_a_wrong_tilt_when_rejections_last_the_recovery_time_then_the_gate
     assert h.s.status["gravity"].reject_reason == "innovation gate" and h.fused == []
     h.s.gravity.step(h.step(t + recovery + 0.1))
     assert h.s.status["gravity"].fused and len(h.fused) == 1
+
+
+def _shaken(vehicle_model: str) -> tuple[Harness, list[float], int]:
+    """A level body shaken north-south at 2 Hz, +/-5 m/s^2, for 10 s of 80 ms filter steps: the
+    horizontal residuals of what the control fused, and how many steps it rejected as accelerating."""
+    h = Harness(dataclasses.replace(Harness().params, vehicle_model=vehicle_model))
+    assert h.s.gravity is not None
+    g = h.gravity
+    residuals, rejected = [], 0
+    for k in range(125):
+        t = 100.0 + 0.08 * k
+        a_north = 5.0 * math.sin(2.0 * math.pi * 2.0 * t + 0.3)
+        h.step(t, mean_accel_m_s2=(a_north, 0.0, -g))
+        h.s.accel_ned_m_s2 = (a_north, 0.0, 0.0)  # what the strapdown says the interval did
+        before = len(h.fused)
+        h.s.gravity.step(h.ctx)
+        if len(h.fused) > before:
+            residuals.append(float(np.hypot(*h.fused[-1][0].residual[:2])))
+        rejected += h.s.status["gravity"].reject_reason == "accelerating" and len(h.fused) == before
+    return h, residuals, rejected
+
+
+def test_given_a_shaken_hand_held_body_when_it_oscillates_then_the_ned_low_pass_cancels_the_motion() -> None:
+    """GIVEN vehicle_model 'handheld' and no velocity aid WHEN the body is shaken at 2 Hz, +/-5 m/s^2
+    (|f| off g by up to 1.2 m/s^2 at the peaks) THEN every step after the first seconds fuses the
+    NED low-pass (gravity_lowpass_tau_s), whose horizontal residual is a fraction of the shaking;
+    AND a vehicle ('other') keeps the interval mean: rejected at the peaks, the gate passing up to
+    1.6 m/s^2 of the shaking between them as tilt (measured: 50 rejected, 30 fused)."""
+    h, res, rejected = _shaken("handheld")
+    assert h.s.gravity is not None and h.s.gravity.lowpassed_ned is not None
+    assert rejected == 0 and len(res) == 125
+    # the low-pass: 5 m/s^2 / (2 pi 2 Hz 3 s) = 0.13 m/s^2, plus what is left of its start
+    assert max(res[100:]) < 0.4
+    h_other, res_other, rejected_other = _shaken("other")
+    assert h_other.s.gravity is not None and h_other.s.gravity.lowpassed_ned is None
+    assert rejected_other > 20 and max(res_other) > 1.0
