@@ -317,9 +317,13 @@ def simulate(
         if sc.gyro_drift is not None and not ideal
         else np.zeros((n_imu, 3))
     )
+    motor_bias = any(imu_cfg.motor_accel_bias_mg) or any(imu_cfg.motor_gyro_bias_dps)
+    if motor_bias and (thr_grid is None or sc.power is None):
+        raise ValueError(f"{sc.name}: motor_accel_bias_mg / motor_gyro_bias_dps need a [power] model")
     imu_out = simulate_imu(
         imu_cfg, imu_err, imu_rate_hz, gyro_in, accel_in, temp_imu, s_imu_s,
         drift if sc.gyro_drift is not None else None,
+        thr_grid[gi] / sc.power.hover_throttle if motor_bias and thr_grid is not None and sc.power else None,
     )  # fmt: skip
 
     field_true = site.mag_field_ned_gauss
@@ -528,6 +532,8 @@ def _new_models(sc: Scenario, mag: MagConfig, baro: BaroConfig, imu: ImuConfig) 
         out.append("baro_delay")
     if imu.lpf_hz > 0.0:
         out.append("imu_lpf")
+    if any(imu.motor_accel_bias_mg) or any(imu.motor_gyro_bias_dps):
+        out.append("imu_motor_bias")
     if sc.vehicle == "handheld":
         out.append("handheld")
     if any(v.throttle_scaled for v in sc.vibrations):

@@ -46,8 +46,10 @@ SCENARIO_PARAMS: dict[str, dict[str, Any]] = {
     "copter_drag_nognss": _DRAG_035,
     "copter_gnss_outage": _DRAG_035,
     "declination_off": _DRAG_035,
+    "motor_bias": _DRAG_035,
     "compass_off": _DRAG_030,
     "vibe_motor": _DRAG_030,
+    "handheld": {"vehicle_model": "handheld"},  # a user of a hand-held device configures it
 }
 
 

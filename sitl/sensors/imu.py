@@ -65,6 +65,12 @@ class ImuConfig:
     temp_reference_c: float = 25.0  # degC where the tempco term is zero
     temperature_noise_c: float = 0.02  # degC RMS on the reported die temperature
     temperature_resolution_c: float = 1.0 / 340.0  # degC LSB (MPU-6000: 340 LSB/degC)
+    # Bias shift with the motors running, at hover throttle, scaled by throttle / hover throttle
+    # (vibration rectification, g-sensitivity, motor-current fields in the IMU): a real Pixhawk's
+    # two IMUs (log171, 10 s means) differ by 0.03 m/s^2 on y and mostly 0.04 deg/s on x at rest, by
+    # up to 0.2 m/s^2 and 0.3-1.2 deg/s in flight. Needs a [power] model (0: off).
+    motor_accel_bias_mg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    motor_gyro_bias_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # 0: integrating output (interval mean). > 0: the autopilot's 2nd-order low-pass at this cutoff
     # (ArduCopter INS_GYRO_FILTER / INS_ACCEL_FILTER default 20 Hz) run at the truth rate, then
     # point-sampled at the output rate, as ArduPilot's RAW_IMU is (vibration above Nyquist aliases).
@@ -91,6 +97,8 @@ def ideal_imu_config(cfg: ImuConfig) -> ImuConfig:
         accel_misalignment_sigma_mrad=0.0,
         temperature_noise_c=0.0,
         temperature_resolution_c=0.0,
+        motor_accel_bias_mg=(0.0, 0.0, 0.0),
+        motor_gyro_bias_dps=(0.0, 0.0, 0.0),
         lpf_hz=0.0,
     )
 
@@ -147,6 +155,7 @@ def simulate_imu(
     temp_c: Array,
     seq: np.random.SeedSequence,
     extra_gyro_bias_rad_s: Array | None = None,
+    throttle_rel: Array | None = None,
 ) -> ImuOutput:
     """Apply the error model to interval-mean truth (N, 3). ``seq`` feeds the time series only;
     one child stream per quantity so each series is independent of the others' settings."""
@@ -167,6 +176,9 @@ def simulate_imu(
         + gauss_markov(r_gm_a, n, dt, cfg.accel_gm_sigma_mg * mg, cfg.accel_gm_tau_s)
         + dtemp * err.accel_tempco_m_s2_per_c
     )
+    if throttle_rel is not None:  # (N,) throttle / hover throttle, 0 with the motors stopped
+        b_g = b_g + throttle_rel[:, None] * (np.asarray(cfg.motor_gyro_bias_dps) * DEG)
+        b_a = b_a + throttle_rel[:, None] * (np.asarray(cfg.motor_accel_bias_mg) * mg)
     sig_g = cfg.gyro_noise_density_dps_rthz * DEG * math.sqrt(rate_hz)
     sig_a = cfg.accel_noise_density_ug_rthz * 1e-6 * G0 * math.sqrt(rate_hz)
     gyro = gyro_true @ err.gyro_matrix.T + b_g + r_n_g.standard_normal((n, 3)) * sig_g

@@ -31,7 +31,7 @@ from sitl.scenario import ScenarioError, load_scenario
 
 NEW_SCENARIOS = (
     "copter_drag", "copter_drag_nognss", "fw_turns", "handheld", "compass_off", "gyro_drift", "held_baro",
-    "vibe_motor",
+    "vibe_motor", "motor_bias",
 )  # fmt: skip
 OLD_SCENARIOS = (
     "static", "hover", "maneuver", "fixedwing", "magdisturb", "vibration", "thermal", "long", "magcal",
@@ -305,6 +305,28 @@ def test_compass_off_wmm_soft_iron_and_motor_current() -> None:
 
 
 # ---------------------------------------------------------------- 5. gyro drift
+def test_motor_bias_shifts_the_imu_with_the_throttle(tmp_path: Path) -> None:
+    """The IMU's motor-on bias shift (sitl.sensors.imu, motor_*_bias_*) is throttle / hover throttle
+    times its hover value: none on the ground before arming, the full shift in hover."""
+    run = simulate("motor_bias", seed=1, imu_rate_hz=50.0)
+    base = (Path(__file__).resolve().parents[2] / "sitl" / "scenarios" / "motor_bias.toml").read_text()
+    cut = base[: base.index("[sensors.imu]")] + base[base.index("[site]") :]
+    p = tmp_path / "no_shift.toml"
+    p.write_text(cut, encoding="utf-8")
+    ref = simulate(p, seed=1, imu_rate_hz=50.0)  # same name inside: the same noise streams
+    tr = run.truth
+    rel = tr.throttle / 0.4
+    accel_shift, gyro_shift = [0.0, -0.015 * 9.80665, 0.0], [math.radians(0.6), 0.0, 0.0]
+    shift_a = tr.accel_bias_m_s2 - ref.truth.accel_bias_m_s2
+    shift_g = tr.gyro_bias_rad_s - ref.truth.gyro_bias_rad_s
+    np.testing.assert_allclose(shift_a, rel[:, None] * accel_shift, atol=1e-12)
+    np.testing.assert_allclose(shift_g, rel[:, None] * gyro_shift, atol=1e-12)
+    assert np.all(rel[tr.t_s < 14.9] == 0.0) and rel[_windows(run, "steady_cruise", margin=1.0)].min() > 0.9
+    assert "imu_motor_bias" in run.new_models and "imu_motor_bias" not in ref.new_models
+    ideal = simulate("motor_bias", seed=1, imu_rate_hz=50.0, duration_s=30.0, ideal=True)
+    assert np.array_equal(ideal.imu.accel_m_s2, ideal.truth.accel_m_s2)  # a sensor error: off when ideal
+
+
 def test_gyro_drift_ramp_matches_ardupilot_semantics(tmp_path: Path) -> None:
     run = simulate("gyro_drift", seed=1, imu_rate_hz=50.0)
     tr = run.truth
