@@ -13,7 +13,7 @@ Each pass runs in its own process, so its peak RSS (ru_maxrss) is its own:
   (decoding in its background reader process when there are two cores: its peak RSS is printed too);
 * ``replay --fast``: the same with the compiled filter kernels (numba), when numba is installed.
 
-Printed: IMU samples per second for each and the ratio replay / decode-only (issue target >= 0.8).
+Printed: IMU samples per second for each and the ratio replay / decode-only (issue 13: >= 1.0 on every log).
 """
 
 from __future__ import annotations
@@ -162,7 +162,7 @@ def bench(path: Path, with_decode: bool = True, fast: bool = False) -> None:
         for name, label in (("replay", "replay"), ("replay-fast", "replay --fast")):
             if name in res:
                 ratio = res["decode"]["s"] / res[name]["s"]
-                print(f"  ratio {label} / decode-only throughput: {ratio:.2f} (target >= 0.8)")
+                print(f"  ratio {label} / decode-only throughput: {ratio:.2f} (target >= 1.0, issue 13)")
 
 
 def _have_numba() -> bool:
