@@ -99,6 +99,15 @@ class ImuBlend:
             self._pending = {}
         return out
 
+    def flush(self) -> list[ImuSample]:
+        """At the end of the log: the instant in progress, with the members that reported it."""
+        if not self._pending:
+            return []
+        self.partial += 1
+        out = [self._mean()]
+        self._pending = {}
+        return out
+
     def counts(self) -> dict[str, int]:
         return {"partial": self.partial, "late": self.late, "non_finite": self.non_finite}
 

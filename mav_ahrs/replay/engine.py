@@ -283,6 +283,7 @@ def _replay(
             run.item(item)
             tick(pos)
         opts.progress(1.0)
+    run.end()
     return _result(path, fmt, opts, source, setup, run, notes + run.notes + run.blend_notes())
 
 

@@ -97,6 +97,12 @@ class ReplayPass:
         del site
         self.notes.append(f"a fix was not usable as the site: {exc}")
 
+    def end(self) -> None:
+        """The log has ended: the blend's last instant, if a member never reported it."""
+        if self.blend is not None:
+            for blended in self.blend.flush():
+                self._imu(blended)
+
     def blend_notes(self) -> list[str]:
         """What the IMU blend could not do whole (partial, late and non-finite members), if anything."""
         if self.blend is None or not any(self.blend.counts().values()):

@@ -81,3 +81,13 @@ def test_a_member_with_a_non_finite_value_is_left_out_of_that_instant() -> None:
     (both_bad,) = blend.push(ImuSample(2.02, (0.0, 0.0, 0.0), (math.nan, 0.0, -9.81), None, "B"))
     assert not all(map(math.isfinite, (*both_bad.gyro_rad_s, *both_bad.accel_m_s2)))
     assert blend.non_finite == 3
+
+
+def test_the_last_instant_is_flushed_at_the_end_of_the_log() -> None:
+    blend = ImuBlend(("A", "B"))
+    (whole,) = blend.push(imu(3.0, "A")) + blend.push(imu(3.0, "B"))
+    assert whole.t_s == 3.0 and blend.flush() == []  # nothing in progress: nothing made up
+    blend.push(imu(3.02, "A", gyro_x=0.4))  # the log ends before B's 3.02
+    (last,) = blend.flush()
+    assert last.t_s == 3.02 and last.gyro_rad_s[0] == pytest.approx(0.4) and blend.partial == 1
+    assert blend.flush() == []
