@@ -34,6 +34,8 @@ def blend_label(names: Sequence[str]) -> str:
 def tilt_disagreement_m_s2(a: Sequence[float], b: Sequence[float]) -> float:
     """|a - b| across the direction of (a + b) / 2: the part of a mean specific-force difference
     that reads as tilt (along it, the difference is a z bias the filter learns)."""
+    if not all(map(math.isfinite, (*a, *b))):
+        return math.inf  # unknown: never "agrees" (max(0, nan) below would read as 0)
     d = [x - y for x, y in zip(a, b, strict=True)]
     m = [(x + y) / 2 for x, y in zip(a, b, strict=True)]
     norm = math.sqrt(sum(x * x for x in m))
@@ -51,11 +53,17 @@ def agreeing_members(
     chosen = [primary]
     left_out = []
     for name in candidates:
-        if name == primary or name not in mean_accel_m_s2:
+        if name == primary:
             continue
-        worst = max(tilt_disagreement_m_s2(mean_accel_m_s2[name], mean_accel_m_s2[m]) for m in chosen)
+        worst = (
+            max(tilt_disagreement_m_s2(mean_accel_m_s2[name], mean_accel_m_s2[m]) for m in chosen)
+            if name in mean_accel_m_s2
+            else math.inf
+        )
         if worst < MAX_TILT_DISAGREEMENT_M_S2:
             chosen.append(name)
+        elif math.isinf(worst):
+            left_out.append(f"{name} has no finite specific force to compare")
         else:
             tilt_deg = math.degrees(math.atan2(worst, 9.80665))
             left_out.append(f"{name} reads {tilt_deg:.2f} deg of tilt off {'+'.join(chosen)}")

@@ -34,7 +34,9 @@ SURVEY_MAX_ITEMS = 250_000  # items kept from the survey for the replay (~50 MB 
 class Survey:
     imu_times: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     imu_accel_sum: dict[str, list[float]] = field(default_factory=lambda: defaultdict(lambda: [0.0] * 3))
-    """Per IMU stream, the sum of its specific force over the survey (the blend's agreement check)."""
+    """Per IMU stream, the sum of its finite specific forces over the survey (the blend's agreement
+    check), and how many there were."""
+    imu_accel_n: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     mag_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     baro_sources: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     position: Position | None = None
@@ -67,9 +69,11 @@ def survey(
                 break
         if isinstance(item, ImuSample):
             sv.imu_times[item.source].append(item.t_s)
-            acc = sv.imu_accel_sum[item.source]
-            for k in range(3):
-                acc[k] += item.accel_m_s2[k]
+            if all(map(math.isfinite, item.accel_m_s2)):  # one NaN would make any mean "agree"
+                acc = sv.imu_accel_sum[item.source]
+                for k in range(3):
+                    acc[k] += item.accel_m_s2[k]
+                sv.imu_accel_n[item.source] += 1
             t_first = item.t_s if t_first is None else t_first
             t_last = item.t_s
         elif isinstance(item, MagSample):
@@ -155,7 +159,10 @@ def _pick_imu(label: str | None, sv: Survey, blend_by_default: bool) -> tuple[st
     together = [n for n in sorted(sv.imu_times) if n != primary and _sampled_together(sv, primary, n)]
     if not together:
         return primary, []
-    means = {n: [x / len(sv.imu_times[n]) for x in sv.imu_accel_sum[n]] for n in [primary, *together]}
+    n_finite = sv.imu_accel_n
+    means = {n: [x / n_finite[n] for x in sv.imu_accel_sum[n]] for n in [primary, *together] if n_finite[n]}
+    if primary not in means:
+        return primary, []
     chosen, left_out = imu_blend.agreeing_members(primary, together, means)
     if len(chosen) == 1:
         return primary, [f"IMU: {primary} alone ({'; '.join(left_out)})"]

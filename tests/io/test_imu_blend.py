@@ -91,3 +91,11 @@ def test_the_last_instant_is_flushed_at_the_end_of_the_log() -> None:
     (last,) = blend.flush()
     assert last.t_s == 3.02 and last.gyro_rad_s[0] == pytest.approx(0.4) and blend.partial == 1
     assert blend.flush() == []
+
+
+def test_a_non_finite_mean_never_agrees() -> None:
+    # max(0, nan) is 0: without the guard a NaN mean would read as "no tilt" and join the blend
+    assert tilt_disagreement_m_s2((math.nan, 0.0, -9.81), LEVEL) == math.inf
+    chosen, left_out = agreeing_members("A", ["B", "C"], {"A": LEVEL, "B": (0.0, math.nan, -9.81)})
+    assert chosen == ["A"]
+    assert left_out == [f"{n} has no finite specific force to compare" for n in ("B", "C")]
