@@ -56,6 +56,18 @@ def propagate(
     phi = transition_matrix(f, dt, coeffs)
     cov = phi @ s.filt.covariance @ phi.T
     cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(params, dt, mean_rate_sq)
+    since_motor_change = (s.imu_time_s or 0.0) - s.motor_change_s
+    if 0.0 <= since_motor_change < params.motor_bias_shift_window_s and (
+        params.motor_gyro_bias_shift_sigma_rad_s > 0.0 or params.motor_accel_bias_shift_sigma_m_s2 > 0.0
+    ):
+        # The IMU's biases shift with the motors (vibration, currents): the shift's variance is let in
+        # over the window, as a random walk, so that the states follow it and sigma covers it.
+        share = dt / params.motor_bias_shift_window_s
+        q_gyro = params.motor_gyro_bias_shift_sigma_rad_s**2 * share
+        q_accel = params.motor_accel_bias_shift_sigma_m_s2**2 * share
+        for i in range(3):
+            cov[GYRO_BIAS.start + i, GYRO_BIAS.start + i] += q_gyro
+            cov[ACCEL_BIAS.start + i, ACCEL_BIAS.start + i] += q_accel
     if s.air_relative_velocity:  # gusts: the air's velocity changes where the vehicle's does not
         q_gust = params.air_velocity_noise_m_s2_sqrt_hz**2 * dt
         cov[VEL.start, VEL.start] += q_gust

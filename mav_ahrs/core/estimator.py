@@ -93,12 +93,13 @@ class Estimator:
 
     def set_armed(self, armed: bool) -> None:
         """The autopilot's arming state: the drag aid needs thrust along body z."""
-        if self._armed is not None and armed != self._armed and self._s.mag is not None:
-            # Motor current changes the compass offset (interference): a new window for the learner.
-            self._s.mag.learner.clear()
-        self._armed = armed
-        assert self._s.vehicle is not None
-        self._s.vehicle.armed = armed
+        s = self._s
+        assert s.vehicle is not None
+        if self._armed is not None and armed != self._armed and s.mag is not None:
+            s.mag.learner.clear()  # motor current moves the compass offset: a new learning window
+        if armed != bool(self._armed) and (self._armed is not None or s.aligned):  # a .bin says only "armed"
+            s.motor_change_s = s.imu_time_s if s.imu_time_s is not None else -math.inf  # IMU biases may shift
+        self._armed = s.vehicle.armed = armed
 
     @property
     def vehicle_model(self) -> str:

@@ -160,6 +160,7 @@ class EstimatorState:
     last_clip_s: float = -math.inf
     covariance_reset_s: float = -math.inf
     disrupted_s: float = -math.inf  # last gap / reboot / near-full-scale IMU / covariance reset
+    motor_change_s: float = -math.inf  # IMU time of the last arming change (the biases may shift)
     heading_sigma_ok_since_s: float | None = None
     tilt_confirm_s: float | None = None  # first tilt-aid fusion after the last disruption
     heading_confirm_s: float | None = None  # first agreeing compass fusion after it

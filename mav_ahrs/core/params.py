@@ -8,8 +8,10 @@ filter state lives in :mod:`mav_ahrs.core.state`. Defaults suit a typical low-co
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal
+
+from mav_ahrs.core.params_checks import check_params
 
 MagUnit = Literal["gauss", "milligauss", "tesla", "microtesla", "nanotesla"]
 VEHICLE_MODELS = ("auto", "multirotor", "fixed_wing", "handheld", "other")
@@ -24,73 +26,6 @@ MAG_UNIT_TO_GAUSS: dict[str, float] = {
 Vec3 = tuple[float, float, float]
 
 
-# Parameters that must be > 0.
-_POSITIVE = (
-    "gyro_noise_rad_s_sqrt_hz",
-    "accel_noise_m_s2_sqrt_hz",
-    "gyro_bias_tau_s",
-    "gyro_bias_sigma_rad_s",
-    "accel_bias_tau_s",
-    "accel_bias_sigma_m_s2",
-    "gyro_bias_initial_sigma_rad_s",
-    "accel_bias_initial_sigma_m_s2",
-    "gyro_scale_z_initial_sigma",
-    "gyro_scale_z_noise_per_sqrt_s",
-    "gyro_scale_z_learn_max_rate_rad_s",
-    "filter_rate_hz",
-    "alignment_duration_s",
-    "attitude_valid_confirm_s",
-    "alignment_timeout_s",
-    "alignment_gyro_std_max_rad_s",
-    "alignment_accel_std_max_m_s2",
-    "gravity_noise_m_s2",
-    "drag_noise_m_s2",
-    "drag_gate_sigma",
-    "drag_wind_sigma_m_s",
-    "air_velocity_noise_m_s2_sqrt_hz",
-    "airspeed_noise_m_s",
-    "airspeed_sideslip_sigma_rad",
-    "airspeed_gate_sigma",
-    "airspeed_timeout_s",
-    "gravity_norm_tolerance_m_s2",
-    "gravity_gate_sigma",
-    "gravity_recovery_s",
-    "mag_heading_noise_rad",
-    "mag_gate_sigma",
-    "mag_norm_tolerance",
-    "mag_inclination_tolerance_deg",
-    "mag_bias_initial_sigma_gauss",
-    "mag_reference_learn_s",
-    "mag_reference_new_s",
-    "mag_reference_first_s",
-    "mag_bias_noise_gauss_sqrt_s",
-    "mag_declination_sigma_deg",
-    "mag_declination_noise_rad_sqrt_s",
-    "mag_learner_max_sigma_gauss",
-    "mag_learner_max_rms_gauss",
-    "mag_learner_field_prior_fraction",
-    "mag_hard_iron_suspect_fraction",
-    "mag_hard_iron_suspect_horizontal_fraction",
-    "baro_noise_m",
-    "baro_gate_sigma",
-    "baro_timeout_s",
-    "horizontal_velocity_sigma_m_s",
-    "horizontal_constraint_rate_hz",
-    "horizontal_position_sigma_m",
-    "gnss_velocity_noise_m_s",
-    "gnss_position_noise_m",
-    "gnss_gate_sigma",
-    "gnss_max_horizontal_accuracy_m",
-    "gnss_max_speed_accuracy_m_s",
-    "gnss_timeout_s",
-    "imu_max_dt_s",
-    "gyro_range_rad_s",
-    "accel_range_m_s2",
-    "attitude_valid_sigma_rad",
-    "heading_valid_sigma_rad",
-    "heading_valid_confirm_s",
-    "heading_gyro_only_max_s",
-)
 
 
 @dataclass(frozen=True)
@@ -155,6 +90,20 @@ class EstimatorParams:
     Pixhawk log's roll / pitch RMSE against EKF1 2.15 / 1.79 deg (2.22 / 1.80 without it)."""
     accel_bias_initial_sigma_m_s2: float = 0.1
     """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
+    motor_gyro_bias_shift_sigma_rad_s: float = 0.0
+    """How far the gyro bias may move when the motors start or stop, per axis (0: not modelled).
+    For an IMU known to shift with the motors (vibration rectification, motor currents): a real
+    Pixhawk's two IMUs (log171) differ by 0.3-1.2 deg/s on gyro x in flight, within 0.04 at rest.
+    Off by default, measured: on our SITL's ``motor_bias`` scenario 0.2 deg/s takes the share within
+    2 sigma 0.74 -> 0.91, but on the ArduPilot SITL logs (whose IMUs do not shift) it costs tilt
+    without GNSS (compass 0.38 -> 0.51 deg) and on log171 roll against EKF1 1.30 -> 1.45 deg."""
+    motor_accel_bias_shift_sigma_m_s2: float = 0.0
+    """The same for the accelerometer bias (log171: -0.2 m/s^2 on accel y in flight, -0.03 at rest).
+    Off by default: 0.1 m/s^2 alone took the ArduPilot vibe log's total attitude RMSE with GNSS
+    0.96 -> 1.15 deg (EKF3: 0.97); with 0.5 deg/s it took ``motor_bias`` to 0.97 within 2 sigma."""
+    motor_bias_shift_window_s: float = 30.0
+    """After an arming change the bias states take the shifts above as process noise over this long:
+    the shift comes with the throttle (take-off), a little after arming, and goes at once at disarm."""
 
     # --- Multi-rate -------------------------------------------------------------------------
     filter_rate_hz: float = 12.5
@@ -392,70 +341,7 @@ class EstimatorParams:
     and the sigma does not see a disturbance that made the compass rejected)."""
 
     def __post_init__(self) -> None:
-        self._check_types()
-        _require_positive(self, list(_POSITIVE))
-        self._check_ranges()
-
-    def _check_types(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name.startswith("enable_"):
-                if not isinstance(value, bool):
-                    raise ValueError(f"{f.name}: {value!r} is not true/false")
-                continue
-            if f.name == "vehicle_model":
-                if value not in VEHICLE_MODELS:
-                    raise ValueError(f"vehicle_model: {value!r} is not one of {list(VEHICLE_MODELS)}")
-                continue
-            if f.name == "mag_unit":
-                if value not in MAG_UNIT_TO_GAUSS:
-                    raise ValueError(f"mag_unit: {value!r} is not one of {sorted(MAG_UNIT_TO_GAUSS)}")
-                continue
-            values = value if isinstance(value, tuple) else (value,)
-            if isinstance(value, tuple) and len(value) != 3:
-                raise ValueError(f"{f.name}: expected 3 values (x, y, z), got {len(value)}")
-            for v in values:
-                if v is None:
-                    continue
-                if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-                    raise ValueError(f"{f.name}: {value!r} is not a finite number")
-
-    def _check_ranges(self) -> None:
-        for name in ("drag_linear_per_s", "drag_quadratic_per_m", "gravity_motion_inflation"):
-            if not 0.0 <= getattr(self, name) <= 10.0:
-                raise ValueError(f"{name}: {getattr(self, name)} is outside [0, 10]")
-        if not 1.0 <= self.airspeed_min_m_s <= 100.0:
-            raise ValueError(f"airspeed_min_m_s: {self.airspeed_min_m_s} is outside [1, 100]")
-        if self.gyro_scale_z_initial_sigma > 0.1:
-            raise ValueError(f"gyro_scale_z_initial_sigma: {self.gyro_scale_z_initial_sigma} is above 0.1")
-        if not 0.0 <= self.gravity_lowpass_tau_s <= 60.0:
-            raise ValueError(f"gravity_lowpass_tau_s: {self.gravity_lowpass_tau_s} is outside [0, 60]")
-        if not 0.0 <= self.mag_delay_s <= 0.5:
-            raise ValueError(f"mag_delay_s: {self.mag_delay_s} is outside [0, 0.5]")
-        if not 0.0 <= self.baro_delay_s <= 0.5:
-            raise ValueError(f"baro_delay_s: {self.baro_delay_s} is outside [0, 0.5]")
-        if not 0.0 <= self.gnss_delay_s <= 1.0:
-            raise ValueError(f"gnss_delay_s: {self.gnss_delay_s} is outside [0, 1]")
-        if self.gnss_min_satellites < 0:
-            raise ValueError("gnss_min_satellites: must be >= 0")
-        if self.mag_learner_sample_interval_s <= 0 or self.mag_learner_fit_interval_s <= 0:
-            raise ValueError("mag_learner_sample_interval_s, mag_learner_fit_interval_s: must be > 0")
-        if self.mag_learner_window_s < 10 * self.mag_learner_sample_interval_s:
-            raise ValueError("mag_learner_window_s: must hold at least 10 samples")
-        if not 1 <= self.mag_learner_min_heading_sectors <= 8:
-            raise ValueError("mag_learner_min_heading_sectors: must be within [1, 8]")
-        if self.mag_bias_learn_min_rate_rad_s < 0:
-            raise ValueError("mag_bias_learn_min_rate_rad_s: must be >= 0")
-        if self.latitude_deg is not None and not -90.0 <= self.latitude_deg <= 90.0:
-            raise ValueError(f"latitude_deg: {self.latitude_deg} is outside [-90, 90]")
-        if self.longitude_deg is not None and not -180.0 <= self.longitude_deg <= 360.0:
-            raise ValueError(f"longitude_deg: {self.longitude_deg} is outside [-180, 360]")
-        if self.mag_field_gauss is not None and self.mag_field_gauss <= 0:
-            raise ValueError("mag_field_gauss: must be > 0")
-        if self.mag_inclination_deg is not None and not -90.0 <= self.mag_inclination_deg <= 90.0:
-            raise ValueError("mag_inclination_deg: must be within [-90, 90]")
-        if self.alignment_timeout_s < self.alignment_duration_s:
-            raise ValueError("alignment_timeout_s: must be >= alignment_duration_s")
+        check_params(self, VEHICLE_MODELS, MAG_UNIT_TO_GAUSS)
 
     @property
     def mag_scale_to_gauss(self) -> float:
@@ -464,14 +350,6 @@ class EstimatorParams:
     @property
     def site_known(self) -> bool:
         return self.latitude_deg is not None
-
-
-def _require_positive(params: EstimatorParams, names: list[str]) -> None:
-    for name in names:
-        value = getattr(params, name)
-        values = value if isinstance(value, tuple) else (value,)
-        if any(v <= 0 for v in values):
-            raise ValueError(f"{name}: {value!r} must be > 0")
 
 
 @dataclass(frozen=True)
