@@ -1,8 +1,9 @@
 """MAVLink telemetry logs (.tlog): records of an 8-byte big-endian timestamp (µs since the Unix epoch,
 the ground station's wall clock) followed by one MAVLink 1 or 2 packet.
 
-Parsed record by record with the generated ``ardupilotmega`` dialect as a pure codec
-(``MAVLink.decode``: no mavutil, no environment variables, no globals). The file is read in chunks;
+Parsed record by record with the generated ``ardupilotmega`` dialect's definitions: good frames of
+numeric messages by mav_ahrs.io.mavlink.lean_decode (the same fields, faster), the rest by the dialect's
+pure codec (``MAVLink.decode``: no mavutil, no environment variables, no globals). The file is read in chunks;
 nothing but the current chunk is held. Bad records are skipped and counted, never fatal:
 
 * ``crc``: a well-framed packet whose checksum does not match (corruption, or a message whose
@@ -38,6 +39,7 @@ from mav_ahrs.io.logs.records import (
     refill,
 )
 from mav_ahrs.io.mavlink.decode import Ingest, IngestConfig, site_sample
+from mav_ahrs.io.mavlink.lean_decode import decode as lean_decode
 from mav_ahrs.io.samples import plausible_position
 
 _V1, _V2 = 0xFE, 0xFD
@@ -116,8 +118,10 @@ class TlogReader:
                     break
                 continue
             ts = int.from_bytes(buf[pos : pos + 8], "big")
+            msg = lean_decode(buf, pos + 8, n)
             try:
-                msg = codec.decode(buf[pos + 8 : pos + 8 + n])
+                if msg is None:  # not plainly good, or not numeric: pymavlink decodes it, or says why not
+                    msg = codec.decode(buf[pos + 8 : pos + 8 + n])
             except mavlink2.MAVError as exc:
                 if self._next_is_record(buf, pos + 8 + n, eof):
                     st.records += 1
