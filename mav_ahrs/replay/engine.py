@@ -43,6 +43,7 @@ from mav_ahrs.core import kernels
 from mav_ahrs.core.estimator import EstimatorOutput
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.wmm import decimal_year
+from mav_ahrs.io import imu_blend
 from mav_ahrs.io.logs import detect_format, open_source
 from mav_ahrs.io.logs.records import Item
 from mav_ahrs.io.mavlink.decode import IngestConfig
@@ -169,7 +170,7 @@ def _tlog_streams(opts: ReplayOptions, tsv: Any) -> tuple[ReplayOptions, dict[st
         label = getattr(opts, role)
         if label is None:
             continue
-        if role == "imu" and "+" in label:
+        if role == "imu" and imu_blend.SEPARATOR in label:
             raise ValueError(
                 f"IMU blend {label!r}: a blend needs IMUs sampled at the same instants (a DataFlash log's "
                 "IMU instances); a tlog's IMU streams are not"

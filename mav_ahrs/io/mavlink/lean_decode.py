@@ -31,7 +31,7 @@ except ImportError:  # pragma: no cover - pymavlink depends on fastcrc where it 
     _crc16 = _crc16_python
 
 
-_V1, _V2 = 0xFE, 0xFD
+_V1, _V2 = mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 
 
@@ -107,7 +107,10 @@ def decode(buf: bytes | bytearray, start: int, length: int) -> LeanMessage | Non
         crc_at = start + length - 2
     else:
         return None
-    lay = _layouts.get(msg_id) if msg_id in _layouts else _layout(msg_id)
+    try:
+        lay = _layouts[msg_id]
+    except KeyError:
+        lay = _layout(msg_id)
     if lay is None:
         return None
     frame = bytes(buf[start : start + length])
