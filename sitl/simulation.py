@@ -28,7 +28,14 @@ from .sensors.environment import (
     throttle_and_current,
 )
 from .sensors.gnss import GlobalPositionSamples, GnssSamples, simulate_global_position, simulate_gnss
-from .sensors.imu import ImuConfig, ImuErrors, draw_imu_errors, ideal_imu_config, simulate_imu
+from .sensors.imu import (
+    ImuConfig,
+    ImuErrors,
+    draw_imu_errors,
+    ideal_imu_config,
+    lever_arm_specific_force,
+    simulate_imu,
+)
 from .sensors.mag import (
     MagConfig,
     MagDisturbance,
@@ -289,6 +296,8 @@ def simulate(
         thr_grid, cur_grid = throttle_and_current(sc.power, tr.thrust_m_s2, tr.ground_weight, armed, g_site)
 
     gyro_sub, accel_sub = kinematic_imu(tr)
+    if any(imu_cfg.lever_arm_m):
+        accel_sub = accel_sub + lever_arm_specific_force(gyro_sub, grid_rate, imu_cfg.lever_arm_m)
     gyro_true = gyro_sub[: n_imu * m].reshape(n_imu, m, 3).mean(axis=1)
     accel_true = accel_sub[: n_imu * m].reshape(n_imu, m, 3).mean(axis=1)
     vib_events = () if ideal else sc.vibrations
@@ -534,6 +543,8 @@ def _new_models(sc: Scenario, mag: MagConfig, baro: BaroConfig, imu: ImuConfig) 
         out.append("imu_lpf")
     if any(imu.motor_accel_bias_mg) or any(imu.motor_gyro_bias_dps):
         out.append("imu_motor_bias")
+    if any(imu.lever_arm_m):
+        out.append("imu_lever_arm")
     if sc.vehicle == "handheld":
         out.append("handheld")
     if any(v.throttle_scaled for v in sc.vibrations):

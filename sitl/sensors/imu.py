@@ -75,6 +75,20 @@ class ImuConfig:
     # (ArduCopter INS_GYRO_FILTER / INS_ACCEL_FILTER default 20 Hz) run at the truth rate, then
     # point-sampled at the output rate, as ArduPilot's RAW_IMU is (vibration above Nyquist aliases).
     lpf_hz: float = 0.0
+    # Where the IMU sits relative to the centre of rotation, body FRD (m): it then senses
+    # dw/dt x r + w x (w x r) on top of the vehicle's specific force. A flight controller on top of
+    # a frame sits a few cm off; with log171's +-25 deg pitch swings (2.7 rad/s peaks) 5 cm is
+    # 0.4 m/s^2 of w^2 r, rectified, and twice that of dw/dt r.
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def lever_arm_specific_force(rate_rad_s: Array, rate_hz: float, lever_arm_m: tuple[float, ...]) -> Array:
+    """(N, 3) specific force an IMU at ``lever_arm_m`` from the centre of rotation adds, from the body
+    rate sampled at ``rate_hz``: tangential dw/dt x r plus centripetal w x (w x r)."""
+    r = np.asarray(lever_arm_m, dtype=float)
+    w_dot = np.gradient(rate_rad_s, 1.0 / rate_hz, axis=0) if len(rate_rad_s) > 2 else 0.0 * rate_rad_s
+    out: Array = np.cross(w_dot, r) + np.cross(rate_rad_s, np.cross(rate_rad_s, r))
+    return out
 
 
 def ideal_imu_config(cfg: ImuConfig) -> ImuConfig:
@@ -100,6 +114,7 @@ def ideal_imu_config(cfg: ImuConfig) -> ImuConfig:
         motor_accel_bias_mg=(0.0, 0.0, 0.0),
         motor_gyro_bias_dps=(0.0, 0.0, 0.0),
         lpf_hz=0.0,
+        lever_arm_m=(0.0, 0.0, 0.0),
     )
 
 

@@ -31,7 +31,7 @@ from sitl.scenario import ScenarioError, load_scenario
 
 NEW_SCENARIOS = (
     "copter_drag", "copter_drag_nognss", "fw_turns", "handheld", "compass_off", "gyro_drift", "held_baro",
-    "vibe_motor", "motor_bias",
+    "vibe_motor", "motor_bias", "copter_wobble",
 )  # fmt: skip
 OLD_SCENARIOS = (
     "static", "hover", "maneuver", "fixedwing", "magdisturb", "vibration", "thermal", "long", "magcal",
@@ -325,6 +325,36 @@ def test_motor_bias_shifts_the_imu_with_the_throttle(tmp_path: Path) -> None:
     assert "imu_motor_bias" in run.new_models and "imu_motor_bias" not in ref.new_models
     ideal = simulate("motor_bias", seed=1, imu_rate_hz=50.0, duration_s=30.0, ideal=True)
     assert np.array_equal(ideal.imu.accel_m_s2, ideal.truth.accel_m_s2)  # a sensor error: off when ideal
+
+
+def test_imu_lever_arm_adds_tangential_and_centripetal_force(tmp_path: Path) -> None:
+    """An IMU at r from the centre of rotation senses dw/dt x r + w x (w x r) (sitl.sensors.imu):
+    for a pitch rate q(t) and r = (rx, 0, rz) that is (q' rz - q^2 rx, 0, -q' rx - q^2 rz)."""
+    from sitl.sensors.imu import lever_arm_specific_force
+
+    rate_hz, rx, rz = 1000.0, 0.05, -0.05
+    t = np.arange(0.0, 2.0, 1.0 / rate_hz)
+    q, q_dot = 2.7 * np.sin(2.0 * math.pi * t), 2.7 * 2.0 * math.pi * np.cos(2.0 * math.pi * t)
+    w = np.column_stack([np.zeros_like(t), q, np.zeros_like(t)])
+    f = lever_arm_specific_force(w, rate_hz, (rx, 0.0, rz))
+    expected = np.column_stack([q_dot * rz - q**2 * rx, np.zeros_like(t), -q_dot * rx - q**2 * rz])
+    np.testing.assert_allclose(f[1:-1], expected[1:-1], atol=1e-3)
+    # the centripetal part does not average out: log171's swings leave a mean of -q^2 rx on x
+    assert f[:, 0].mean() == pytest.approx(-0.5 * 2.7**2 * rx, rel=0.01)
+    # in the wobble scenario the IMU reads it during the bursts and nothing in the stationary start
+    run = simulate("copter_wobble", seed=1, duration_s=60.0)
+    base = (Path(__file__).resolve().parents[2] / "sitl" / "scenarios" / "copter_wobble.toml").read_text()
+    p = tmp_path / "centred.toml"
+    p.write_text(base.replace("lever_arm_m = [0.05, 0.0, -0.05]", "lever_arm_m = [0, 0, 0]"), "utf-8")
+    ref = simulate(p, seed=1, duration_s=60.0)  # same name inside: the same noise streams
+    diff = run.imu.accel_m_s2 - ref.imu.accel_m_s2
+    t_imu = np.arange(len(diff)) / run.imu_rate_hz
+    burst = np.zeros(len(t_imu), dtype=bool)
+    for a, b in run.windows_labelled("wobble"):
+        burst |= (t_imu > a + 1.0) & (t_imu < b - 1.0)
+    assert burst.sum() > 100 and np.sqrt(np.mean(diff[burst] ** 2)) > 0.1
+    assert np.abs(diff[t_imu < 10.0]).max() < 1e-9
+    assert "imu_lever_arm" in run.new_models and "imu_lever_arm" not in ref.new_models
 
 
 def test_gyro_drift_ramp_matches_ardupilot_semantics(tmp_path: Path) -> None:
