@@ -440,7 +440,7 @@ class Estimator:
         s.counters["filter_steps"] += 1
         s.filt.time_s = t
         s.earth = earth_model.local_earth(x.latitude_rad, x.height_m, self.coeffs.earth_rate_enabled)
-        return StepInputs(t, dt, mean_accel, yaw_rate)
+        return StepInputs(t, dt, mean_accel, yaw_rate, mean_rate_sq)
 
     # ------------------------------------------------------------------ outputs
     def flags(self) -> HealthFlags:
@@ -496,5 +496,3 @@ class Estimator:
 def _repeats_or_steps_back(last_s: float | None, t: float) -> bool:
     """A repeated or slightly earlier stamp is rejected; a big step back is a reboot and is taken."""
     return last_s is not None and last_s - TIME_RESET_S <= t <= last_s
-
-

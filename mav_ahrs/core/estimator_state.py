@@ -50,6 +50,7 @@ COUNTER_NAMES = (
     "airspeed_starts",
     "drag_wind_added",
     "filter_steps",
+    "accel_bias_frozen_steps",
     "covariance_resets",
     "mag_hard_iron_suspect",
     "mag_learner_fits",
@@ -117,6 +118,7 @@ class EstimatorState:
     interval_yaw_rate_sum: float = 0.0
     interval_rate_sq_sum: float = 0.0
     interval_rate_z_sum: float = 0.0  # body z rate integrated over the interval (rad)
+    rotation_rate_lowpass_rad_s: float = 0.0  # RMS body rate per interval, low-passed (ROTATION_RATE_TAU_S)
     pending_mag: tuple[float, Vec3] | None = None
     pending_baro: tuple[float, float] | None = None
     pending_gnss: tuple[float, gnss.GnssFix] | None = None

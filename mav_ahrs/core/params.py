@@ -88,6 +88,17 @@ class EstimatorParams:
     on a real Pixhawk log (50 Hz IMU, ACRO flips) it learned +2.1 % at 6 sigma from its prior, on
     the vibe log +0.2 % from 120 deg/s swings (truth 0.0 %). With this limit: +0.9 % and the
     Pixhawk log's roll / pitch RMSE against EKF1 2.15 / 1.79 deg (2.22 / 1.80 without it)."""
+    accel_bias_learn_max_rate_rad_s: float = 0.5
+    """No aid teaches the horizontal (body x, y) accelerometer bias while the body rotates faster
+    than this (29 deg/s, the rate low-passed over 0.5 s). Fast rotation brings accelerations the
+    model lacks (the IMU's lever arm to the centre of rotation, w^2 r and dw/dt r; sampling and
+    filter lag), and what they leave in the velocity innovations would be taken as a bias that
+    hover cannot correct: on a real Pixhawk log (log171, 50 Hz IMU) 3 s of +-25 deg pitch swings
+    taught +0.4 m/s^2 on x that stayed. PX4 EKF2 gates its accel-bias learning on the rate the same
+    way (EKF2_ABL_GYRLIM, 3 rad/s). With 0.5: log171's roll / pitch RMSE against EKF1 1.30 / 0.94
+    -> 0.74 / 0.92 deg, without GNSS 1.94 / 1.30 -> 1.22 / 1.28; the ArduPilot SITL logs within
+    0.01 deg (vibe 0.96 -> 0.92). The z bias keeps learning: the baro and the GNSS vertical velocity
+    see it in any attitude. 0: never inhibited."""
     accel_bias_initial_sigma_m_s2: float = 0.1
     """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
     motor_gyro_bias_shift_sigma_rad_s: float = 0.0

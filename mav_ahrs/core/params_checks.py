@@ -132,6 +132,8 @@ def _check_ranges(params: Any) -> None:
         raise ValueError("mag_learner_window_s: must hold at least 10 samples")
     if not 1 <= params.mag_learner_min_heading_sectors <= 8:
         raise ValueError("mag_learner_min_heading_sectors: must be within [1, 8]")
+    if params.accel_bias_learn_max_rate_rad_s < 0:
+        raise ValueError("accel_bias_learn_max_rate_rad_s: must be >= 0 (0: never inhibited)")
     if params.mag_bias_learn_min_rate_rad_s < 0:
         raise ValueError("mag_bias_learn_min_rate_rad_s: must be >= 0")
     if params.latitude_deg is not None and not -90.0 <= params.latitude_deg <= 90.0:

@@ -25,11 +25,23 @@ from mav_ahrs.core.kalman import (
 from mav_ahrs.core.kernels import Kernels
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Vec3
-from mav_ahrs.core.state import NominalState
+from mav_ahrs.core.state import ACCEL_BIAS, ERROR_STATE_SIZE, NominalState
 
 # A fused residual within this many sigmas of the measurement noise agrees with the solution: at
 # rest 1.5 m/s^2 (about 9 deg of tilt); 15 deg of heading (a real compass's innovations reach 10).
 AGREE_SIGMA = {"gravity": 2.5, "mag_heading": 5.0}
+
+
+ROTATION_RATE_TAU_S = 0.5  # as PX4's EKF2_ABL_TAU
+_NO_HORIZONTAL_ACCEL_BIAS = np.ones(ERROR_STATE_SIZE)
+_NO_HORIZONTAL_ACCEL_BIAS[ACCEL_BIAS.start : ACCEL_BIAS.start + 2] = 0.0
+
+
+def low_pass_rotation_rate(s: EstimatorState, mean_rate_sq: float, dt: float) -> None:
+    """The RMS body rate of the interval, low-passed over ROTATION_RATE_TAU_S: what freezes the
+    horizontal accel bias (``accel_bias_learn_max_rate_rad_s``)."""
+    a = min(1.0, dt / ROTATION_RATE_TAU_S)
+    s.rotation_rate_lowpass_rad_s += a * (math.sqrt(mean_rate_sq) - s.rotation_rate_lowpass_rad_s)
 
 
 def gnss_in_use(s: EstimatorState, params: EstimatorParams) -> bool:
@@ -48,6 +60,12 @@ class FilterStepContext:
         self._inputs = inputs
         self.drag_on = False
         self.airspeed_on = False
+        low_pass_rotation_rate(s, inputs.mean_rate_sq, inputs.interval_s)
+        limit = params.accel_bias_learn_max_rate_rad_s
+        # Fast rotation: the horizontal accel bias learns from no aid this step (params).
+        self._freeze_horizontal_accel_bias = 0.0 < limit < s.rotation_rate_lowpass_rad_s
+        if self._freeze_horizontal_accel_bias:
+            s.counters["accel_bias_frozen_steps"] += 1
 
     @property
     def inputs(self) -> StepInputs:
@@ -116,6 +134,8 @@ class FilterStepContext:
         return sm, ratio
 
     def fuse(self, obs: Observation, s: FloatArray, mask: FloatArray | None) -> None:
+        if self._freeze_horizontal_accel_bias:
+            mask = _NO_HORIZONTAL_ACCEL_BIAS if mask is None else mask * _NO_HORIZONTAL_ACCEL_BIAS
         dx = joseph_update(self._s.filt.covariance, obs, s, mask, kernels=self._kernels)
         covariance.inject(self._s, dx, self._kernels)
 

@@ -103,12 +103,12 @@ def test_pixhawk_bin_agrees_with_the_autopilot_ekf_before_the_crash() -> None:
     assert r.verdict.imu_source == "IMU[0]+IMU[1]"
     # AND every instant had both members (a blend note would name partial, late or non-finite ones)
     assert not any(n.startswith("IMU blend ") for n in r.notes)
-    # AND roll and pitch agree with the autopilot's EKF1 within these bounds, our GNSS aid fed by the
-    # log's GPS records, EKF1 with AHRS_TRIM added back (measured: roll RMSE 1.30 max 3.9, pitch
-    # 0.94 / 5.0 deg; IMU[0] alone 1.97 / 7.6 and 1.03 / 5.8). Most of what is left is in flight:
-    # roll -1.2 deg, where we learn a y accel bias of -0.2 m/s^2 that EKF1 has no state for.
-    assert roll.rmse < 1.6 and roll.max_abs < 6.0
-    assert pitch.rmse < 1.3 and pitch.max_abs < 7.0
+    # AND roll and pitch agree with the autopilot's EKF1 within issue 11's 1.0 deg, our GNSS aid fed
+    # by the log's GPS records, EKF1 with AHRS_TRIM added back (measured: roll RMSE 0.74 max 3.9,
+    # pitch 0.92 / 4.7 deg). Before the horizontal accel bias froze in fast rotation it was 1.30 and
+    # 0.94: the ACRO swings at 89-95 s taught x and y biases of 0.4 and -0.2 m/s^2 that stayed.
+    assert roll.rmse < 1.0 and roll.max_abs < 5.0
+    assert pitch.rmse < 1.0 and pitch.max_abs < 6.0
     # AND heading within these (measured: RMSE 7.7, max 21.5 deg at 142 s, 6.4 / 22.7 with IMU[0]
     # alone: the two disagree by up to 15 deg for tens of seconds, on the ground too, at 40-70 s)
     assert hdg.rmse < 9.0 and hdg.max_abs < 25.0
@@ -120,6 +120,23 @@ def test_pixhawk_bin_agrees_with_the_autopilot_ekf_before_the_crash() -> None:
     # AND the height follows the barometric altitude the autopilot logged (measured RMSE 0.5 m)
     baro = find_row(rows, "BARO[0].Alt", "altitude")
     assert baro and baro.rmse < 1.0
+
+
+@needs_real
+def test_pixhawk_bin_without_gnss_agrees_with_the_autopilot_ekf() -> None:
+    # GIVEN log171 replayed with our GNSS aid off (EKF1 still used the GPS)
+    r = replay_log(
+        REAL / "pixhawk_copter33_log171.bin",
+        ReplayOptions(window_s=(0.0, 227.0), overrides=("estimator.enable_gnss_aid=false",)),
+    )
+    rows = summary_rows(r, INTERVAL_S, (0.0, 227.0))
+    roll, pitch = (find_row(rows, "EKF1", q) for q in ("roll", "pitch"))
+    assert roll and pitch
+    # THEN roll and pitch are within issue 11's 1.5 deg of EKF1 (measured: 1.22 max 4.6, 1.28 / 3.9;
+    # 1.94 and 1.30 before the accel-bias freeze), the drag and gravity aids carrying the tilt
+    assert roll.rmse < 1.5 and roll.max_abs < 6.0
+    assert pitch.rmse < 1.5 and pitch.max_abs < 6.0
+    assert r.estimator_counters["accel_bias_frozen_steps"] > 0
 
 
 @needs_real

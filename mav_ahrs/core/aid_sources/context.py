@@ -28,6 +28,7 @@ class StepInputs:
     interval_s: float
     mean_accel_m_s2: Vec3  # body specific force, mean over the interval (bias not removed)
     yaw_rate_rad_s: float  # NED yaw rate, mean over the interval (bias-corrected gyro)
+    mean_rate_sq: float = 0.0  # |body rate|^2, mean over the interval (bias-corrected gyro)
 
 
 class AidContext(Protocol):
