@@ -227,17 +227,19 @@ def evaluate(
 
 def format_table(rows: list[Metrics]) -> str:
     """The evaluation table: one row per scored run, units on the second line."""
+    w = max([len("scenario")] + [len(m.scenario) for m in rows]) + 1  # the longest name, then a space
     head = (
-        f"{'scenario':<11}{'run':<10}{'rp rmse':>8}{'rp max':>8}{'hdg rmse':>9}{'hdg max':>8}"
+        f"{'scenario':<{w}}{'run':<10}{'rp rmse':>8}{'rp max':>8}{'hdg rmse':>9}{'hdg max':>8}"
         f"{'alt rmse':>9}{'climb':>7}{'valid':>7}{'bg err':>8}{'2σ':>6}"
     )
     units = (
-        f"{'':<21}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m/s':>7}{'s':>7}{'deg/s':>8}{'frac':>6}"
+        f"{'':<{w + 10}}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m/s':>7}{'s':>7}"
+        f"{'deg/s':>8}{'frac':>6}"
     )
     lines = [head, units, "-" * len(head)]
     for m in rows:
         lines.append(
-            f"{m.scenario:<11}{m.label:<10}{m.roll_pitch_rmse_deg:8.2f}{m.roll_pitch_max_deg:8.2f}"
+            f"{m.scenario:<{w}}{m.label:<10}{m.roll_pitch_rmse_deg:8.2f}{m.roll_pitch_max_deg:8.2f}"
             f"{m.heading_rmse_deg:9.2f}{m.heading_max_deg:8.2f}{m.altitude_rmse_m:9.2f}"
             f"{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}{m.final_gyro_bias_error_deg_s:8.3f}"
             f"{m.consistency_2sigma:6.2f}"
