@@ -112,3 +112,46 @@ def test_frames_it_is_not_sure_of_are_left_to_pymavlink() -> None:
     assert decode(flagged, 0, len(flagged)) is None
     # not a frame at all
     assert decode(b"\x00" * 20, 0, 20) is None
+
+
+def _pymavlink_only(chunk: bytes) -> list[Any]:
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    return list(parser.parse_buffer(chunk) or [])
+
+
+def test_a_datagram_parses_as_pymavlink_parses_it() -> None:
+    from mav_ahrs.io.mavlink.framing import LinkParsers
+
+    codec = mavlink2.MAVLink(None, srcSystem=7, srcComponent=42)
+    imu = mavlink2.MAVLink_raw_imu_message(5, 1, -2, 1000, 4, -5, 6, 70, -80, 90, 0, 25)
+    baro = mavlink2.MAVLink_scaled_pressure_message(10, 1013.25, 0.1, 2510, 0)
+    beat = mavlink2.MAVLink_heartbeat_message(2, 3, 81, 4, 4, 3)
+    text = mavlink2.MAVLink_statustext_message(6, b"hello")
+    good = b"".join(bytes(m.pack(codec)) for m in (beat, imu, baro, imu))  # seq 0, 1, 2, 3
+    odd = good + bytes(text.pack(codec)) + b"\x00\x55junk" + bytes(imu.pack(codec))
+    truncated = good + bytes(imu.pack(codec))[:-3]
+    parsers = LinkParsers()
+    for chunk in (good, odd, truncated):
+        # GIVEN a datagram of whole frames: all good, or with a text frame, garbage and a frame after
+        # it, or a truncated last frame
+        ours, ref = parsers.parse("udp", chunk, whole_frames=True), _pymavlink_only(chunk)
+        # THEN the same messages in the same order, with the same fields, headers and bytes
+        assert [m.get_type() for m in ours] == [m.get_type() for m in ref]
+        for a, b in zip(ours, ref, strict=True):
+            if b.get_type() == "BAD_DATA":
+                continue
+            assert (a.get_srcSystem(), a.get_srcComponent(), a.get_seq()) == (
+                b.get_srcSystem(), b.get_srcComponent(), b.get_seq()
+            )  # fmt: skip
+            assert bytes(a.get_msgbuf()) == bytes(b.get_msgbuf())
+            for name in b.fieldnames:
+                assert _same(getattr(a, name), getattr(b, name)), (b.get_type(), name)
+    # AND the good datagram's frames took the lean path, the text one pymavlink's
+    kinds = [type(m).__name__ for m in parsers.parse("udp", odd, whole_frames=True)]
+    assert kinds[:4] == ["LeanMessage"] * 4 and "LeanMessage" not in kinds[4:]
+    # AND MAVLink 1 frames too
+    v1 = b"".join(bytes(m.pack(codec, force_mavlink1=True)) for m in (beat, imu))
+    out = parsers.parse("udp", v1, whole_frames=True)
+    assert [type(m).__name__ for m in out] == ["LeanMessage"] * 2
+    assert [m.get_seq() for m in out] == [m.get_seq() for m in _pymavlink_only(v1)]

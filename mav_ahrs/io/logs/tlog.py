@@ -40,20 +40,11 @@ from mav_ahrs.io.logs.records import (
 )
 from mav_ahrs.io.mavlink.decode import Ingest, IngestConfig, site_sample
 from mav_ahrs.io.mavlink.lean_decode import decode as lean_decode
+from mav_ahrs.io.mavlink.lean_decode import frame_length
 from mav_ahrs.io.samples import plausible_position
 
 _V1, _V2 = 0xFE, 0xFD
 _PLAUSIBLE_STEP_US = 86_400 * 1_000_000  # a resync candidate's timestamp within a day of the last good one
-
-
-def _packet_length(buf: bytearray, start: int) -> int | None:
-    """Length of the MAVLink packet starting at ``start`` (None if its header is not complete yet)."""
-    if len(buf) < start + 3:
-        return None
-    magic, plen = buf[start], buf[start + 1]
-    if magic == _V1:
-        return 6 + plen + 2
-    return 10 + plen + 2 + (13 if buf[start + 2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
 
 
 def _message_id(buf: bytearray, start: int) -> int:
@@ -108,7 +99,7 @@ class TlogReader:
                     break
                 continue
             magic = buf[pos + 8]
-            n = _packet_length(buf, pos + 8) if magic in (_V1, _V2) else None
+            n = frame_length(buf, pos + 8) if magic in (_V1, _V2) else None
             if n is None:
                 pos = self._resync(buf, pos, last_ts)
                 continue
@@ -163,7 +154,7 @@ class TlogReader:
             if buf[i + 8] in (_V1, _V2):
                 ts = int.from_bytes(buf[i : i + 8], "big")
                 if last_ts is None or abs(ts - last_ts) < _PLAUSIBLE_STEP_US:
-                    n = _packet_length(buf, i + 8)
+                    n = frame_length(buf, i + 8)
                     if n is not None and i + 8 + n <= len(buf):
                         try:
                             ok = not codec.decode(buf[i + 8 : i + 8 + n]).get_type().startswith("UNKNOWN_")

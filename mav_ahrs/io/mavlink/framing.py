@@ -1,4 +1,5 @@
-"""Frames from bytes: pymavlink's parser, one per link, through its public API only.
+"""Frames from bytes: pymavlink's parser, one per link, through its public API only; a datagram's
+plainly good numeric frames by the lean decoder (mav_ahrs.io.mavlink.lean_decode), the same fields.
 
 The parsers carry no signing key: ``io/mavlink/signing`` checks every signed frame once, whatever
 link it came on.
@@ -10,6 +11,8 @@ from collections.abc import Hashable
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[import-untyped, unused-ignore]
+
+from mav_ahrs.io.mavlink.lean_decode import decode_leading
 
 __all__ = ["LinkParsers", "new_parser"]
 
@@ -35,9 +38,13 @@ class LinkParsers:
         a fresh parser: damage cannot spill into the next (pymavlink has no public reset). May raise
         on some corrupt frames, robust parsing or not."""
         if whole_frames:
-            parser = new_parser()
-        else:
-            parser = self._parsers.get(link)
-            if parser is None:
-                parser = self._parsers[link] = new_parser()
+            # Good numeric frames (nearly every datagram) decode lean, at a quarter of the cost.
+            lean, pos = decode_leading(chunk)
+            out: list[Any] = list(lean)
+            if pos < len(chunk):
+                out += new_parser().parse_buffer(chunk[pos:]) or []
+            return out
+        parser = self._parsers.get(link)
+        if parser is None:
+            parser = self._parsers[link] = new_parser()
         return list(parser.parse_buffer(chunk) or [])

@@ -51,6 +51,9 @@ class LeanMessage:
     def get_srcComponent(self) -> int:
         return self._src_component  # type: ignore[attr-defined, no-any-return]
 
+    def get_seq(self) -> int:
+        return self._seq  # type: ignore[attr-defined, no-any-return]
+
     def get_msgbuf(self) -> bytes:
         return self._msgbuf  # type: ignore[attr-defined, no-any-return]
 
@@ -88,6 +91,35 @@ def _layout(msg_id: int) -> _Layout | None:
     return lay
 
 
+def frame_length(buf: bytes | bytearray, start: int) -> int | None:
+    """Length of the MAVLink frame whose magic byte is at ``start`` (None: its header is not all there)."""
+    if len(buf) < start + 3:
+        return None
+    if buf[start] == _V1:
+        return 6 + buf[start + 1] + 2
+    return 10 + buf[start + 1] + 2 + (13 if buf[start + 2] & _SIGNED else 0)
+
+
+def decode_leading(chunk: bytes | bytearray) -> tuple[list[LeanMessage], int]:
+    """The plainly good frames at the start of a chunk of whole frames (a datagram), and the offset of
+    the first byte that is not one: from there the caller asks pymavlink, which handles the rest
+    exactly as before (a bad or text frame, garbage, a truncated tail)."""
+    out: list[LeanMessage] = []
+    pos, n = 0, len(chunk)
+    while pos < n:
+        if chunk[pos] not in (_V1, _V2):
+            break
+        length = frame_length(chunk, pos)
+        if length is None or pos + length > n:
+            break
+        msg = decode(chunk, pos, length)
+        if msg is None:
+            break
+        out.append(msg)
+        pos += length
+    return out, pos
+
+
 def decode(buf: bytes | bytearray, start: int, length: int) -> LeanMessage | None:
     """The frame of ``length`` bytes at ``buf[start]`` (its magic byte) as a message, or None when it
     is not a plainly good frame of a numeric message (the caller then asks pymavlink)."""
@@ -98,12 +130,12 @@ def decode(buf: bytes | bytearray, start: int, length: int) -> LeanMessage | Non
             return None
         header = 10
         msg_id = buf[start + 7] | buf[start + 8] << 8 | buf[start + 9] << 16
-        sysid, compid = buf[start + 5], buf[start + 6]
+        seq, sysid, compid = buf[start + 4], buf[start + 5], buf[start + 6]
         crc_at = start + length - 2 - (13 if flags & _SIGNED else 0)
     elif magic == _V1:
         header = 6
         msg_id = buf[start + 5]
-        sysid, compid = buf[start + 3], buf[start + 4]
+        seq, sysid, compid = buf[start + 2], buf[start + 3], buf[start + 4]
         crc_at = start + length - 2
     else:
         return None
@@ -134,5 +166,6 @@ def decode(buf: bytes | bytearray, start: int, length: int) -> LeanMessage | Non
     d["_msgid"] = msg_id
     d["_src_system"] = sysid
     d["_src_component"] = compid
+    d["_seq"] = seq
     d["_msgbuf"] = frame
     return msg
