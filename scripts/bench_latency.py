@@ -39,6 +39,8 @@ MSG_RAW_IMU = 27
 MSG_ATTITUDE_QUATERNION = 31
 STAMP_OFFSET_S = 250e-6  # keeps every RAW_IMU time_usec off a millisecond boundary
 TARGETS = {"p99_ms_at_400": 2.0, "cpu_pct_at_400": 15.0, "rss_mb": 100.0}
+# Issue 13's live-service targets at a 1 kHz IMU (ATTITUDE at --attitude-hz).
+TARGETS_1000 = {"p99_ms": 2.0, "cpu_pct": 10.0}
 BACKLOG_TOLERANCE_MS = 1.0  # last-quarter median may exceed the first-quarter median by this much
 
 
@@ -122,6 +124,7 @@ class Result:
     cpu_pct: float
     peak_rss_mb: float
     stream_s: float
+    answered_frac: float = 1.0  # the share of samples an output answers: attitude_hz / imu_hz, at most 1
 
     @property
     def matched_frac(self) -> float:
@@ -130,7 +133,7 @@ class Result:
     @property
     def backlog_grows(self) -> bool:
         grew = self.last_quarter_p50_ms - self.first_quarter_p50_ms > BACKLOG_TOLERANCE_MS
-        return grew or self.matched_frac < 0.99
+        return grew or self.matched_frac < 0.99 * self.answered_frac
 
 
 class Receiver(threading.Thread):
@@ -172,11 +175,13 @@ def proc_hwm_mb(pid: int) -> float:
     return float("nan")
 
 
-def service_command(port_in: int, port_out: int, imu_hz: float, site: Any) -> list[str]:
+def service_command(
+    port_in: int, port_out: int, imu_hz: float, site: Any, attitude_hz: float = 0.0
+) -> list[str]:
     exe = Path(sys.executable).with_name("mav-ahrs")
     head = [str(exe)] if exe.exists() else [sys.executable, "-m", "mav_ahrs.cli"]
     sets = {
-        "rates.attitude_hz": f"{imu_hz:g}",
+        "rates.attitude_hz": f"{attitude_hz or imu_hz:g}",
         "system_id": "1",
         "estimator.latitude_deg": repr(site.latitude_deg),
         "estimator.longitude_deg": repr(site.longitude_deg),
@@ -199,7 +204,9 @@ def measure(imu_hz: float, a: argparse.Namespace, site: Any, tmp: Path) -> Resul
     log_path = tmp / f"service_{imu_hz:g}.log"
     with open(log_path, "wb") as log:
         service = subprocess.Popen(
-            service_command(port_in, port_out, imu_hz, site), stdout=log, stderr=subprocess.STDOUT
+            service_command(port_in, port_out, imu_hz, site, a.attitude_hz),
+            stdout=log,
+            stderr=subprocess.STDOUT,
         )
     receiver = Receiver(rx)
     feeder: subprocess.Popen[str] | None = None
@@ -268,13 +275,16 @@ def measure(imu_hz: float, a: argparse.Namespace, site: Any, tmp: Path) -> Resul
         cpu_pct=100.0 * (cpu1 - cpu0) / (wall1 - wall0),
         peak_rss_mb=peak_rss,
         stream_s=wall1 - wall0,
+        answered_frac=min(1.0, a.attitude_hz / imu_hz) if a.attitude_hz else 1.0,
     )
 
 
 def report(results: list[Result], a: argparse.Namespace) -> str:
     lines = [
-        (f"{'IMU Hz':>7}{'sent':>8}{'matched':>9}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}"
-        f"{'CPU %core':>11}{'RSS MB':>8}{'p50 1st/last quarter ms':>26}"),
+        (
+            f"{'IMU Hz':>7}{'sent':>8}{'matched':>9}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}"
+            f"{'CPU %core':>11}{'RSS MB':>8}{'p50 1st/last quarter ms':>26}"
+        ),
     ]
     for r in results:
         lines.append(
@@ -310,6 +320,16 @@ def report(results: list[Result], a: argparse.Namespace) -> str:
         f"{r400.cpu_pct:.1f} %" if r400 else "not measured",
         r400.cpu_pct <= TARGETS["cpu_pct_at_400"] if r400 else None,
     )
+    check(
+        "p99 <= 2 ms at 1000 Hz (#13)",
+        f"{r1000.p99_ms:.2f} ms" if r1000 else "not measured",
+        r1000.p99_ms <= TARGETS_1000["p99_ms"] if r1000 else None,
+    )
+    check(
+        "<= 10 % of a core at 1 kHz (#13)",
+        f"{r1000.cpu_pct:.1f} %" if r1000 else "not measured",
+        r1000.cpu_pct <= TARGETS_1000["cpu_pct"] if r1000 else None,
+    )
     rss = max((r.peak_rss_mb for r in results), default=float("nan"))
     check("RSS <= 100 MB", f"peak {rss:.1f} MB (VmHWM, worst rate)", rss <= TARGETS["rss_mb"])
     return "\n".join(lines)
@@ -321,6 +341,11 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=20.0, help="seconds streamed per rate")
     p.add_argument("--scenario", default="maneuver")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--attitude-hz", type=float, default=0.0,
+        help="the service's ATTITUDE / ATTITUDE_QUATERNION rate (default 0: the IMU rate, every sample "
+        "answered); e.g. 50, as deployed: latency is then of the samples that an output answers",
+    )  # fmt: skip
     p.add_argument("--json", help="also write the figures as JSON")
     p.add_argument("--feeder", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -337,8 +362,9 @@ def main() -> int:
     print(
         f"mav-ahrs latency bench: SITL '{a.scenario}' seed {a.seed}, {a.duration:g} s per IMU rate, "
         f"loopback UDP; feeder, `mav-ahrs run` and receiver in 3 processes\n"
-        f"service: --set rates.attitude_hz=<IMU rate> (one ATTITUDE_QUATERNION per RAW_IMU; "
-        f"ATTITUDE too); latency = RAW_IMU sendto -> ATTITUDE_QUATERNION recv, CLOCK_MONOTONIC\n"
+        f"service: --set rates.attitude_hz={a.attitude_hz or '<IMU rate>'} (one ATTITUDE_QUATERNION "
+        f"per RAW_IMU at the IMU rate; ATTITUDE too); latency = RAW_IMU sendto -> ATTITUDE_QUATERNION "
+        f"recv, CLOCK_MONOTONIC\n"
         f"machine: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at start\n",
         flush=True,
     )
