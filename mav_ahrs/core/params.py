@@ -96,9 +96,10 @@ class EstimatorParams:
     hover cannot correct: on a real Pixhawk log (log171, 50 Hz IMU) 3 s of +-25 deg pitch swings
     taught +0.4 m/s^2 on x that stayed. PX4 EKF2 gates its accel-bias learning on the rate the same
     way (EKF2_ABL_GYRLIM, 3 rad/s). With 0.5: log171's roll / pitch RMSE against EKF1 1.30 / 0.94
-    -> 0.74 / 0.92 deg, without GNSS 1.94 / 1.30 -> 1.22 / 1.28; the ArduPilot SITL logs within
-    0.01 deg (vibe 0.96 -> 0.92). The z bias keeps learning: the baro and the GNSS vertical velocity
-    see it in any attitude. 0: never inhibited."""
+    -> 0.74 / 0.92 deg, without GNSS 1.94 / 1.30 -> 1.22 / 1.28. ArduPilot SITL logs: totals no
+    worse than +0.01 deg (vibe 0.96 -> 0.92, plane 0.51 -> 0.49), no-GNSS vibe tilt 0.75 -> 0.77.
+    0.3-0.4 cost the plane's loiter (0.58-0.64 > EKF3's 0.55). The z bias keeps learning: the baro
+    and the GNSS vertical velocity see it in any attitude. 0: never inhibited."""
     accel_bias_initial_sigma_m_s2: float = 0.1
     """Initial accelerometer-bias uncertainty (residual after a six-position calibration, 10 mg)."""
     motor_gyro_bias_shift_sigma_rad_s: float = 0.0
