@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from mav_ahrs import Estimator, EstimatorParams
 from mav_ahrs.replay.sitl_eval import evaluate
 
@@ -51,8 +53,6 @@ def test_given_a_slow_turn_then_the_bias_still_learns() -> None:
 
 
 def test_given_bad_limits_then_params_refuse_them() -> None:
-    import pytest
-
     with pytest.raises(ValueError, match="accel_bias_learn_max_rate_rad_s"):
         EstimatorParams(accel_bias_learn_max_rate_rad_s=-1.0)
     with pytest.raises(ValueError, match="accel_bias_learn_max_rate_rad_s"):
