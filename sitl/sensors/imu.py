@@ -77,8 +77,9 @@ class ImuConfig:
     lpf_hz: float = 0.0
     # Where the IMU sits relative to the centre of rotation, body FRD (m): it then senses
     # dw/dt x r + w x (w x r) on top of the vehicle's specific force. A flight controller on top of
-    # a frame sits a few cm off; with log171's +-25 deg pitch swings (2.7 rad/s peaks) 5 cm is
-    # 0.4 m/s^2 of w^2 r, rectified, and twice that of dw/dt r.
+    # a frame sits a few cm off. With log171's +-25 deg pitch swings (2.7 rad/s peaks, about 1 Hz),
+    # 5 cm gives up to 0.36 m/s^2 of w^2 r (0.18 on average: it does not cancel) and up to 0.85 m/s^2
+    # of dw/dt r.
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
