@@ -39,27 +39,35 @@ class LeanMessage:
     """One decoded message: its fields as attributes (arrays as lists, as pymavlink has them) and the
     accessors the readers and the re-broadcast use."""
 
+    # Set by decode() through __dict__, beside the fields.
+    _type: str
+    _msgid: int
+    _src_system: int
+    _src_component: int
+    _seq: int
+    _msgbuf: bytes
+
     def get_type(self) -> str:
-        return self._type  # type: ignore[attr-defined, no-any-return]
+        return self._type
 
     def get_msgId(self) -> int:
-        return self._msgid  # type: ignore[attr-defined, no-any-return]
+        return self._msgid
 
     def get_srcSystem(self) -> int:
-        return self._src_system  # type: ignore[attr-defined, no-any-return]
+        return self._src_system
 
     def get_srcComponent(self) -> int:
-        return self._src_component  # type: ignore[attr-defined, no-any-return]
+        return self._src_component
 
     def get_seq(self) -> int:
-        return self._seq  # type: ignore[attr-defined, no-any-return]
+        return self._seq
 
     def get_msgbuf(self) -> bytes:
-        return self._msgbuf  # type: ignore[attr-defined, no-any-return]
+        return self._msgbuf
 
     def __repr__(self) -> str:
         fields = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
-        return f"{self._type} {fields}"  # type: ignore[attr-defined]
+        return f"{self._type} {fields}"
 
 
 class _Layout:
