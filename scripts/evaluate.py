@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Accuracy table: every SITL scenario through the estimator, offline, plus the paper's pure-SINS baseline.
 
-Prints one row per scenario (roll/pitch and heading RMSE and max, altitude and climb-rate RMSE, time to
-a valid solution, final gyro-bias error, 2-sigma consistency), then the targets beside the measured
-figures. Usage: scripts/evaluate.py [SCENARIO ...] [--seed N] [--jobs N] [--json PATH]
+Prints one row per scenario (roll/pitch and heading RMSE and max, altitude RMSE beside the plain ISA
+conversion of the same pressures, climb-rate RMSE, time to a valid solution, final gyro-bias error,
+2-sigma consistency), then the targets beside the measured figures. Usage: scripts/evaluate.py
+[SCENARIO ...] [--seed N] [--jobs N] [--json PATH]
 
 ``--ardupilot [LOG ...]``: instead, ArduPilot SITL's development tlogs (../shared/data/ardupilot-sitl:
 cruise, compass, vibe, plane) through ``mav-ahrs replay`` with default options (plus every ``--set``),
@@ -143,6 +144,8 @@ def main() -> int:
             continue
         value = getattr(m, field)
         verdict = "met" if value <= bound else "NOT met"
+        if field == "altitude_rmse_m":  # the simulated baro's own drift bounds what any fusion reaches
+            verdict += f" (its plain ISA conversion: {m.isa_altitude_rmse_m:.2f} m)"
         print(f"  {label:<42} {value:8.2f} {unit:<4} target <= {bound:<5} {verdict}")
     worst_cons = min(aided, key=lambda m: m.consistency_2sigma)
     bound = TARGETS["consistency_2sigma"]

@@ -71,6 +71,9 @@ class Metrics:
     """Mean over roll, pitch and yaw of the fraction of valid time with |error| < 2 sigma."""
     duration_s: float
     cpu_s: float = 0.0
+    isa_altitude_rmse_m: float = math.nan
+    """The plain ISA conversion of the same pressures against truth, over the same span: what the
+    simulated barometer's own drift and noise leave, the floor a baro-referenced height can reach."""
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -183,6 +186,7 @@ def score(run: Any, result: BatchResult, label: str = "aided", cpu_s: float = 0.
     rp = err[:, :2]
     yaw = err[:, 2]
     alt_err = result.altitude_amsl_m[sl] - np.asarray(truth.alt_m)[sl]
+    isa_err = isa_altitude_error(run, float(t[start]) if start < len(t) else math.inf)
     climb_err = result.climb_rate_m_s[sl] + np.asarray(truth.vel_ned_m_s)[sl, 2]
     sig = np.degrees(result.sigma_rpy_rad[sl])
     inside = np.abs(err) < 2.0 * sig
@@ -206,7 +210,20 @@ def score(run: Any, result: BatchResult, label: str = "aided", cpu_s: float = 0.
         consistency_2sigma=float(np.mean(inside)) if inside.size else math.nan,
         duration_s=float(t[-1] - t[0]),
         cpu_s=cpu_s,
+        isa_altitude_rmse_m=rms(isa_err),
     )
+
+
+def isa_altitude_error(run: Any, from_s: float) -> FloatArray:
+    """The plain ISA altitude of each baro sample from ``from_s`` on, minus the true altitude then."""
+    from mav_ahrs.core.baro import altitude_from_pressure
+
+    baro_t = np.asarray(run.baro.t_s, dtype=float)
+    keep = baro_t >= from_s
+    isa = np.array([altitude_from_pressure(float(p)) for p in np.asarray(run.baro.pressure_pa)[keep]])
+    true_alt = np.interp(baro_t[keep], np.asarray(run.truth.t_s, dtype=float), np.asarray(run.truth.alt_m))
+    out: FloatArray = isa - true_alt
+    return out
 
 
 def evaluate(
@@ -230,10 +247,10 @@ def format_table(rows: list[Metrics]) -> str:
     w = max([len("scenario")] + [len(m.scenario) for m in rows]) + 1  # the longest name, then a space
     head = (
         f"{'scenario':<{w}}{'run':<10}{'rp rmse':>8}{'rp max':>8}{'hdg rmse':>9}{'hdg max':>8}"
-        f"{'alt rmse':>9}{'climb':>7}{'valid':>7}{'bg err':>8}{'2σ':>6}"
+        f"{'alt rmse':>9}{'ISA alt':>8}{'climb':>7}{'valid':>7}{'bg err':>8}{'2σ':>6}"
     )
     units = (
-        f"{'':<{w + 10}}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m/s':>7}{'s':>7}"
+        f"{'':<{w + 10}}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m':>8}{'m/s':>7}{'s':>7}"
         f"{'deg/s':>8}{'frac':>6}"
     )
     lines = [head, units, "-" * len(head)]
@@ -241,7 +258,7 @@ def format_table(rows: list[Metrics]) -> str:
         lines.append(
             f"{m.scenario:<{w}}{m.label:<10}{m.roll_pitch_rmse_deg:8.2f}{m.roll_pitch_max_deg:8.2f}"
             f"{m.heading_rmse_deg:9.2f}{m.heading_max_deg:8.2f}{m.altitude_rmse_m:9.2f}"
-            f"{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}{m.final_gyro_bias_error_deg_s:8.3f}"
+            f"{m.isa_altitude_rmse_m:8.2f}{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}{m.final_gyro_bias_error_deg_s:8.3f}"
             f"{m.consistency_2sigma:6.2f}"
         )
     return "\n".join(lines)

@@ -12,7 +12,13 @@ import pytest
 from mav_ahrs import Estimator, EstimatorParams, HealthFlags
 from mav_ahrs.core.state import DECLINATION
 from mav_ahrs.pipeline.batch import BatchResult, run_batch
-from mav_ahrs.replay.sitl_eval import params_for_site, pure_sins_params, run_scenario, score
+from mav_ahrs.replay.sitl_eval import (
+    isa_altitude_error,
+    params_for_site,
+    pure_sins_params,
+    run_scenario,
+    score,
+)
 from sitl import simulate
 
 
@@ -72,6 +78,26 @@ def test_maneuver_accuracy_is_bounded_and_beats_pure_sins() -> None:
     # AND the paper's baseline, pure SINS, drifts far worse (the vertical channel diverges)
     assert pure.altitude_rmse_m > 20 * aided.altitude_rmse_m
     assert pure.roll_pitch_rmse_deg > aided.roll_pitch_rmse_deg
+    # AND the table's baro floor (the plain ISA conversion) is scored too, and fusion is no worse than it
+    assert 0.05 < aided.isa_altitude_rmse_m < 1.5
+    assert aided.altitude_rmse_m < aided.isa_altitude_rmse_m + 0.2
+
+
+def test_isa_altitude_floor_is_zero_for_a_perfect_baro_and_sees_an_offset() -> None:
+    from types import SimpleNamespace
+
+    from mav_ahrs.core.baro import pressure_from_altitude
+
+    t = np.linspace(0.0, 10.0, 101)
+    alt = 600.0 + 5.0 * np.sin(t)
+    truth = SimpleNamespace(t_s=t, alt_m=alt)
+    exact = np.array([pressure_from_altitude(float(h)) for h in alt])
+    perfect = SimpleNamespace(baro=SimpleNamespace(t_s=t, pressure_pa=exact), truth=truth)
+    assert np.abs(isa_altitude_error(perfect, 0.0)).max() < 1e-6
+    # 12 Pa high reads low by dp / (rho g): rho ~ 1.156 kg/m^3 at 600 m (ISA), so about 1.06 m
+    high = SimpleNamespace(baro=SimpleNamespace(t_s=t, pressure_pa=exact + 12.0), truth=truth)
+    err = isa_altitude_error(high, 5.0)
+    assert len(err) == 51 and np.allclose(err, -12.0 / (1.156 * 9.80665), atol=0.02)
 
 
 def test_gravity_is_rejected_while_accelerating() -> None:
