@@ -128,6 +128,10 @@ class WindConfig:
     turbulence_sigma_m_s: float = 0.0  # horizontal RMS per axis; vertical gets half
     turbulence_min_period_s: float = 2.0
     turbulence_max_period_s: float = 60.0
+    profile_height_m: float = 0.0
+    """0: the same wind at every height. > 0: the wind (mean and turbulence) grows as
+    sqrt(h / profile_height_m) below that height above the ground, as ArduPilot's SITL has it
+    (SIM_WIND_T = 0, SIM_WIND_T_ALT, 60 m by default): shear near the ground."""
 
 
 @dataclass(frozen=True)

@@ -263,12 +263,12 @@ def build_trajectory(
     n_steps: int,
     grid_rate_hz: float,
     rng: np.random.Generator,
-    wind_fn: Callable[[Array], Array] | None = None,
+    wind_fn: Callable[[Array, Array], Array] | None = None,
 ) -> Trajectory:
     """Evaluate the scenario on ``t = k / grid_rate_hz`` for ``k = 0 .. n_steps``.
 
-    ``wind_fn(t) -> (n, 3)`` NED air-mass velocity; with ``sc.drag_k_per_s`` > 0 a multirotor's
-    attitude follows from thrust along body -Z plus rotor drag -k v_air in body x/y."""
+    ``wind_fn(t, height above ground) -> (n, 3)`` NED air-mass velocity; with ``sc.drag_k_per_s`` > 0
+    a multirotor's attitude follows from thrust along body -Z plus rotor drag -k v_air in body x/y."""
     dt = 1.0 / grid_rate_hz
     n = n_steps + 1
     t = np.arange(n) / grid_rate_hz
@@ -335,7 +335,7 @@ def build_trajectory(
     f_n[:, 2] -= earth.normal_gravity(lat, h)
 
     gw = 1.0 - s7(hagl / GROUND_BLEND_M)
-    wind = wind_fn(t) if wind_fn is not None else None
+    wind = wind_fn(t, hagl) if wind_fn is not None else None
     thrust = None
     if sc.vehicle == "multirotor":
         # f = -T z_b + D with D = -k (v_air - (v_air.z_b) z_b) (drag in body x/y only), so

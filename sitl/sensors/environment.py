@@ -21,7 +21,8 @@ N_TURB = 8  # sinusoids per axis
 class Wind:
     """Mean wind plus turbulence as a sum of sinusoids per axis: periods log-spaced between the
     config's limits with random phases (drawn once, so the wind does not depend on the grid), smooth
-    so the attitude that follows it stays smooth. Horizontal RMS ``turbulence_sigma_m_s`` per axis,
+    so the attitude that follows it stays smooth; scaled by ArduPilot's height profile where the
+    config has one. Horizontal RMS ``turbulence_sigma_m_s`` per axis,
     vertical half of it (low-altitude turbulence is weaker vertically, MIL-F-8785C / Dryden)."""
 
     def __init__(self, cfg: WindConfig, rng: np.random.Generator) -> None:
@@ -34,10 +35,13 @@ class Wind:
         sig = cfg.turbulence_sigma_m_s * np.array([1.0, 1.0, 0.5])
         # RMS of sum a_i sin = sqrt(sum a_i^2 / 2) = sig
         self.amp = sig[:, None] * math.sqrt(2.0) * wgt / np.linalg.norm(wgt, axis=1, keepdims=True)
+        self.profile_height_m = cfg.profile_height_m
 
-    def __call__(self, t: Array) -> Array:
+    def __call__(self, t: Array, height_agl_m: Array | None = None) -> Array:
         arg = self.om[None] * np.asarray(t)[:, None, None] + self.ph[None]
         out: Array = self.mean + np.sum(self.amp * np.sin(arg), axis=2)
+        if self.profile_height_m > 0.0 and height_agl_m is not None:
+            out = out * np.sqrt(np.clip(np.asarray(height_agl_m) / self.profile_height_m, 0.0, 1.0))[:, None]
         return out
 
 

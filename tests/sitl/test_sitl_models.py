@@ -31,7 +31,7 @@ from sitl.scenario import ScenarioError, load_scenario
 
 NEW_SCENARIOS = (
     "copter_drag", "copter_drag_nognss", "fw_turns", "handheld", "compass_off", "gyro_drift", "held_baro",
-    "vibe_motor", "motor_bias", "copter_wobble",
+    "vibe_motor", "motor_bias", "copter_wobble", "copter_shear",
 )  # fmt: skip
 OLD_SCENARIOS = (
     "static", "hover", "maneuver", "fixedwing", "magdisturb", "vibration", "thermal", "long", "magcal",
@@ -559,3 +559,29 @@ def _parse_tlog(path: Path) -> list[mavlink2.MAVLink_message]:
         out += parser.parse_buffer(data[i + 8 : i + 8 + n]) or []
         i += 8 + n
     return out
+
+
+# ---------------------------------------------------------------- wind height profile (copter_shear)
+def test_wind_grows_as_the_square_root_of_height_below_the_profile_height() -> None:
+    from sitl.scenario import WindConfig
+    from sitl.sensors.environment import Wind
+
+    mean = (-3.5, 6.06, 0.0)
+    wind = Wind(WindConfig(mean_ned_m_s=mean, profile_height_m=60.0), np.random.default_rng(1))
+    h = np.array([0.0, 15.0, 30.0, 60.0, 120.0])
+    w = wind(np.zeros(5), h)
+    np.testing.assert_allclose(w, np.outer([0.0, 0.5, math.sqrt(0.5), 1.0, 1.0], mean), atol=1e-12)
+    # without a profile (the default) the height does not matter
+    flat = Wind(WindConfig(mean_ned_m_s=mean), np.random.default_rng(1))
+    np.testing.assert_allclose(flat(np.zeros(5), h), np.tile(mean, (5, 1)), atol=1e-12)
+
+
+def test_copter_shear_flies_through_the_profile() -> None:
+    run = simulate("copter_shear", seed=1)
+    hagl = run.truth.alt_m - run.truth.alt_m[0]
+    speed = np.linalg.norm(run.truth.wind_ned_m_s[:, :2], axis=1)
+    near_ground, at_50 = hagl < 0.5, hagl > 49.0
+    assert near_ground.any() and at_50.any()
+    # 7 m/s at 60 m: about 6.4 m/s at 50 m, nothing on the ground (turbulence 0.5 m/s per axis)
+    assert abs(speed[at_50].mean() - 7.0 * math.sqrt(50.0 / 60.0)) < 1.0
+    assert speed[near_ground].max() < 0.7
