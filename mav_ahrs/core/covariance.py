@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from mav_ahrs.core import wind_shear
 from mav_ahrs.core.error_model import error_dynamics, process_noise_diagonal, transition_matrix
 from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.kalman import Observation, gate, joseph_update
@@ -32,6 +33,7 @@ from mav_ahrs.core.state import (
     POS,
     VEL,
     VEL_D,
+    WIND_SHEAR,
 )
 
 # The z gyro's scale estimate is held within this fraction (a wild update cannot flip a turn).
@@ -53,6 +55,8 @@ def propagate(
     if f_ned is None:
         f_ned = (0.0, 0.0, -s.earth.gravity_m_s2)
     f = error_dynamics(s.nominal, s.earth, f_ned, coeffs, body_rate_z_rad_s)
+    if s.air_relative_velocity:
+        wind_shear.add_dynamics(f, s.nominal, params)
     phi = transition_matrix(f, dt, coeffs)
     cov = phi @ s.filt.covariance @ phi.T
     cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(params, dt, mean_rate_sq)
@@ -72,6 +76,12 @@ def propagate(
         q_gust = params.air_velocity_noise_m_s2_sqrt_hz**2 * dt
         cov[VEL.start, VEL.start] += q_gust
         cov[VEL.start + 1, VEL.start + 1] += q_gust
+        wind_shear.decay(s.nominal, params, dt)
+        q_shear = wind_shear.process_noise(params, s.nominal.velocity_ned_m_s[2], dt)
+        cov[WIND_SHEAR.start, WIND_SHEAR.start] += q_shear
+        cov[WIND_SHEAR.start + 1, WIND_SHEAR.start + 1] += q_shear
+    else:
+        wind_shear.hold(s.nominal, cov, params)
     s.filt.covariance = 0.5 * (cov + cov.T)
 
 
@@ -99,6 +109,7 @@ def inject(s: EstimatorState, dx: FloatArray, kernels: Kernels) -> None:
     s.declination_correction_rad += float(dx[DECLINATION.start])
     scale = x.gyro_scale_z + float(dx[GYRO_SCALE_Z.start])
     x.gyro_scale_z = min(max(scale, -GYRO_SCALE_Z_LIMIT), GYRO_SCALE_Z_LIMIT)
+    wind_shear.inject(x, dx)
     # Reset Jacobian for a left (NED) attitude error: G_att = I + [phi/2 x] (Sola 2017, sec. 7.2 adapted).
     if abs(phi[0]) + abs(phi[1]) + abs(phi[2]) > 1e-9:
         kernels.reset_attitude(s.filt.covariance, ATT.start, *phi)
@@ -136,16 +147,19 @@ def check(s: EstimatorState, t: float) -> None:
 
 def turn_heading(s: EstimatorState, turn: float) -> None:
     """Turn the attitude about the down axis by ``turn`` (rad); roll and pitch do not move, the
-    NED velocity and the NED blocks of P (position, velocity, attitude) turn with it."""
+    NED velocity, the wind shear and the NED blocks of P (position, velocity, attitude, shear) turn
+    with it."""
     x = s.nominal
     x.quat_wxyz = quat_normalize(quat_multiply(quat_from_rotvec(0.0, 0.0, turn), x.quat_wxyz))
     c, sn = math.cos(turn), math.sin(turn)
     rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
     v = rz @ np.asarray(x.velocity_ned_m_s)
     x.velocity_ned_m_s = (float(v[0]), float(v[1]), float(v[2]))
+    wind_shear.turn(x, rz[:2, :2])
     t = np.eye(ERROR_STATE_SIZE)
     for block in (POS, VEL, ATT):
         t[block, block] = rz
+    t[WIND_SHEAR, WIND_SHEAR] = rz[:2, :2]
     cov = t @ s.filt.covariance @ t.T
     s.filt.covariance = 0.5 * (cov + cov.T)
     s.sigma_cache = None

@@ -22,7 +22,17 @@ from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.kernels import Kernels
 from mav_ahrs.core.params import Coefficients, EstimatorParams
 from mav_ahrs.core.rotation import Vec3, euler_to_quat, quat_conjugate, quat_rotate
-from mav_ahrs.core.state import ACCEL_BIAS, ATT, DECLINATION, GYRO_BIAS, GYRO_SCALE_Z, MAG_BIAS, POS, VEL
+from mav_ahrs.core.state import (
+    ACCEL_BIAS,
+    ATT,
+    DECLINATION,
+    GYRO_BIAS,
+    GYRO_SCALE_Z,
+    MAG_BIAS,
+    POS,
+    VEL,
+    WIND_SHEAR,
+)
 from mav_ahrs.core.wmm import geomagnetic_field
 
 
@@ -131,6 +141,7 @@ def _initial_covariance(s: EstimatorState, a: AlignmentResult, p: EstimatorParam
     covariance.set_diag(cov, GYRO_SCALE_Z, [p.gyro_scale_z_initial_sigma**2])
     covariance.set_diag(cov, DECLINATION, [math.radians(p.mag_declination_sigma_deg) ** 2])
     covariance.set_diag(cov, MAG_BIAS, [p.mag_bias_initial_sigma_gauss**2] * 3)
+    covariance.set_diag(cov, WIND_SHEAR, [p.wind_shear_sigma_per_s**2] * 2)
 
 
 def _sub(a: Vec3, b: Vec3) -> Vec3:

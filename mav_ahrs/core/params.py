@@ -294,6 +294,13 @@ class EstimatorParams:
     """Random-walk density of the horizontal air velocity while the drag or airspeed aid carries the
     velocity: gusts change it with no inertial acceleration. 0.15 is light turbulence (a Dryden gust
     of 0.5 m/s over L / V = 20 s: sqrt(2 sigma^2 / tau))."""
+    wind_shear_sigma_per_s: float = 0.1
+    """1-sigma of the wind's change with height (m/s per m, north and east) while the velocity is
+    air-relative (mav_ahrs.core.wind_shear): near the ground the wind grows roughly as log(h), and
+    its gradient is 0.1-0.3 /s below 10 m in a moderate wind (ArduPilot SITL's 7 m/s at 60 m:
+    0.2 at 5 m, 0.09 at 25 m)."""
+    wind_shear_height_scale_m: float = 20.0
+    """Over how many metres of climb or descent the wind shear decorrelates (its Gauss-Markov length)."""
     drag_wind_sigma_m_s: float = 4.0
     """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off, or when the
     drag aid takes over from GNSS: the velocity it carries is the air's, and until then it was the

@@ -31,6 +31,8 @@ _POSITIVE = (
     "drag_gate_sigma",
     "drag_wind_sigma_m_s",
     "air_velocity_noise_m_s2_sqrt_hz",
+    "wind_shear_sigma_per_s",
+    "wind_shear_height_scale_m",
     "airspeed_noise_m_s",
     "airspeed_sideslip_sigma_rad",
     "airspeed_gate_sigma",

@@ -1,10 +1,11 @@
 """The error-state layout (one table, named slices) and the nominal state.
 
-Error state (20): position error in NED metres, velocity error, attitude error phi (NED rotation
+Error state (22): position error in NED metres, velocity error, attitude error phi (NED rotation
 vector, C_true = Exp(phi) C_nominal), gyro bias error, accelerometer bias error, the z gyro's
 scale-factor error, the declination's error (true minus the WMM's plus the learned correction),
-magnetometer hard-iron error. Slices are generated from
-``ERROR_STATE_LAYOUT``; never index P by bare numbers.
+magnetometer hard-iron error, and the wind shear's error (north and east, see
+mav_ahrs.core.wind_shear). Slices are generated from ``ERROR_STATE_LAYOUT``; never index P by bare
+numbers.
 
 There is no barometer-offset state: without GNSS the absolute height is *defined* by the baro,
 so a baro offset would be unobservable and only inflate the covariance.
@@ -27,6 +28,7 @@ ERROR_STATE_LAYOUT: tuple[tuple[str, int], ...] = (
     ("gyro_scale_z", 1),
     ("declination_rad", 1),
     ("mag_bias_gauss", 3),
+    ("wind_shear_per_s", 2),
 )
 
 
@@ -48,7 +50,8 @@ ACCEL_BIAS = SLICES["accel_bias_m_s2"]
 GYRO_SCALE_Z = SLICES["gyro_scale_z"]
 DECLINATION = SLICES["declination_rad"]
 MAG_BIAS = SLICES["mag_bias_gauss"]
-ERROR_STATE_SIZE = MAG_BIAS.stop
+WIND_SHEAR = SLICES["wind_shear_per_s"]
+ERROR_STATE_SIZE = WIND_SHEAR.stop
 # Scalar indices used by the outputs.
 POS_D = POS.start + 2
 VEL_D = VEL.start + 2
@@ -68,6 +71,8 @@ class NominalState:
     mag_bias_gauss: Vec3 = (0.0, 0.0, 0.0)
     gyro_scale_z: float = 0.0
     """Fractional scale error of the z gyro: it reads (1 + s) w_z + b_z."""
+    wind_shear_per_s: tuple[float, float] = (0.0, 0.0)
+    """d(wind)/d(height), north and east (m/s per m): nonzero only while the velocity is air-relative."""
 
 
 @dataclass(slots=True)

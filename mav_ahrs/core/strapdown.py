@@ -70,8 +70,10 @@ def propagate_nominal(
         dve - 0.5 * (zd * dvn - zn * dvd),
         dvd - 0.5 * (zn * dve - ze * dvn),
     )
-    new_vn = vn + dvn - cor_n * dt_s
-    new_ve = ve + dve - cor_e * dt_s
+    # An air-relative velocity also changes with the wind's height profile (mav_ahrs.core.wind_shear).
+    shear_n, shear_e = x.wind_shear_per_s
+    new_vn = vn + dvn - cor_n * dt_s + shear_n * vd * dt_s
+    new_ve = ve + dve - cor_e * dt_s + shear_e * vd * dt_s
     new_vd = vd + dvd + (earth.gravity_m_s2 - cor_d) * dt_s
 
     # Body rotation, then the NED frame's own rotation w_in = w_ie + w_en.

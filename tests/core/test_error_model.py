@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from mav_ahrs.core import earth as E
+from mav_ahrs.core import wind_shear
 from mav_ahrs.core.aid_sources import baro_height, gravity, horizontal_constraint, mag_heading
 from mav_ahrs.core.error_model import (
     error_dynamics,
@@ -68,7 +69,8 @@ def dcm(q: np.ndarray) -> np.ndarray:
 
 
 # Whole state as a dict of numpy arrays: lat, lon, h, v(3), q(4), bg(3), ba(3), sg (the z gyro's
-# scale error, it reads (1 + sg) w_z + b_z), dl (the declination's correction to the WMM's), bm(3).
+# scale error, it reads (1 + sg) w_z + b_z), dl (the declination's correction to the WMM's), bm(3),
+# ws (the wind shear dw/dh, north and east: it moves an air-relative velocity in a climb).
 def nominal() -> dict[str, np.ndarray]:
     q = qexp(np.array([0.3, -0.4, 2.0]))
     return {
@@ -80,11 +82,13 @@ def nominal() -> dict[str, np.ndarray]:
         "sg": np.array([0.004]),
         "dl": np.array([0.003]),
         "bm": np.array([0.05, -0.03, 0.02]),
+        "ws": np.array([0.08, -0.12]),
     }
 
 
-def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Eq. 5 with Gauss-Markov biases (eqs. 1-2), written from scratch."""
+def derivative(x: dict[str, np.ndarray], air: bool = False) -> dict[str, np.ndarray]:
+    """Eq. 5 with Gauss-Markov biases (eqs. 1-2), written from scratch. ``air``: the velocity is the
+    air's, which a climb through the wind shear moves (dv/dt += S v_D; S decays over L of height)."""
     lat, _, h = x["pos"]
     vn, ve, vd = x["v"]
     rm, rn = E.radii_of_curvature(lat)
@@ -96,6 +100,10 @@ def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     w_ib[2] /= 1.0 + x["sg"][0]
     g = np.array([0.0, 0.0, E.normal_gravity(lat, h)])
     v_dot = c @ f_b - np.cross(2 * w_ie + w_en, x["v"]) + g
+    ws_dot = np.zeros(2)
+    if air:
+        v_dot[:2] += x["ws"] * vd
+        ws_dot = -x["ws"] * abs(vd) / PARAMS.wind_shear_height_scale_m
     pos_dot = np.array([vn / (rm + h), ve / ((rn + h) * math.cos(lat)), -vd])
     q_dot = 0.5 * qmul(x["q"], np.array([0.0, *w_ib])) - 0.5 * qmul(np.array([0.0, *(w_ie + w_en)]), x["q"])
     return {
@@ -107,6 +115,7 @@ def derivative(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "sg": np.zeros(1),
         "dl": np.zeros(1),
         "bm": np.zeros(3),
+        "ws": ws_dot,
     }
 
 
@@ -129,6 +138,7 @@ def inject(x: dict[str, np.ndarray], dx: np.ndarray) -> dict[str, np.ndarray]:
     y["sg"] = x["sg"] + dx[SLICES["gyro_scale_z"]]
     y["dl"] = x["dl"] + dx[SLICES["declination_rad"]]
     y["bm"] = x["bm"] + dx[SLICES["mag_bias_gauss"]]
+    y["ws"] = x["ws"] + dx[SLICES["wind_shear_per_s"]]
     return y
 
 
@@ -147,17 +157,18 @@ def difference(xt: dict[str, np.ndarray], xn: dict[str, np.ndarray]) -> np.ndarr
     d[SLICES["gyro_scale_z"]] = xt["sg"] - xn["sg"]
     d[SLICES["declination_rad"]] = xt["dl"] - xn["dl"]
     d[SLICES["mag_bias_gauss"]] = xt["bm"] - xn["bm"]
+    d[SLICES["wind_shear_per_s"]] = xt["ws"] - xn["ws"]
     return d
 
 
-def step(x: dict[str, np.ndarray], h: float) -> dict[str, np.ndarray]:
-    d = derivative(x)
+def step(x: dict[str, np.ndarray], h: float, air: bool = False) -> dict[str, np.ndarray]:
+    d = derivative(x, air)
     y = {k: x[k] + h * d[k] for k in x}
     y["q"] = y["q"] / np.linalg.norm(y["q"])
     return y
 
 
-def error_rate(dx0: np.ndarray) -> np.ndarray:
+def error_rate(dx0: np.ndarray, air: bool = False) -> np.ndarray:
     """d/dt of (x_true (-) x_nominal) at t = 0, by a central difference in time.
 
     Position changes by ~1e-6 rad/s: a long step resolves it above float rounding of lat/lon,
@@ -167,9 +178,9 @@ def error_rate(dx0: np.ndarray) -> np.ndarray:
     xt = inject(xn, dx0)
     rates = []
     for h in (1e-4, 10.0):
-        rates.append(
-            (difference(step(xt, h), step(xn, h)) - difference(step(xt, -h), step(xn, -h))) / (2 * h)
-        )
+        ahead = difference(step(xt, h, air), step(xn, h, air))
+        behind = difference(step(xt, -h, air), step(xn, -h, air))
+        rates.append((ahead - behind) / (2 * h))
     out = rates[0]
     out[SLICES["position_ned_m"]] = rates[1][SLICES["position_ned_m"]]
     return out
@@ -186,11 +197,13 @@ def as_nominal_state(x: dict[str, np.ndarray]) -> NominalState:
         accel_bias_m_s2=tuple(x["ba"]),
         mag_bias_gauss=tuple(x["bm"]),
         gyro_scale_z=float(x["sg"][0]),
+        wind_shear_per_s=(float(x["ws"][0]), float(x["ws"][1])),
     )
 
 
-def test_error_dynamics_matches_finite_differences() -> None:
-    # GIVEN a moving, rotating nominal state at 40 deg latitude
+@pytest.mark.parametrize("air", [False, True], ids=["ground velocity", "air velocity"])
+def test_error_dynamics_matches_finite_differences(air: bool) -> None:
+    # GIVEN a moving, rotating nominal state at 40 deg latitude (its velocity the air's, or the ground's)
     xn = nominal()
     state = as_nominal_state(xn)
     earth = E.local_earth(state.latitude_rad, state.height_m)
@@ -198,12 +211,16 @@ def test_error_dynamics_matches_finite_differences() -> None:
     # WHEN F is evaluated analytically and by perturbing the nonlinear model
     rate_z = (GYRO_MEAS[2] - xn["bg"][2]) / (1.0 + xn["sg"][0])
     f_analytic = error_dynamics(state, earth, tuple(f_ned), COEFFS, rate_z)
-    eps = np.array([100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] * 2 + [1e-4] * 3)
+    if air:
+        wind_shear.add_dynamics(f_analytic, state, PARAMS)
+    eps = np.array(
+        [100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] * 2 + [1e-4] * 3 + [1e-4] * 2
+    )
     f_numeric = np.zeros_like(f_analytic)
     for i in range(ERROR_STATE_SIZE):
         e = np.zeros(ERROR_STATE_SIZE)
         e[i] = eps[i]
-        f_numeric[:, i] = (error_rate(e) - error_rate(-e)) / (2 * eps[i])
+        f_numeric[:, i] = (error_rate(e, air) - error_rate(-e, air)) / (2 * eps[i])
     # THEN every entry agrees to 0.1 %, with an absolute floor of 1e-8 for rounding in the
     # differences (the neglected dR/dlat terms are ~1e-12)
     excess = np.abs(f_analytic - f_numeric) - (1e-3 * np.abs(f_numeric) + 1e-8)
@@ -215,6 +232,12 @@ def test_error_dynamics_matches_finite_differences() -> None:
     assert f_analytic[v.start + 2, SLICES["position_ned_m"].start + 2] > 3e-6
     # and a z gyro scale error turns the attitude in proportion to the z rate
     assert np.abs(f_analytic[a, SLICES["gyro_scale_z"]]).max() > 0.5 * abs(rate_z)
+    # and the wind shear moves an air-relative horizontal velocity in a climb, and nothing else
+    ws = SLICES["wind_shear_per_s"]
+    if air:
+        assert f_analytic[v.start, ws.start] == xn["v"][2] != 0.0
+    else:
+        assert not f_analytic[:, ws].any() and not f_analytic[ws, :].any()
 
 
 def residual_fd(residual_fn, x: dict[str, np.ndarray]) -> np.ndarray:

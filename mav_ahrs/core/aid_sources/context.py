@@ -17,7 +17,7 @@ from mav_ahrs.core.earth import LocalEarth
 from mav_ahrs.core.kalman import AidStatus, GateRecovery, Observation
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray, Vec3
-from mav_ahrs.core.state import ATT, DECLINATION, ERROR_STATE_SIZE, MAG_BIAS, NominalState
+from mav_ahrs.core.state import ATT, DECLINATION, ERROR_STATE_SIZE, MAG_BIAS, WIND_SHEAR, NominalState
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,7 +137,7 @@ def gain_mask(keep: list[slice]) -> FloatArray:
 
 # Hard iron learns only from the magnetometer, and only while observable; other aids would
 # otherwise move it through its correlation with heading.
-MASK_NO_MAG_BIAS = gain_mask([slice(0, MAG_BIAS.start)])
+MASK_NO_MAG_BIAS = gain_mask([slice(0, MAG_BIAS.start), WIND_SHEAR])
 # Nor the yaw (and the declination, which only the yaw can tell), for an aid that cannot tell it (a
 # vehicle-model aid: its reading is the same for the whole flight turned about the local down axis).
 MASK_NO_YAW = MASK_NO_MAG_BIAS.copy()
