@@ -1,6 +1,6 @@
 """The filter step's small-matrix kernels: compiled with numba when it is installed, numpy otherwise.
 
-The error-state update works on 20 x 20 matrices with one to three measurement rows. In numpy each
+The error-state update works on 22 x 22 matrices with one to three measurement rows. In numpy each
 of its dozen operations costs a microsecond or two of call overhead, more than the arithmetic; a
 compiled loop does the whole update in a few. Both implementations compute the same thing (tested
 against each other to 1e-12, and the estimator end to end), and the numpy one is the reference.
