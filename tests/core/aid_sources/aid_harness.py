@@ -23,7 +23,8 @@ SITE = {"latitude_deg": 47.0, "longitude_deg": 8.0, "altitude_m": 400.0}
 # A settled filter: 1 m, 0.1 m/s, ~0.6 deg tilt, ~3 deg yaw, small biases, 10 mG hard iron.
 SETTLED_SIGMAS = (
     [1.0] * 3 + [0.1] * 3 + [0.01, 0.01, 0.05] + [1e-4] * 3 + [0.02] * 3 + [0.002] + [0.009] + [0.01] * 3
-)  # position, velocity, attitude, gyro bias, accel bias, z gyro scale, declination, hard iron
+    + [0.1] * 2
+)  # position, velocity, attitude, gyro bias, accel bias, z gyro scale, declination, hard iron, wind shear
 assert len(SETTLED_SIGMAS) == ERROR_STATE_SIZE
 
 

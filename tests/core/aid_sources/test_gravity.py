@@ -10,7 +10,7 @@ from aid_harness import Harness, learns_mag_bias, mask_keeps
 
 from mav_ahrs.core.aid_sources import gravity
 from mav_ahrs.core.rotation import euler_to_quat, quat_to_dcm
-from mav_ahrs.core.state import ACCEL_BIAS, ATT, MAG_BIAS
+from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, MAG_BIAS
 
 G = 9.80665
 
@@ -46,7 +46,7 @@ def test_given_a_still_vehicle_when_the_step_runs_then_it_fuses_without_the_hard
     assert status.active and status.fused and status.fused_count == 1
     ((_, mask),) = h.fused
     assert not learns_mag_bias(mask)
-    assert mask_keeps(mask) == set(range(MAG_BIAS.start))
+    assert mask_keeps(mask) == set(range(ERROR_STATE_SIZE)) - set(range(MAG_BIAS.start, MAG_BIAS.stop))
 
 
 def test_given_a_specific_force_off_gravity_when_the_step_runs_then_it_is_rejected_as_accelerating() -> None:
