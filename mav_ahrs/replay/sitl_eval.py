@@ -216,9 +216,12 @@ def score(run: Any, result: BatchResult, label: str = "aided", cpu_s: float = 0.
 
 
 def isa_altitude_error(run: Any, from_s: float) -> FloatArray:
-    """The plain ISA altitude of each baro sample from ``from_s`` on, minus the true altitude then."""
+    """The plain ISA altitude of each baro sample from ``from_s`` on, minus the true altitude then.
+    Empty for a run without its baro stream or truth times (a replayed truth CSV, the live demo)."""
     from mav_ahrs.core.baro import altitude_from_pressure
 
+    if getattr(run, "baro", None) is None or getattr(run.truth, "t_s", None) is None:
+        return np.empty(0)
     baro_t = np.asarray(run.baro.t_s, dtype=float)
     keep = baro_t >= from_s
     isa = np.array([altitude_from_pressure(float(p)) for p in np.asarray(run.baro.pressure_pa)[keep]])
@@ -259,7 +262,12 @@ def format_table(rows: list[Metrics]) -> str:
         lines.append(
             f"{m.scenario:<{w}}{m.label:<10}{m.roll_pitch_rmse_deg:8.2f}{m.roll_pitch_max_deg:8.2f}"
             f"{m.heading_rmse_deg:9.2f}{m.heading_max_deg:8.2f}{m.altitude_rmse_m:9.2f}"
-            f"{m.isa_altitude_rmse_m:8.2f}{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}{m.final_gyro_bias_error_deg_s:8.3f}"
+            f"{_or_dash(m.isa_altitude_rmse_m, 8)}{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}"
+            f"{m.final_gyro_bias_error_deg_s:8.3f}"
             f"{m.consistency_2sigma:6.2f}"
         )
     return "\n".join(lines)
+
+
+def _or_dash(value: float, width: int) -> str:
+    return f"{value:{width}.2f}" if math.isfinite(value) else f"{'-':>{width}}"
