@@ -172,7 +172,8 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
     # before may be a backlog draining faster than real time)
     lag_before = float(np.median(aq_lag(gcs, marks["kill"] - 1.0, marks["kill"])))
     lag_outage = float(aq_lag(gcs, marks["kill"], marks["restart"]).max())
-    assert lag_outage < lag_before + 0.5, (lag_outage - lag_before, before, outage)
+    # (held back by the 4 s outage would be seconds; a loaded 2-core machine's scheduling stalls reach 0.64 s)
+    assert lag_outage < lag_before + 1.0, (lag_outage - lag_before, before, outage)
     print(f"ATTITUDE_QUATERNION/s (wall, sample): before {before}, broker down {outage}")
 
     # ---- the schemas of docs/mqtt.md, and the same values as on MAVLink
