@@ -356,7 +356,10 @@ def test_flood_at_10x_the_imu_rate_for_30_s(start_service: Callable[..., Service
     arrivals = np.array([t for m, t in pairs if m.get_type() == "ATTITUDE_QUATERNION"])
     per_second = np.histogram(arrivals, bins=np.arange(arrivals[0], arrivals[-1], 1.0))[0][1:-1]
     assert len(per_second) > 0.8 * FLOOD_S
-    assert per_second.min() >= 20 and 45 <= np.median(per_second) <= 55, per_second
+    # Every wall second has outputs, and every two seconds at least half the rate: one scheduling stall
+    # of a loaded 2-core CI machine bunched a second's outputs (16, then 81) but stopped nothing.
+    assert per_second.min() > 0 and (per_second[:-1] + per_second[1:]).min() >= 50, per_second
+    assert 45 <= np.median(per_second) <= 55, per_second
     # AND the outputs stayed finite and correct
     q = np.array([[m.q1, m.q2, m.q3, m.q4] for m in quats])
     assert np.isfinite(q).all()
