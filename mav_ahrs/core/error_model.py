@@ -53,8 +53,7 @@ def error_dynamics(
     coeffs: Coefficients,
     body_rate_z_rad_s: float = 0.0,
 ) -> FloatArray:
-    """Continuous-time F (22 x 22) at the nominal state and the interval's mean body z rate; the
-    wind shear's terms are added by mav_ahrs.core.wind_shear while the velocity is air-relative.
+    """Continuous-time F (22 x 22; the wind shear's terms come from core.wind_shear) at the nominal state.
 
     Written out element by element (the products of the skew matrices with the sparse rate
     Jacobians below): numpy on 3 x 3 blocks is overhead-bound, and this runs at the filter rate.
