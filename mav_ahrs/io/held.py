@@ -18,6 +18,7 @@ by its true rate. Pure: no clock but the samples' own times.
 
 from __future__ import annotations
 
+import bisect
 from collections import deque
 
 HOLD_FACTOR = 1.5
@@ -29,13 +30,16 @@ PERCENTILE = 0.10
 class HeldTracker:
     """One stream's change / repeat bookkeeping. ``update(raw, t_s)`` -> (emit, held)."""
 
-    __slots__ = ("_intervals", "changes", "held", "interval_s", "last_change_t", "last_emit_t", "last_raw")
+    __slots__ = (
+        "_intervals", "_sorted", "changes", "held", "interval_s", "last_change_t", "last_emit_t", "last_raw",
+    )
 
     def __init__(self) -> None:
         self.last_raw: tuple[float, ...] | None = None
         self.last_change_t: float | None = None
         self.last_emit_t: float | None = None
-        self._intervals: deque[float] = deque(maxlen=WINDOW)
+        self._intervals: deque[float] = deque()  # arrival order, for dropping the oldest
+        self._sorted: list[float] = []  # the same values in order (a sort per change cost 5 % of live CPU)
         self.interval_s: float | None = None
         self.changes = 0
         self.held = 0  # unchanged values emitted as genuine readings
@@ -52,10 +56,7 @@ class HeldTracker:
     def update(self, raw: tuple[float, ...], t_s: float) -> tuple[bool, bool]:
         if raw != self.last_raw:
             if self.last_change_t is not None and t_s > self.last_change_t:
-                self._intervals.append(t_s - self.last_change_t)
-                if len(self._intervals) >= 3:
-                    ordered = sorted(self._intervals)
-                    self.interval_s = ordered[int(PERCENTILE * (len(ordered) - 1))]
+                self._add_interval(t_s - self.last_change_t)
             self.last_raw = raw
             self.last_change_t = self.last_emit_t = t_s
             self.changes += 1
@@ -66,6 +67,15 @@ class HeldTracker:
             self.held += 1
             return True, True
         return False, False
+
+    def _add_interval(self, interval_s: float) -> None:
+        window, ordered = self._intervals, self._sorted
+        if len(window) == WINDOW:
+            del ordered[bisect.bisect_left(ordered, window.popleft())]
+        window.append(interval_s)
+        bisect.insort(ordered, interval_s)
+        if len(ordered) >= 3:
+            self.interval_s = ordered[int(PERCENTILE * (len(ordered) - 1))]
 
 
 __all__ = ["HOLD_FACTOR", "HOLD_MAX_S", "HeldTracker"]
