@@ -115,7 +115,6 @@ def _add_run_arguments(run: argparse.ArgumentParser) -> None:
 
 
 def _run_service(args: argparse.Namespace) -> int:
-    import asyncio
     import json
     import logging
 
@@ -164,10 +163,10 @@ def _run_service(args: argparse.Namespace) -> int:
     )
     from mav_ahrs.calibration.store import CalibrationError
     from mav_ahrs.config import StartupError
-    from mav_ahrs.service import run_service
+    from mav_ahrs.service import event_loop, run_service
 
     try:
-        asyncio.run(run_service(cfg))
+        event_loop.run(run_service(cfg), cfg.event_loop)
     except CalibrationError as exc:  # calibration_required: one line, no traceback
         _traceback_if(args.verbose)
         print(f"mav-ahrs: calibration required, refusing to start ({exc.reason}): {exc}", file=sys.stderr)

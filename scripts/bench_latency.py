@@ -176,7 +176,12 @@ def proc_hwm_mb(pid: int) -> float:
 
 
 def service_command(
-    port_in: int, port_out: int, imu_hz: float, site: Any, attitude_hz: float = 0.0
+    port_in: int,
+    port_out: int,
+    imu_hz: float,
+    site: Any,
+    attitude_hz: float = 0.0,
+    extra_sets: tuple[str, ...] | list[str] = (),
 ) -> list[str]:
     exe = Path(sys.executable).with_name("mav-ahrs")
     head = [str(exe)] if exe.exists() else [sys.executable, "-m", "mav_ahrs.cli"]
@@ -191,6 +196,8 @@ def service_command(
     cmd = [*head, "run", "--input", f"udpin:127.0.0.1:{port_in}", "--out", f"udpout:127.0.0.1:{port_out}"]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={v}"]
+    for item in extra_sets:
+        cmd += ["--set", item]
     return cmd
 
 
@@ -204,7 +211,7 @@ def measure(imu_hz: float, a: argparse.Namespace, site: Any, tmp: Path) -> Resul
     log_path = tmp / f"service_{imu_hz:g}.log"
     with open(log_path, "wb") as log:
         service = subprocess.Popen(
-            service_command(port_in, port_out, imu_hz, site, a.attitude_hz),
+            service_command(port_in, port_out, imu_hz, site, a.attitude_hz, a.set),
             stdout=log,
             stderr=subprocess.STDOUT,
         )
@@ -345,6 +352,10 @@ def main() -> int:
         "--attitude-hz", type=float, default=0.0,
         help="the service's ATTITUDE / ATTITUDE_QUATERNION rate (default 0: the IMU rate, every sample "
         "answered); e.g. 50, as deployed: latency is then of the samples that an output answers",
+    )  # fmt: skip
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="passed to the service (repeatable), e.g. event_loop=asyncio for the standard loop",
     )  # fmt: skip
     p.add_argument("--json", help="also write the figures as JSON")
     p.add_argument("--feeder", action="store_true", help=argparse.SUPPRESS)

@@ -178,7 +178,11 @@ class ServiceConfig:
     component_id: int = 200
     """Our MAVLink component id (MAV_COMP_ID_IMU)."""
     input_queue: int = 4096
-    """Bounded input queue (messages); the oldest is shed when the estimator falls behind."""
+    """Bounded input queue of a stream link (TCP, serial: chunks); the oldest is shed when the estimator
+    falls behind. UDP datagrams are handled as they are read (the socket's buffer is the queue)."""
+    event_loop: str = "auto"
+    """The asyncio event loop: "auto" (uvloop if installed, from the ``live`` extra), "uvloop" (refuse
+    to start without it) or "asyncio" (the standard loop)."""
     factory: bool = False
     """Ask for factory mode at power-on (``mav-ahrs run --factory``); needs factory_key_hex too."""
     factory_key_hex: str | None = None
@@ -224,6 +228,8 @@ class ServiceConfig:
             raise ValueError(f"component_id: {self.component_id} is outside 1..255")
         if self.factory_key_hex is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", self.factory_key_hex):
             raise ValueError("factory_key_hex: expected 64 hex digits (a 32-byte key)")
+        if self.event_loop not in ("auto", "uvloop", "asyncio"):
+            raise ValueError(f"event_loop: {self.event_loop!r} is not one of 'auto', 'uvloop', 'asyncio'")
         if self.calibration_required and self.calibration_file is None:
             raise ValueError("calibration_required: true, but no calibration_file is configured")
         check_bounds("", self)

@@ -110,7 +110,9 @@ def run_demo(
 
     run = simulate(scenario, seed=seed, duration_s=duration_s)  # the truth; the feeder flies the same
     use_rich = out.isatty() if live is None else live
-    return asyncio.run(_demo(run, scenario, speed, out, use_rich, duration_s))
+    from mav_ahrs.service import event_loop
+
+    return event_loop.run(_demo(run, scenario, speed, out, use_rich, duration_s))
 
 
 async def _demo(

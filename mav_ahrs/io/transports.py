@@ -2,8 +2,10 @@
 iterators.
 
 Every link keeps a *bounded* receive buffer: when the consumer falls behind, the oldest chunk is
-shed and counted (``counters["rx_dropped"]``), so memory never grows. ``send`` never blocks: a full
-socket buffer or a missing peer is counted, not raised.
+shed and counted (``counters["rx_dropped"]``), so memory never grows. A datagram link given a
+``sink`` hands each datagram to it as it is read instead: no queue, no task wake-up per datagram (at a
+1 kHz IMU that wake-up cost 3-5 % of a core), and the socket's kernel buffer is the queue. ``send``
+never blocks: a full socket buffer or a missing peer is counted, not raised.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import contextlib
 import errno
 import logging
 import socket
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 from mav_ahrs.io.connection import ConnectionSpec, parse_connection
@@ -59,7 +61,8 @@ class _Inbox:
 
 
 def _new_counters() -> dict[str, int]:
-    return dict.fromkeys(("rx_chunks", "rx_bytes", "rx_dropped", "tx_chunks", "tx_bytes", "tx_errors"), 0)
+    names = ("rx_chunks", "rx_bytes", "rx_dropped", "rx_sink_errors", "tx_chunks", "tx_bytes", "tx_errors")
+    return dict.fromkeys(names, 0)
 
 
 class Link:
@@ -71,6 +74,9 @@ class Link:
         self.spec = spec
         self.counters = _new_counters()
         self._inbox = _Inbox(max_pending, self.counters)
+        self.sink: Callable[[bytes], None] | None = None
+        """Datagram links: called with each datagram as it is read, instead of queueing it. Iterating
+        the link then just waits for it to close."""
 
     @property
     def name(self) -> str:
@@ -154,7 +160,18 @@ class UdpLink(Link):
     def _on_datagram(self, data: bytes, addr: Any) -> None:
         if self.spec.kind == "udpin":
             self._peer = addr
-        self._inbox.put(data)
+        sink = self.sink
+        if sink is None:
+            self._inbox.put(data)
+            return
+        c = self.counters
+        c["rx_chunks"] += 1
+        c["rx_bytes"] += len(data)
+        try:
+            sink(data)
+        except Exception:  # the sink promises not to raise; if it does, the link must live on
+            c["rx_sink_errors"] += 1
+            log.exception("%s: handling a datagram failed", self.name)
 
     def send(self, data: bytes) -> None:
         if self._transport is None or self._peer is None:
@@ -175,6 +192,8 @@ class UdpLink(Link):
 def _endpoint_error(spec: ConnectionSpec, exc: OSError) -> str:
     """One line naming the endpoint, what went wrong and the fix."""
     where = f"{spec.kind}:{spec.host}:{spec.port}"
+    if exc.errno is None and isinstance(exc.__cause__, OSError):
+        exc = exc.__cause__  # uvloop: "could not bind to local_addr" from the bind's own error
     if isinstance(exc, socket.gaierror):
         return (
             f"{where}: cannot resolve host {spec.host!r} ({exc.strerror}); "

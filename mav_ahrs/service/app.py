@@ -32,6 +32,7 @@ from mav_ahrs.io.transports import open_link
 from mav_ahrs.pipeline import SamplePipeline, SiteHooks
 from mav_ahrs.pipeline.site import SiteLearner
 from mav_ahrs.service.commands import Commands
+from mav_ahrs.service.event_loop import running_loop_name
 from mav_ahrs.service.events import FaultEvents
 from mav_ahrs.service.faults import FaultRouting
 from mav_ahrs.service.health import Health, HealthSources, Liveness, SysStatusFields
@@ -280,7 +281,13 @@ class Service(ServiceSurface):
         self.selftest.start()
         async with contextlib.AsyncExitStack() as stack:
             await self._open(stack)
-            log.info("service up: input=%s outputs=%s mqtt=%s", cfg.input, list(cfg.outputs), cfg.mqtt.url)
+            log.info(
+                "service up: input=%s outputs=%s mqtt=%s loop=%s",
+                cfg.input,
+                list(cfg.outputs),
+                cfg.mqtt.url,
+                running_loop_name(),
+            )
             async with asyncio.TaskGroup() as tg:
                 bodies = self._bodies()
                 tasks = [tg.create_task(self._supervised(name, body), name=name) for name, body in bodies]

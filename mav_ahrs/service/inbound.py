@@ -78,6 +78,15 @@ class Inbound:
         self._last_seq: dict[tuple[int, int], int] = {}
 
     async def receive(self, link: Link) -> None:
+        if link.datagrams:  # each datagram handled in the read callback: no task wake-up per packet
+
+            def sink(chunk: bytes) -> None:
+                try:
+                    self.feed_bytes(chunk, link)
+                except Exception as e:  # noqa: BLE001 - as the task supervisor would: counted, logged
+                    self._events.unexpected(f"receive {link.name}", e)
+
+            link.sink = sink
         async for chunk in link:
             self.feed_bytes(chunk, link)
 
