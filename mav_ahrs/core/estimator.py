@@ -19,7 +19,7 @@ import math
 from dataclasses import replace
 
 from mav_ahrs.core import baro as baro_model
-from mav_ahrs.core import covariance
+from mav_ahrs.core import covariance, estimator_state
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core import kernels as kernel_backends
 from mav_ahrs.core.aid_sources import gnss
@@ -468,25 +468,25 @@ class Estimator:
         x = s.nominal
         cov = s.filt.covariance
         sig_roll, sig_pitch, sig_yaw = self._sigmas()
-        return EstimatorOutput(
-            time_s=s.imu_time_s if s.imu_time_s is not None else 0.0,
-            quaternion_wxyz=x.quat_wxyz,
-            euler_rad=quat_to_euler(x.quat_wxyz),
-            angular_rate_rad_s=s.last_rate_rad_s,
-            altitude_amsl_m=x.height_m,
-            altitude_relative_m=x.height_m - s.power_on_height_m,
-            climb_rate_m_s=-x.velocity_ned_m_s[2],
-            velocity_ned_m_s=x.velocity_ned_m_s,
-            gyro_bias_rad_s=x.gyro_bias_rad_s,
-            accel_bias_m_s2=x.accel_bias_m_s2,
-            mag_bias_gauss=x.mag_bias_gauss,
-            sigma_roll_rad=sig_roll,
-            sigma_pitch_rad=sig_pitch,
-            sigma_yaw_rad=sig_yaw,
-            sigma_altitude_m=math.sqrt(max(float(cov[POS_D, POS_D]), 0.0)) if s.aligned else math.inf,
-            sigma_climb_rate_m_s=math.sqrt(max(float(cov[VEL_D, VEL_D]), 0.0)) if s.aligned else math.inf,
-            flags=self._flags((sig_roll, sig_pitch, sig_yaw)),
-            aid_status=self._aid_status_copy() if with_aid_status else {},
+        return estimator_state.make_output(  # positionally, in EstimatorOutput's field order
+            s.imu_time_s if s.imu_time_s is not None else 0.0,  # time_s
+            x.quat_wxyz,  # quaternion_wxyz
+            quat_to_euler(x.quat_wxyz),  # euler_rad
+            s.last_rate_rad_s,  # angular_rate_rad_s
+            x.height_m,  # altitude_amsl_m
+            x.height_m - s.power_on_height_m,  # altitude_relative_m
+            -x.velocity_ned_m_s[2],  # climb_rate_m_s
+            x.velocity_ned_m_s,  # velocity_ned_m_s
+            x.gyro_bias_rad_s,  # gyro_bias_rad_s
+            x.accel_bias_m_s2,  # accel_bias_m_s2
+            x.mag_bias_gauss,  # mag_bias_gauss
+            sig_roll,  # sigma_roll_rad
+            sig_pitch,  # sigma_pitch_rad
+            sig_yaw,  # sigma_yaw_rad
+            math.sqrt(max(float(cov[POS_D, POS_D]), 0.0)) if s.aligned else math.inf,  # sigma_altitude_m
+            math.sqrt(max(float(cov[VEL_D, VEL_D]), 0.0)) if s.aligned else math.inf,  # sigma_climb_rate_m_s
+            self._flags((sig_roll, sig_pitch, sig_yaw)),  # flags
+            self._aid_status_copy() if with_aid_status else {},  # aid_status
         )
 
     def _aid_status_copy(self) -> dict[str, AidStatus]:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core.aid_sources import (
@@ -95,6 +96,21 @@ class EstimatorOutput:
     @property
     def altitude_valid(self) -> bool:
         return bool(self.flags & HealthFlags.ALTITUDE_VALID)
+
+
+# The frozen dataclass's __init__ sets each of its 19 fields through object.__setattr__ (9 us an
+# output); the slots' own descriptors do the same in 2 us. Same object, same immutability after.
+_OUTPUT_SLOT_SETTERS = tuple(getattr(EstimatorOutput, f.name).__set__ for f in fields(EstimatorOutput))
+
+
+def make_output(*values: Any) -> EstimatorOutput:
+    """EstimatorOutput from its field values, positionally in the order of its fields."""
+    if len(values) != len(_OUTPUT_SLOT_SETTERS):
+        raise TypeError(f"make_output: {len(values)} values for {len(_OUTPUT_SLOT_SETTERS)} fields")
+    out = object.__new__(EstimatorOutput)
+    for set_slot, value in zip(_OUTPUT_SLOT_SETTERS, values, strict=True):
+        set_slot(out, value)
+    return out
 
 
 @dataclass

@@ -36,6 +36,16 @@ class _F:
 
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
 RECENT_EVENT_S = 1.0
+_FLAG_OBJECTS: dict[int, HealthFlags] = {}  # HealthFlags(int) costs ~2 us: one object per value seen
+
+
+def _as_flags(f: int) -> HealthFlags:
+    flags = _FLAG_OBJECTS.get(f)
+    if flags is None:
+        flags = HealthFlags(f)
+        if len(_FLAG_OBJECTS) < 4096:
+            _FLAG_OBJECTS[f] = flags
+    return flags
 
 
 def flags(
@@ -45,7 +55,7 @@ def flags(
     t = s.imu_time_s if s.imu_time_s is not None else 0.0
     f = _event_flags(s, p, t)  # plain int: IntFlag arithmetic is slow on the per-sample path
     if not s.aligned:
-        return HealthFlags(f | _F.ALIGNING)
+        return _as_flags(f | _F.ALIGNING)
     if s.alignment is not None and not s.alignment.stationary:
         f |= _F.ALIGNED_IN_MOTION
     f |= _attitude_flag(s, p, t, sigmas)
@@ -58,7 +68,7 @@ def flags(
     assert s.baro is not None
     if s.baro.within_timeout(t, s.status["baro_height"].time_last_fused_s):
         f |= _F.ALTITUDE_VALID
-    return HealthFlags(f)
+    return _as_flags(f)
 
 
 def _event_flags(s: EstimatorState, p: EstimatorParams, t: float) -> int:
