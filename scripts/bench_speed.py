@@ -7,7 +7,8 @@ have no height channel). Each reference gets the data in its own units conventio
 
 * ours ........ ``Estimator.push_imu`` (rad/s, m/s^2), ``push_mag`` (gauss), ``push_baro`` (Pa),
                 interleaved by timestamp, then ``output(with_aid_status=False)`` once per IMU
-                sample, as the service does;
+                sample (the service at ``rates.attitude_hz`` = the IMU rate); a second row calls
+                ``output`` at the service's default 50 Hz instead (the target is judged on the first);
 * imufusion ... x-io Fusion ``Ahrs`` (deg/s, g, mag in arbitrary units), NED convention,
                 ``update`` when a new magnetometer sample is due, ``update_no_magnetometer``
                 otherwise;
@@ -54,6 +55,7 @@ from sitl import simulate
 
 G0 = 9.80665  # m/s^2 per g (the unit imufusion wants)
 TARGET_RATIO = 3.0  # ours must cost no more than this many times imufusion per sample
+SERVICE_OUTPUT_HZ = 50.0  # rates.attitude_hz's default
 CHECK_SKIP_S = 5.0  # start-up transient left out of the tilt check
 IMU, MAG, BARO = 2, 0, 1  # at equal timestamps mag and baro go first, as in mav_ahrs.pipeline.batch
 
@@ -112,7 +114,9 @@ class Data:
 
 
 # ---------------------------------------------------------------------------- timed loops
-def loop_ours(data: Data, site: Any, filter_rate_hz: float) -> tuple[float, Estimator]:
+def loop_ours(data: Data, site: Any, filter_rate_hz: float, output_every: int = 1) -> tuple[float, Estimator]:
+    """``output_every``: call ``output`` after every n-th IMU sample (1: all; 4 at 200 Hz: the
+    service's default 50 Hz ATTITUDE rate)."""
     est = Estimator(
         EstimatorParams(
             filter_rate_hz=filter_rate_hz,
@@ -123,11 +127,15 @@ def loop_ours(data: Data, site: Any, filter_rate_hz: float) -> tuple[float, Esti
     )
     events = data.events
     push_imu, push_mag, push_baro, output = est.push_imu, est.push_mag, est.push_baro, est.output
+    n = 0
     t0 = time.perf_counter()
     for kind, t, a, b in events:
         if kind == IMU:
             push_imu(t, a, b)
-            output(with_aid_status=False)
+            n += 1
+            if n == output_every:
+                n = 0
+                output(with_aid_status=False)
         elif kind == MAG:
             push_mag(t, a)
         else:
@@ -354,6 +362,11 @@ def main(argv: list[str] | None = None) -> int:
     counters = est.counters
     add("mav_ahrs (ours)", "push_imu/mag/baro + output", sec, None,
         "ours: accuracy is scored by mav_ahrs.replay.sitl_eval, not here")
+    every = max(1, round(data.imu_rate_hz / SERVICE_OUTPUT_HZ))
+    sec_50, _ = best_of(args.repeats, lambda: loop_ours(data, site, args.filter_rate, every))
+    add("ours, output 50Hz", f"the same, output every {every}th sample", sec_50, None,
+        f"ours with output() at the service's default ATTITUDE rate ({SERVICE_OUTPUT_HZ:g} Hz); the "
+        "target is judged on the row above")
     for name, api, fn in (
         ("imufusion", "Ahrs.update[_no_magnetometer]", loop_imufusion),
         ("vqf", "VQF.update (per sample)", loop_vqf),
