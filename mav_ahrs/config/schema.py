@@ -162,6 +162,10 @@ def _id_ok(v: int | None, lo: int = 1) -> bool:
     return v is None or lo <= v <= 255
 
 
+EVENT_LOOPS = ("auto", "uvloop", "asyncio")
+"""``event_loop``'s choices (mav_ahrs/service/event_loop.py)."""
+
+
 @dataclass(frozen=True)
 class ServiceConfig:
     """Everything ``mav-ahrs run`` needs."""
@@ -228,8 +232,9 @@ class ServiceConfig:
             raise ValueError(f"component_id: {self.component_id} is outside 1..255")
         if self.factory_key_hex is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", self.factory_key_hex):
             raise ValueError("factory_key_hex: expected 64 hex digits (a 32-byte key)")
-        if self.event_loop not in ("auto", "uvloop", "asyncio"):
-            raise ValueError(f"event_loop: {self.event_loop!r} is not one of 'auto', 'uvloop', 'asyncio'")
+        if self.event_loop not in EVENT_LOOPS:
+            choices = ", ".join(map(repr, EVENT_LOOPS))
+            raise ValueError(f"event_loop: {self.event_loop!r} is not one of {choices}")
         if self.calibration_required and self.calibration_file is None:
             raise ValueError("calibration_required: true, but no calibration_file is configured")
         check_bounds("", self)

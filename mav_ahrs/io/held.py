@@ -39,7 +39,8 @@ class HeldTracker:
         self.last_change_t: float | None = None
         self.last_emit_t: float | None = None
         self._intervals: deque[float] = deque()  # arrival order, for dropping the oldest
-        self._sorted: list[float] = []  # the same values in order (a sort per change cost 5 % of live CPU)
+        # The same, in order: sorting 512 per change was 5 % of the service's profile at 200 Hz.
+        self._sorted: list[float] = []
         self.interval_s: float | None = None
         self.changes = 0
         self.held = 0  # unchanged values emitted as genuine readings

@@ -4,8 +4,8 @@ iterators.
 Every link keeps a *bounded* receive buffer: when the consumer falls behind, the oldest chunk is
 shed and counted (``counters["rx_dropped"]``), so memory never grows. A datagram link given a
 ``sink`` hands each datagram to it as it is read instead: no queue, no task wake-up per datagram (at a
-1 kHz IMU that wake-up cost 3-5 % of a core), and the socket's kernel buffer is the queue. ``send``
-never blocks: a full socket buffer or a missing peer is counted, not raised.
+1 kHz IMU that wake-up cost a bare receiver 3-5 % of a core), and the socket's kernel buffer is the
+queue. ``send`` never blocks: a full socket buffer or a missing peer is counted, not raised.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """Which asyncio event loop runs the service: uvloop where it is installed, the standard one otherwise.
 
 At a 1 kHz IMU every datagram wakes the loop. Measured on this project's machine (docs/performance.md,
-"The event loop"), receiving alone cost 114-165 us of CPU per datagram on the standard loop and 43-78 us
-on uvloop: about 12 % of a core at 1 kHz, more than the whole estimator. uvloop is in the ``live``
-extra on Linux and macOS (it has no Windows build); ``event_loop = "asyncio"`` keeps the standard loop.
+"The event loop and the datagram path"): a bare UDP receiver costs 114-165 us of CPU per datagram on
+the standard loop and 43-78 us on uvloop; the whole service at 1 kHz, 29-33 % of a core on the standard
+loop and 28-31 % on uvloop (the rest of the service dominates). uvloop is in the ``live`` extra on Linux
+and macOS (it has no Windows build); ``event_loop = "asyncio"`` keeps the standard loop.
 """
 
 from __future__ import annotations
@@ -14,8 +15,7 @@ from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 from mav_ahrs.config import StartupError
-
-CHOICES = ("auto", "uvloop", "asyncio")
+from mav_ahrs.config.schema import EVENT_LOOPS as CHOICES
 
 T = TypeVar("T")
 
