@@ -379,14 +379,15 @@ def test_stalled_broker_never_stalls_the_caller(broker: Broker) -> None:
                 broker.signal(signal.SIGSTOP)
                 blob = "x" * 500_000  # fills the loopback socket buffers within a few messages
                 worst_call = worst_late = 0.0
-                next_t = time.monotonic()
                 for seq in range(n):  # 1.2 s at 50 Hz
-                    worst_late = max(worst_late, time.monotonic() - next_t)
                     t0 = time.perf_counter()
                     pub.publish_nowait("blob", {"seq": seq, "blob": blob})
                     worst_call = max(worst_call, time.perf_counter() - t0)
-                    next_t += 0.02
-                    await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+                    # Each sleep's overshoot, not lateness against a fixed schedule: on a loaded machine
+                    # a 500 kB JSON encoding alone can take longer than the 20 ms period, and that sums.
+                    wake = time.monotonic() + 0.02
+                    await asyncio.sleep(0.02)
+                    worst_late = max(worst_late, time.monotonic() - wake)
                 dropped = pub.counters["dropped_queue_full"]
                 broker.signal(signal.SIGCONT)
                 await sub.wait_for(
@@ -395,10 +396,13 @@ def test_stalled_broker_never_stalls_the_caller(broker: Broker) -> None:
                 received = {m.body["seq"] for m in sub.on("blob")}
                 counters = dict(pub.counters)
         print(
-            f"\nstalled broker: publish_nowait (500 kB JSON) max {worst_call * 1e3:.2f} ms, loop lateness max"
-            f" {worst_late * 1e3:.1f} ms, dropped {dropped} of {n} while stopped; counters {counters}"
+            f"\nstalled broker: publish_nowait (500 kB JSON) max {worst_call * 1e3:.2f} ms,"
+            f" sleep overshoot max {worst_late * 1e3:.1f} ms, dropped {dropped} of {n} while stopped;"
+            f" counters {counters}"
         )
-        assert worst_call < 0.05 and worst_late < 0.5  # generous: a real stall would be seconds
+        # A sender that blocked the loop would hold it until SIGCONT, after this loop: never. CI (two
+        # loaded cores) saw one call take 89 ms, so the bounds are generous and still catch that.
+        assert worst_call < 0.25 and worst_late < 0.5
         # THEN the sender was stuck (a free sender at 50 Hz never fills a queue) and the queue shed the oldest
         assert dropped >= 10
         assert set(range(n - queue_size, n)) <= received  # the newest queue_size all got through
