@@ -80,8 +80,9 @@ def propagate(
         q_shear = wind_shear.process_noise(params, s.nominal.velocity_ned_m_s[2], dt)
         cov[WIND_SHEAR.start, WIND_SHEAR.start] += q_shear
         cov[WIND_SHEAR.start + 1, WIND_SHEAR.start + 1] += q_shear
-    else:
-        wind_shear.hold(s.nominal, cov, params)
+    else:  # the velocity is the ground's: the shear plays no part, held at zero with its prior
+        s.nominal.wind_shear_per_s = (0.0, 0.0)
+        reset_states(cov, WIND_SHEAR, params.wind_shear_sigma_per_s**2)
     s.filt.covariance = 0.5 * (cov + cov.T)
 
 

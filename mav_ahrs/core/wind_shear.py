@@ -20,9 +20,9 @@ F[v_NE, S] = v_D and F[v_NE, v_D] = S. A tilt error gives an apparent accelerati
 while S gives one only in a climb or descent, so the air velocity that the drag aid reads separates
 them.
 
-While the velocity is the ground's (GNSS in use, or no velocity aid), S plays no part. It is held
-at zero with its prior variance and no correlations, ready for the next time the velocity becomes
-air-relative.
+While the velocity is the ground's (GNSS in use, or no velocity aid), S plays no part: the
+covariance propagation holds it at zero with its prior variance and no correlations
+(``covariance.reset_states``), ready for the next time the velocity becomes air-relative.
 """
 
 from __future__ import annotations
@@ -69,17 +69,6 @@ def process_noise(params: EstimatorParams, velocity_down_m_s: float, dt_s: float
     """The shear's driving-noise variance over ``dt_s``: 2 sigma^2 |dh| / L, so that sigma stays put."""
     sigma = params.wind_shear_sigma_per_s
     return 2.0 * sigma * sigma * abs(velocity_down_m_s) * dt_s / params.wind_shear_height_scale_m
-
-
-def hold(x: NominalState, cov: FloatArray, params: EstimatorParams) -> None:
-    """Not air-relative: S at zero, with its prior variance and no correlations."""
-    x.wind_shear_per_s = (0.0, 0.0)
-    w = WIND_SHEAR
-    cov[w, :] = 0.0
-    cov[:, w] = 0.0
-    variance = params.wind_shear_sigma_per_s**2
-    cov[w.start, w.start] = variance
-    cov[w.start + 1, w.start + 1] = variance
 
 
 def inject(x: NominalState, dx: FloatArray) -> None:
