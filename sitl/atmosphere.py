@@ -32,10 +32,13 @@ def geometric_from_geopotential(hgp_m: ArrayLike) -> Array:
     return out
 
 
-def pressure_from_altitude(h_m: ArrayLike) -> Array:
-    """Static pressure (Pa) at geometric altitude ``h_m`` (m AMSL) in the ISA troposphere."""
+def pressure_from_altitude(h_m: ArrayLike, sea_level_pressure_pa: float = P0_PA) -> Array:
+    """Static pressure (Pa) at geometric altitude ``h_m`` (m AMSL) in the ISA troposphere, on a day
+    whose mean-sea-level pressure is ``sea_level_pressure_pa`` (QNH; ISA temperatures). Off the
+    standard 101325 Pa, the pressure altitude a barometer reads is off the AMSL height: about 8 m a
+    hPa near the ground."""
     hgp = geopotential_from_geometric(h_m)
-    return P0_PA * (1.0 - hgp / H_SCALE_M) ** (1.0 / EXPONENT)
+    return sea_level_pressure_pa * (1.0 - hgp / H_SCALE_M) ** (1.0 / EXPONENT)
 
 
 def altitude_from_pressure(p_pa: ArrayLike) -> Array:

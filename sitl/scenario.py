@@ -61,6 +61,7 @@ class Site:
     altitude_m: float
     mag_field_ned_gauss: Array
     name: str = ""
+    sea_level_pressure_pa: float = 101325.0  # the day's QNH (standard: pressure altitude = AMSL)
 
     @property
     def field_strength_gauss(self) -> float:
@@ -298,7 +299,7 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
         name + ".site",
         s,
         {"name", "latitude_deg", "longitude_deg", "altitude_m", "mag_field_ned_gauss", "field_scale",
-         "dip_offset_deg"},
+         "dip_offset_deg", "sea_level_pressure_pa"},
     )  # fmt: skip
     site = Site(
         float(s["latitude_deg"]),
@@ -306,6 +307,7 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
         float(s["altitude_m"]),
         np.array(s["mag_field_ned_gauss"], dtype=float),
         str(s.get("name", "")),
+        float(s.get("sea_level_pressure_pa", 101325.0)),
     )
     segments = _parse_segments(data["segments"], name + ".segments")
     if not segments or segments[0].kind != "hold" or segments[0].duration_s < 10.0:

@@ -82,6 +82,7 @@ class SiteInfo(_ReadOnly):
     # The field the vehicle really is in (differs from the WMM value above when a scenario sets
     # site.field_scale / site.dip_offset_deg).
     mag_field_true_ned_gauss: Array | None = None
+    sea_level_pressure_pa: float = 101325.0  # the day's QNH: the baro reads pressure altitude off it
 
 
 @dataclass(frozen=True)
@@ -361,6 +362,7 @@ def simulate(
             np.interp(t_read - baro_cfg.delay_s, tr.t, tr.alt_m),
             temp_profile(t_read),
             s_baro,
+            site.sea_level_pressure_pa,
         )
         j = np.searchsorted(t_read, t_baro + 1e-9, side="right") - 1
         baro_fresh = np.concatenate([[True], j[1:] != j[:-1]])
@@ -369,14 +371,16 @@ def simulate(
         baro_p, baro_temp, baro_p_true = (
             read.pressure_pa[j],
             read.temperature_c[j],
-            pressure_from_altitude(alt_baro),
+            pressure_from_altitude(alt_baro, site.sea_level_pressure_pa),
         )
     else:
         alt_baro = np.interp(t_baro, tr.t, tr.alt_m)
         alt_sensed = np.interp(t_baro - baro_cfg.delay_s, tr.t, tr.alt_m) if baro_cfg.delay_s else alt_baro
-        baro_out = simulate_baro(baro_cfg, baro_rate_hz, alt_sensed, temp_profile(t_baro), s_baro)
+        baro_out = simulate_baro(
+            baro_cfg, baro_rate_hz, alt_sensed, temp_profile(t_baro), s_baro, site.sea_level_pressure_pa
+        )
         baro_p, baro_temp = baro_out.pressure_pa, baro_out.temperature_c
-        baro_p_true = pressure_from_altitude(alt_baro)  # truth: the height at the timestamp
+        baro_p_true = pressure_from_altitude(alt_baro, site.sea_level_pressure_pa)  # truth: at the stamp
 
     wind_grid = tr.wind_ned if tr.wind_ned is not None else np.zeros_like(tr.vel_ned)
     tas_grid = np.linalg.norm(tr.vel_ned - wind_grid, axis=1)
@@ -458,6 +462,7 @@ def simulate(
             site.field_strength_gauss,
             site.name,
             field_true,
+            site.sea_level_pressure_pa,
         ),
         imu=ImuData(t_imu, imu_out.gyro_rad_s, imu_out.accel_m_s2, imu_out.temperature_c),
         mag=MagData(t_mag, mag_meas, m_body),

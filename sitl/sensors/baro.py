@@ -58,11 +58,16 @@ class BaroOutput:
 
 
 def simulate_baro(
-    cfg: BaroConfig, rate_hz: float, alt_m: Array, board_temp_c: Array, seq: np.random.SeedSequence
+    cfg: BaroConfig,
+    rate_hz: float,
+    alt_m: Array,
+    board_temp_c: Array,
+    seq: np.random.SeedSequence,
+    sea_level_pressure_pa: float = 101325.0,
 ) -> BaroOutput:
     n = len(alt_m)
     r_d, r_n, r_t = spawn_rngs(seq, 3)
-    p_true = pressure_from_altitude(alt_m)
+    p_true = pressure_from_altitude(alt_m, sea_level_pressure_pa)
     drift = gauss_markov(r_d, n, 1.0 / rate_hz, cfg.drift_gm_sigma_pa, cfg.drift_gm_tau_s, dims=1)[:, 0]
     p = round_to(p_true + drift + r_n.standard_normal(n) * cfg.noise_pa, cfg.resolution_pa)
     temp = board_temp_c + cfg.temperature_offset_c + r_t.standard_normal(n) * cfg.temperature_noise_c
