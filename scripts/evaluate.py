@@ -68,8 +68,9 @@ def ardupilot(args: argparse.Namespace) -> int:
     print(
         "total: angle of q_est^-1 q_truth; tilt: angle between body down axes; roll/pitch/yaw: Euler "
         "differences; yaw60: yaw after 60 s armed; 2σ: share |e| < 2 sigma; NEES: mean e'P^-1 e "
-        "(diag sigma, consistent = 3); hdgV: share HEADING_VALID; alt/ISA: altitude RMSE, mean error "
-        "over the 5 s before arming removed"
+        "(diag sigma, consistent = 3); hdgV: share HEADING_VALID; alt/ISA: baro-inertial / plain ISA "
+        "altitude RMSE, mean error over the 5 s before arming removed; AMSL: altitude_amsl (datumed on "
+        "the GNSS altitude) RMSE, nothing removed"
     )
     print("\ntargets (issue 11):")
     print("\n".join(ardupilot_target_lines(rows)))  # type: ignore[arg-type]
@@ -118,6 +119,9 @@ def main() -> int:
         checks.append(
             (f"heading max {scenario}", "deg", by.get((scenario, "aided")), "heading_max_deg", bound)
         )
+    for scenario, bound in TARGETS["amsl_rmse_m"].items():
+        row = by.get((scenario, "aided"))
+        checks.append((f"AMSL altitude RMSE {scenario}", "m", row, "amsl_rmse_m", bound))
     aided = [m for m in rows if m.label == "aided"]
     worst_alt = max(aided, key=lambda m: m.altitude_rmse_m)
     checks.append(

@@ -73,7 +73,7 @@ class Solution:
         self.sigma_deg = np.degrees(np.asarray(result.sigma_rpy_rad, dtype=float))
         self.sigma_deg[aligning] = np.nan
         self.alt_truth = np.asarray(run.truth.alt_m, dtype=float)
-        self.alt = np.asarray(result.altitude_amsl_m, dtype=float).copy()
+        self.alt = np.asarray(result.pressure_altitude_m, dtype=float).copy()  # baro-inertial, as scored
         self.alt[aligning] = np.nan
         self.alt_err = self.alt - self.alt_truth
 

@@ -18,8 +18,8 @@ import copy
 import math
 from dataclasses import replace
 
+from mav_ahrs.core import amsl_datum, covariance, estimator_state
 from mav_ahrs.core import baro as baro_model
-from mav_ahrs.core import covariance, estimator_state
 from mav_ahrs.core import earth as earth_model
 from mav_ahrs.core import kernels as kernel_backends
 from mav_ahrs.core.aid_sources import gnss
@@ -396,8 +396,9 @@ class Estimator:
         inputs = self._close_interval()
         ctx = FilterStepContext(s, self.params, self._kernels, inputs)
         assert s.gnss is not None and s.drag is not None and s.gravity is not None and s.airspeed is not None
-        assert s.mag is not None and s.baro is not None and s.horizontal is not None
+        assert s.mag is not None and s.baro is not None and s.horizontal is not None and s.amsl is not None
         fix, s.pending_gnss = s.pending_gnss, None
+        amsl_datum.step(s.amsl, ctx, fix, s.gnss, s.baro.started)
         s.gnss.step(ctx, fix)
         s.drag.step(ctx)
         air, s.pending_airspeed = s.pending_airspeed, None
@@ -473,7 +474,8 @@ class Estimator:
             x.quat_wxyz,  # quaternion_wxyz
             quat_to_euler(x.quat_wxyz),  # euler_rad
             s.last_rate_rad_s,  # angular_rate_rad_s
-            x.height_m,  # altitude_amsl_m
+            s.amsl.amsl_m(x.height_m) if s.amsl is not None else x.height_m,  # altitude_amsl_m
+            x.height_m,  # pressure_altitude_m
             x.height_m - s.power_on_height_m,  # altitude_relative_m
             -x.velocity_ned_m_s[2],  # climb_rate_m_s
             x.velocity_ned_m_s,  # velocity_ned_m_s

@@ -18,6 +18,7 @@ from mav_ahrs.core.aid_sources import (
 )
 from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.alignment import Aligner, AlignmentResult
+from mav_ahrs.core.amsl_datum import AmslDatum
 from mav_ahrs.core.health import HealthFlags
 from mav_ahrs.core.kalman import AidStatus
 from mav_ahrs.core.rotation import Quat, Vec3
@@ -45,6 +46,9 @@ COUNTER_NAMES = (
     "gnss_accepted",
     "gnss_rejected_time",
     "gnss_overwritten",
+    "amsl_datum_start",
+    "amsl_datum_fused",
+    "amsl_datum_rejected",
     "airspeed_accepted",
     "airspeed_ignored",
     "airspeed_rejected",
@@ -70,7 +74,8 @@ class EstimatorOutput:
     quaternion_wxyz: Quat
     euler_rad: Vec3  # roll, pitch, yaw (true north if declination known, else magnetic)
     angular_rate_rad_s: Vec3  # bias-corrected body rate of the last IMU sample
-    altitude_amsl_m: float
+    altitude_amsl_m: float  # MSL: the baro-inertial height less the GNSS-learned datum (amsl_datum)
+    pressure_altitude_m: float  # the baro-inertial height itself: ISA pressure altitude, never re-datumed
     altitude_relative_m: float  # relative to the power-on height
     climb_rate_m_s: float  # positive up
     velocity_ned_m_s: Vec3
@@ -98,7 +103,7 @@ class EstimatorOutput:
         return bool(self.flags & HealthFlags.ALTITUDE_VALID)
 
 
-# The frozen dataclass's __init__ sets each of its 19 fields through object.__setattr__ (9 us an
+# The frozen dataclass's __init__ sets each of its 20 fields through object.__setattr__ (9 us an
 # output); the slots' own descriptors do the same in 2 us. Same object, same immutability after.
 _OUTPUT_SLOT_SETTERS = tuple(getattr(EstimatorOutput, f.name).__set__ for f in fields(EstimatorOutput))
 
@@ -165,6 +170,7 @@ class EstimatorState:
     mag: mag_heading.MagHeadingControl | None = None
     baro: baro_height.BaroHeightControl | None = None
     gnss: gnss.GnssControl | None = None
+    amsl: AmslDatum | None = None  # the pressure altitude's offset from GNSS MSL altitude
     vehicle: Vehicle | None = None  # shared by the drag and airspeed controls
     drag: drag.DragControl | None = None
     airspeed: airspeed.AirspeedControl | None = None

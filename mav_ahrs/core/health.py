@@ -45,6 +45,9 @@ class HealthFlags(enum.IntFlag):
     """The covariance lost symmetry or positive definiteness and was rebuilt."""
     GNSS_AIDING = enum.auto()
     """GNSS velocity/position is in use (a fix was fused within gnss_timeout_s)."""
+    AMSL_FROM_GNSS = enum.auto()
+    """altitude_amsl is datumed on GNSS MSL altitude (mav_ahrs.core.amsl_datum); without it, it is
+    the ISA pressure altitude, which the day's weather puts metres to tens of metres off."""
 
 
 def flag_names(flags: HealthFlags | int) -> list[str]:

@@ -18,6 +18,7 @@ from mav_ahrs.core.aid_sources import (
 )
 from mav_ahrs.core.aid_sources.vehicle import Vehicle
 from mav_ahrs.core.alignment import AlignmentResult
+from mav_ahrs.core.amsl_datum import AmslDatum
 from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.kernels import Kernels
 from mav_ahrs.core.params import Coefficients, EstimatorParams
@@ -46,6 +47,7 @@ def fresh_state(
     s.mag = mag_heading.MagHeadingControl(p)
     s.baro = baro_height.BaroHeightControl(p)
     s.gnss = gnss.GnssControl(p)
+    s.amsl = AmslDatum(p)
     s.drag = drag.DragControl(p, s.vehicle)
     s.airspeed = airspeed.AirspeedControl(p, s.vehicle)
     s.horizontal = horizontal_constraint.HorizontalConstraintControl()

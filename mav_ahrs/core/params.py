@@ -277,6 +277,17 @@ class EstimatorParams:
     """A fix whose reported speed accuracy exceeds this is not used."""
     gnss_timeout_s: float = 2.0
     """GNSS counts as in use while a fix was fused within this; past it the no-GNSS aids take over."""
+    enable_gnss_amsl: bool = True
+    """Reference the AMSL altitude output to the GNSS's MSL altitude (mav_ahrs.core.amsl_datum); the
+    baro-inertial height (ALTITUDE.altitude_monotonic) is the baro's either way. False: AMSL is the
+    ISA pressure altitude, tens of metres off on most days."""
+    gnss_altitude_noise_m: float = 2.0
+    """1-sigma floor of a GNSS MSL altitude (the receiver's vAcc wins if larger)."""
+    amsl_datum_drift_m_s_sqrt_hz: float = 0.01
+    """Random walk of the pressure altitude's offset from MSL (weather, baro drift): 0.25 m in 10 min.
+    With 2 m altitude noise at 5 Hz the datum averages the GNSS over about 90 s."""
+    amsl_datum_gate_sigma: float = 5.0
+    """Innovation gate of a fix's altitude against the datum, in sigmas."""
 
     # --- Vehicle model aids (aid_sources.drag) ----------------------------------------------
     vehicle_model: str = "auto"

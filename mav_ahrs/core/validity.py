@@ -32,6 +32,7 @@ class _F:
     NO_BARO = int(HealthFlags.NO_BARO)
     COVARIANCE_RESET = int(HealthFlags.COVARIANCE_RESET)
     GNSS_AIDING = int(HealthFlags.GNSS_AIDING)
+    AMSL_FROM_GNSS = int(HealthFlags.AMSL_FROM_GNSS)
 
 
 _NOT_A_DISTURBANCE = ("pitch too steep for heading", "disabled")
@@ -68,6 +69,8 @@ def flags(
     assert s.baro is not None
     if s.baro.within_timeout(t, s.status["baro_height"].time_last_fused_s):
         f |= _F.ALTITUDE_VALID
+    if s.amsl is not None and s.amsl.offset_m is not None:
+        f |= _F.AMSL_FROM_GNSS
     return _as_flags(f)
 
 

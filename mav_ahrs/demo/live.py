@@ -136,7 +136,8 @@ class OutputLog:
     def __call__(self, o: EstimatorOutput) -> None:
         i = self.truth.index(o.time_s)
         tr = self.truth
-        est = np.array([*(math.degrees(v) for v in o.euler_rad), o.altitude_amsl_m, o.climb_rate_m_s])
+        # The baro-inertial height, as the offline table scores it (AMSL adds the GNSS's vertical error).
+        est = np.array([*(math.degrees(v) for v in o.euler_rad), o.pressure_altitude_m, o.climb_rate_m_s])
         tru = np.array(
             [*(math.degrees(float(v)) for v in tr.euler_rad[i]), tr.alt_m[i], -tr.vel_ned_m_s[i, 2]]
         )
@@ -173,6 +174,7 @@ class OutputLog:
                 o.mag_bias_gauss,
                 int(o.flags),
                 i,
+                o.pressure_altitude_m,
             )
         )
 
@@ -191,6 +193,7 @@ class OutputLog:
             quat_wxyz=arr(1),
             euler_rad=arr(2),
             altitude_amsl_m=arr(3),
+            pressure_altitude_m=arr(13),
             altitude_relative_m=arr(4),
             climb_rate_m_s=arr(5),
             sigma_rpy_rad=arr(6),
@@ -363,7 +366,7 @@ class LiveView:
         sol.add_column("", style="dim", no_wrap=True, min_width=3)
         for name in ("estimate", "truth", "error", "±2σ", "rmse", "max|err|"):
             sol.add_column(name, justify="right", no_wrap=True)
-        labels = ("roll", "pitch", "yaw", "altitude AMSL", "climb rate")
+        labels = ("roll", "pitch", "yaw", "altitude baro", "climb rate")
         units = ("deg", "deg", "deg", "m", "m/s")
         fmt = ("{:+.2f}", "{:+.2f}", "{:.2f}", "{:.2f}", "{:+.2f}")
         rmse = self.log.stats.rmse

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import aiomqtt
 
-from mav_ahrs.core.health import flag_names
+from mav_ahrs.core.health import HealthFlags, flag_names
 from mav_ahrs.io.mqtt_url import MqttUrl, parse_mqtt_url
 
 if TYPE_CHECKING:
@@ -149,10 +149,13 @@ def attitude_payload(out: EstimatorOutput) -> dict[str, Any]:
 
 
 def altitude_payload(out: EstimatorOutput) -> dict[str, Any]:
-    """``altitude``: AMSL and relative-to-power-on height (m), climb rate (m/s, positive up), 1-sigma (m)."""
+    """``altitude``: AMSL (GNSS-datumed where ``amsl_from_gnss``), ISA pressure altitude and
+    relative-to-power-on height (m), climb rate (m/s, positive up), 1-sigma (m)."""
     return {
         "t_s": _num(out.time_s, 6),
         "amsl_m": _num(out.altitude_amsl_m, 3),
+        "amsl_from_gnss": bool(out.flags & HealthFlags.AMSL_FROM_GNSS),
+        "pressure_altitude_m": _num(out.pressure_altitude_m, 3),
         "relative_m": _num(out.altitude_relative_m, 3),
         "climb_m_s": _num(out.climb_rate_m_s, 3),
         "sigma_m": _num(out.sigma_altitude_m, 3),

@@ -24,7 +24,8 @@ class BatchResult:
     t_s: FloatArray
     quat_wxyz: FloatArray  # (N, 4)
     euler_rad: FloatArray  # (N, 3)
-    altitude_amsl_m: FloatArray
+    altitude_amsl_m: FloatArray  # MSL (GNSS-datumed where a fix came)
+    pressure_altitude_m: FloatArray  # the baro-inertial height
     altitude_relative_m: FloatArray
     climb_rate_m_s: FloatArray
     sigma_rpy_rad: FloatArray  # (N, 3)
@@ -123,6 +124,7 @@ class _Rows:
         self.quat = np.zeros((n, 4))
         self.alt = np.zeros(n)
         self.alt_rel = np.zeros(n)
+        self.alt_pressure = np.zeros(n)
         self.climb = np.zeros(n)
         self.sig = np.zeros((n, 3))
         self.sig_alt = np.zeros(n)
@@ -137,6 +139,7 @@ class _Rows:
         self.quat[i] = out.quaternion_wxyz
         self.alt[i] = out.altitude_amsl_m
         self.alt_rel[i] = out.altitude_relative_m
+        self.alt_pressure[i] = out.pressure_altitude_m
         self.climb[i] = out.climb_rate_m_s
         self.sig[i] = (out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad)
         self.sig_alt[i] = out.sigma_altitude_m
@@ -151,6 +154,7 @@ class _Rows:
             quat_wxyz=self.quat,
             euler_rad=quat_to_euler_array(self.quat),
             altitude_amsl_m=self.alt,
+            pressure_altitude_m=self.alt_pressure,
             altitude_relative_m=self.alt_rel,
             climb_rate_m_s=self.climb,
             sigma_rpy_rad=self.sig,

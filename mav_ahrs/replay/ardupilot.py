@@ -69,7 +69,7 @@ def evaluate_ardupilot(
     import time
 
     from mav_ahrs.replay.engine import ReplayOptions, replay_log
-    from mav_ahrs.replay.truth import TruthCollector, score_altitude, score_attitude, score_ekf
+    from mav_ahrs.replay.truth import TruthCollector, score_altitude, score_amsl, score_attitude, score_ekf
 
     path = ardupilot_log(name, cache)
     col = TruthCollector()
@@ -81,7 +81,10 @@ def evaluate_ardupilot(
     sol = result.solution
     ours = score_attitude(truth, sol.t_s, sol.quat_wxyz, sol.sigma_rpy_rad, name, "mav-ahrs", label)
     ours.wall_s = wall
-    ours.altitude_rmse_m, ours.isa_altitude_rmse_m = score_altitude(truth, sol.t_s, sol.altitude_amsl_m)
+    # The baro-inertial channel (as the ISA conversion: pre-arm offset removed), then the MSL output.
+    ours.altitude_rmse_m, ours.isa_altitude_rmse_m = score_altitude(truth, sol.t_s, sol.pressure_altitude_m)
+    datumed = (sol.flags & int(HealthFlags.AMSL_FROM_GNSS)) != 0
+    ours.amsl_rmse_m = score_amsl(truth, sol.t_s, sol.altitude_amsl_m, datumed)
     if sol.t_s.size and truth.armed_s is not None:
         lo, hi = truth.armed_s
         a = (sol.t_s >= lo) & (sol.t_s <= hi)
@@ -102,11 +105,12 @@ def _f(v: float, w: int = 6, d: int = 2) -> str:
 def format_ardupilot_table(rows: list[Any]) -> str:
     head = (
         f"{'log':<8}{'estimator':<17}{'label':<10}{'N':>6}{'total':>7}{'tilt':>6}{'roll':>6}{'pitch':>6}"
-        f"{'yaw':>7}{'yaw60':>7} {'2σ r / p / y':>16}{'NEES':>7}{'hdgV':>5}{'alt':>6}{'ISA':>6}{'wall':>6}"
+        f"{'yaw':>7}{'yaw60':>7} {'2σ r / p / y':>16}{'NEES':>7}{'hdgV':>5}{'alt':>6}{'ISA':>6}{'AMSL':>6}"
+        f"{'wall':>6}"
     )
     units = (
         f"{'':<41}{'deg':>7}{'deg':>6}{'deg':>6}{'deg':>6}{'deg':>7}{'deg':>7} {'frac':>16}{'(3)':>7}"
-        f"{'':>5}{'m':>6}{'m':>6}{'s':>6}"
+        f"{'':>5}{'m':>6}{'m':>6}{'m':>6}{'s':>6}"
     )
     lines = [head, units, "-" * len(head)]
     for r in rows:
@@ -116,7 +120,7 @@ def format_ardupilot_table(rows: list[Any]) -> str:
             f"{r.log:<8}{r.estimator[:16]:<17}{r.label[:9]:<10}{r.n:6d}{_f(r.total_rmse_deg, 7)}"
             f"{_f(r.tilt_rmse_deg)}{_f(r.roll_rmse_deg)}{_f(r.pitch_rmse_deg)}{_f(r.yaw_rmse_deg, 7)}"
             f"{_f(r.yaw_rmse_after60_deg, 7)} {w2:>16}{_f(r.nees, 7, 1)}{hv}{_f(r.altitude_rmse_m)}"
-            f"{_f(r.isa_altitude_rmse_m)}{_f(r.wall_s, 6, 0)}"
+            f"{_f(r.isa_altitude_rmse_m)}{_f(r.amsl_rmse_m)}{_f(r.wall_s, 6, 0)}"
         )
     return "\n".join(lines)
 

@@ -7,9 +7,10 @@ error is ours minus the reference, wrapped to +-180 deg for angles.
 
 Altitude references are compared with their offset removed (the median difference over the first
 10 s of valid overlap, stated in the row): relative ones are relative to their own zero (home, the
-EKF origin, a ground calibration), and our absolute height is the ISA pressure altitude, which
-differs from a GNSS AMSL height by the day's QNH. Only simulator truth (same ISA atmosphere) is
-compared absolutely.
+EKF origin, a ground calibration), and an absolute one is compared with our baro-inertial height,
+the ISA pressure altitude, which differs from a GNSS AMSL height by the day's QNH (our
+altitude_amsl takes its datum from the GNSS altitude: mav_ahrs.core.amsl_datum). Only simulator
+truth (same ISA atmosphere) is compared absolutely.
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ def errors(
             err = wrap_deg(ours[:, k] - refd[:, k])
             out[q] = (ref.t_s[valid], err[valid])
     else:
-        src = sol.altitude_amsl_m if ref.absolute else sol.altitude_relative_m
+        src = sol.pressure_altitude_m if ref.absolute else sol.altitude_relative_m
         ours, ok = interpolate(sol, ref.t_s, src, max_gap)
         valid = _valid_at(sol.t_s, flags, _VALID["altitude"], ref.t_s, ok)
         err = ours - ref.values
@@ -299,7 +300,7 @@ def sitl_metrics(result: ReplayResult, truth_csv: str | Path) -> Any:
     run = SimpleNamespace(truth=truth, scenario=Path(truth_csv).name.split(".")[0], seed=0)
     batch = SimpleNamespace(
         t_s=sol.t_s, flags=sol.flags, euler_rad=sol.euler_rad, altitude_amsl_m=sol.altitude_amsl_m,
-        climb_rate_m_s=sol.climb_rate_m_s, sigma_rpy_rad=sol.sigma_rpy_rad,
-        gyro_bias_rad_s=sol.gyro_bias_rad_s,
+        pressure_altitude_m=sol.pressure_altitude_m, climb_rate_m_s=sol.climb_rate_m_s,
+        sigma_rpy_rad=sol.sigma_rpy_rad, gyro_bias_rad_s=sol.gyro_bias_rad_s,
     )  # fmt: skip
     return score(run, batch, label="replay")  # type: ignore[arg-type]  # duck-typed BatchResult

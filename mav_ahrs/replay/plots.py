@@ -333,7 +333,7 @@ def _shift_to_ours(result: ReplayResult, s: Any) -> float:
         return -float(s.values[0]) if s.values.size else 0.0
     ok = (s.t_s >= sol.t_s[0]) & (s.t_s <= sol.t_s[-1])
     if s.truth:
-        return -float((sol.altitude_amsl_m - sol.altitude_relative_m)[-1])
+        return -float((sol.pressure_altitude_m - sol.altitude_relative_m)[-1])
     if not ok.any():
         return 0.0
     t = s.t_s[ok]

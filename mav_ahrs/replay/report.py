@@ -47,7 +47,8 @@ __all__ = [  # the plots' names too: the report is the replay outputs' one impor
 ]
 
 ESTIMATE_COLUMNS = (
-    "t_s", "qw", "qx", "qy", "qz", "roll_deg", "pitch_deg", "yaw_deg", "alt_amsl_m", "alt_rel_m", "climb_m_s",
+    "t_s", "qw", "qx", "qy", "qz", "roll_deg", "pitch_deg", "yaw_deg", "alt_amsl_m", "alt_pressure_m",
+    "alt_rel_m", "climb_m_s",
     "sigma_roll_deg", "sigma_pitch_deg", "sigma_yaw_deg", "sigma_alt_m", "gyro_bias_x_deg_s",
     "gyro_bias_y_deg_s", "gyro_bias_z_deg_s", "flags", "flag_names", "test_ratio_gravity",
     "test_ratio_mag_heading", "test_ratio_baro_height",
@@ -107,7 +108,8 @@ def write_estimate_csv(result: ReplayResult, path: Path) -> int:
             b = deg(sol.gyro_bias_rad_s[i])
             w.writerow(
                 [f"{sol.t_s[i]:.6f}", *(f"{v:.7f}" for v in sol.quat_wxyz[i]), *(f"{v:.4f}" for v in e),
-                 f"{sol.altitude_amsl_m[i]:.3f}", f"{sol.altitude_relative_m[i]:.3f}",
+                 f"{sol.altitude_amsl_m[i]:.3f}", f"{sol.pressure_altitude_m[i]:.3f}",
+                 f"{sol.altitude_relative_m[i]:.3f}",
                  f"{sol.climb_rate_m_s[i]:.3f}", *(f"{v:.4f}" for v in s), f"{sol.sigma_altitude_m[i]:.3f}",
                  *(f"{v:.5f}" for v in b), f, names[f],
                  *("" if math.isnan(v) else f"{v:.4f}" for v in sol.test_ratio[i]),

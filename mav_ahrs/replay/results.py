@@ -113,7 +113,7 @@ class Solution:
     t_s: FloatArray
     quat_wxyz: FloatArray  # (N, 4)
     euler_rad: FloatArray  # (N, 3)
-    altitude_amsl_m: FloatArray
+    altitude_amsl_m: FloatArray  # MSL (GNSS-datumed where a fix came)
     altitude_relative_m: FloatArray
     climb_rate_m_s: FloatArray
     sigma_rpy_rad: FloatArray  # (N, 3)
@@ -122,13 +122,14 @@ class Solution:
     flags: FloatArray  # (N,) int64
     test_ratio: FloatArray  # (N, 3) gravity, mag_heading, baro_height (NaN: not active)
     fused: FloatArray  # (N, 3) bool: that aid fused at its latest observation
+    pressure_altitude_m: FloatArray  # the baro-inertial height (ISA pressure altitude)
 
     @staticmethod
     def empty() -> Solution:
         z = np.zeros(0)
         z3 = np.zeros((0, 3))
         return Solution(
-            z, np.zeros((0, 4)), z3, z, z, z, z3, z, z3, np.zeros(0, np.int64), z3, np.zeros((0, 3), bool)
+            z, np.zeros((0, 4)), z3, z, z, z, z3, z, z3, np.zeros(0, np.int64), z3, np.zeros((0, 3), bool), z
         )
 
 

@@ -41,8 +41,9 @@ def load_truth(path: Path) -> tuple[Series, Series, tuple[float, float, float]]:
 
 
 # ---------------------------------------------------------------------------- recorder
-# t, q(4), euler(3), alt amsl, alt rel, climb, sigma rpy(3), sigma alt, bias(3), flags, ratio(3), fused(3)
-_WIDTH = 25
+# t, q(4), euler(3), alt amsl, alt rel, climb, sigma rpy(3), sigma alt, bias(3), flags, ratio(3), fused(3),
+# pressure altitude
+_WIDTH = 26
 
 
 # The kept solution is bounded: past this many rows every other row is dropped and the recording
@@ -82,6 +83,7 @@ class SolutionRecorder:
                 out.altitude_relative_m,
                 out.climb_rate_m_s, out.sigma_roll_rad, out.sigma_pitch_rad, out.sigma_yaw_rad,
                 out.sigma_altitude_m, *out.gyro_bias_rad_s, float(int(out.flags)), *ratios, *fused,
+                out.pressure_altitude_m,
             )
         )  # fmt: skip
         if len(self.rows) > self.max_rows * _WIDTH:
@@ -115,7 +117,7 @@ class SolutionRecorder:
             t_s=a[:, 0], quat_wxyz=a[:, 1:5], euler_rad=a[:, 5:8], altitude_amsl_m=a[:, 8],
             altitude_relative_m=a[:, 9], climb_rate_m_s=a[:, 10], sigma_rpy_rad=a[:, 11:14],
             sigma_altitude_m=a[:, 14], gyro_bias_rad_s=a[:, 15:18], flags=a[:, 18].astype(np.int64),
-            test_ratio=a[:, 19:22], fused=a[:, 22:25] > 0.5,
+            test_ratio=a[:, 19:22], fused=a[:, 22:25] > 0.5, pressure_altitude_m=a[:, 25],
         )  # fmt: skip
 
 

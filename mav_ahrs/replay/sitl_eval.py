@@ -29,6 +29,9 @@ TARGETS = {
     "altitude_rmse_m": 0.5,
     "time_to_valid_s": 5.0,
     "consistency_2sigma": 0.90,
+    # The MSL output on a day whose QNH puts the pressure altitude 64 m off (as log171's was): as
+    # good as the GNSS's vertical (our SITL's: 1 m Gauss-Markov over 60 s, plus 1.4 m vAcc noise).
+    "amsl_rmse_m": {"copter_qnh": 2.0},
 }
 
 
@@ -47,6 +50,7 @@ SCENARIO_PARAMS: dict[str, dict[str, Any]] = {
     "copter_gnss_outage": _DRAG_035,
     "declination_off": _DRAG_035,
     "motor_bias": _DRAG_035,
+    "copter_qnh": _DRAG_035,
     "copter_wobble": _DRAG_035,
     "copter_shear": _DRAG_035,
     "compass_off": _DRAG_030,
@@ -73,6 +77,7 @@ class Metrics:
     duration_s: float
     cpu_s: float = 0.0
     isa_altitude_rmse_m: float = math.nan
+    amsl_rmse_m: float = math.nan  # altitude_amsl (the GNSS-datumed output) against the truth
     """The plain ISA conversion of the same pressures against truth, over the same span: what the
     simulated barometer's own drift and noise leave, the floor a baro-referenced height can reach."""
 
@@ -186,7 +191,11 @@ def score(run: Any, result: BatchResult, label: str = "aided", cpu_s: float = 0.
     err = _wrap_deg(est - tru)
     rp = err[:, :2]
     yaw = err[:, 2]
-    alt_err = result.altitude_amsl_m[sl] - np.asarray(truth.alt_m)[sl]
+    # The baro-inertial channel against the true pressure altitude (the AMSL height on a standard
+    # day), and the MSL output, whose datum the GNSS altitude sets where a fix came.
+    alt_err = result.pressure_altitude_m[sl] - true_pressure_altitude(run)[sl]
+    datumed = (flags[sl] & int(HealthFlags.AMSL_FROM_GNSS)) != 0  # before a fix, AMSL is the baro's
+    amsl_err = (result.altitude_amsl_m[sl] - np.asarray(truth.alt_m)[sl])[datumed]
     isa_err = isa_altitude_error(run, float(t[start]) if start < len(t) else math.inf)
     climb_err = result.climb_rate_m_s[sl] + np.asarray(truth.vel_ned_m_s)[sl, 2]
     sig = np.degrees(result.sigma_rpy_rad[sl])
@@ -212,11 +221,28 @@ def score(run: Any, result: BatchResult, label: str = "aided", cpu_s: float = 0.
         duration_s=float(t[-1] - t[0]),
         cpu_s=cpu_s,
         isa_altitude_rmse_m=rms(isa_err),
+        amsl_rmse_m=rms(amsl_err),
     )
 
 
+def true_pressure_altitude(run: Any) -> FloatArray:
+    """The ISA pressure altitude of the true static pressure at each truth sample: the AMSL height
+    itself on a day of standard sea-level pressure, and off it by ~8 m a hPa on another."""
+    from mav_ahrs.core.baro import SEA_LEVEL_PRESSURE_PA, altitude_from_pressure, pressure_from_altitude
+
+    alt: FloatArray = np.asarray(run.truth.alt_m, dtype=float)
+    qnh_pa = float(getattr(getattr(run, "site", None), "sea_level_pressure_pa", SEA_LEVEL_PRESSURE_PA))
+    if qnh_pa == SEA_LEVEL_PRESSURE_PA:
+        return alt
+    scale = qnh_pa / SEA_LEVEL_PRESSURE_PA  # the same pressure ratio at every height (ISA temperatures)
+    out: FloatArray = np.array(
+        [altitude_from_pressure(pressure_from_altitude(float(h)) * scale) for h in alt]
+    )
+    return out
+
+
 def isa_altitude_error(run: Any, from_s: float) -> FloatArray:
-    """The plain ISA altitude of each baro sample from ``from_s`` on, minus the true altitude then.
+    """The plain ISA altitude of each baro sample from ``from_s`` on, less the true pressure altitude.
     Empty for a run without its baro stream or truth times (a replayed truth CSV, the live demo)."""
     from mav_ahrs.core.baro import altitude_from_pressure
 
@@ -225,7 +251,7 @@ def isa_altitude_error(run: Any, from_s: float) -> FloatArray:
     baro_t = np.asarray(run.baro.t_s, dtype=float)
     keep = baro_t >= from_s
     isa = np.array([altitude_from_pressure(float(p)) for p in np.asarray(run.baro.pressure_pa)[keep]])
-    true_alt = np.interp(baro_t[keep], np.asarray(run.truth.t_s, dtype=float), np.asarray(run.truth.alt_m))
+    true_alt = np.interp(baro_t[keep], np.asarray(run.truth.t_s, dtype=float), true_pressure_altitude(run))
     out: FloatArray = isa - true_alt
     return out
 
@@ -251,10 +277,10 @@ def format_table(rows: list[Metrics]) -> str:
     w = max([len("scenario")] + [len(m.scenario) for m in rows]) + 1  # the longest name, then a space
     head = (
         f"{'scenario':<{w}}{'run':<10}{'rp rmse':>8}{'rp max':>8}{'hdg rmse':>9}{'hdg max':>8}"
-        f"{'alt rmse':>9}{'ISA alt':>8}{'climb':>7}{'valid':>7}{'bg err':>8}{'2σ':>6}"
+        f"{'alt rmse':>9}{'ISA alt':>8}{'AMSL':>7}{'climb':>7}{'valid':>7}{'bg err':>8}{'2σ':>6}"
     )
     units = (
-        f"{'':<{w + 10}}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m':>8}{'m/s':>7}{'s':>7}"
+        f"{'':<{w + 10}}{'deg':>8}{'deg':>8}{'deg':>9}{'deg':>8}{'m':>9}{'m':>8}{'m':>7}{'m/s':>7}{'s':>7}"
         f"{'deg/s':>8}{'frac':>6}"
     )
     lines = [head, units, "-" * len(head)]
@@ -262,7 +288,8 @@ def format_table(rows: list[Metrics]) -> str:
         lines.append(
             f"{m.scenario:<{w}}{m.label:<10}{m.roll_pitch_rmse_deg:8.2f}{m.roll_pitch_max_deg:8.2f}"
             f"{m.heading_rmse_deg:9.2f}{m.heading_max_deg:8.2f}{m.altitude_rmse_m:9.2f}"
-            f"{_or_dash(m.isa_altitude_rmse_m, 8)}{m.climb_rate_rmse_m_s:7.2f}{m.time_to_valid_s:7.2f}"
+            f"{_or_dash(m.isa_altitude_rmse_m, 8)}{_or_dash(m.amsl_rmse_m, 7)}{m.climb_rate_rmse_m_s:7.2f}"
+            f"{m.time_to_valid_s:7.2f}"
             f"{m.final_gyro_bias_error_deg_s:8.3f}"
             f"{m.consistency_2sigma:6.2f}"
         )

@@ -222,6 +222,7 @@ class TruthScore:
     heading_valid_frac: float = math.nan
     altitude_rmse_m: float = math.nan
     isa_altitude_rmse_m: float = math.nan
+    amsl_rmse_m: float = math.nan  # altitude_amsl against SIM_STATE alt, no offset removed
     armed_s: tuple[float, float] | None = None
     wall_s: float = math.nan
     notes: list[str] = field(default_factory=list)
@@ -296,6 +297,18 @@ def score_altitude(truth: TruthLog, t_s: FloatArray, alt_amsl_m: FloatArray) -> 
     bt, order = np.unique(truth.baro_t_s, return_index=True)  # one value per boot time
     isa = np.array([altitude_from_pressure(p) for p in truth.baro_pressure_pa[order]])
     return ours, _offset_removed_rmse(truth, bt, isa)
+
+
+def score_amsl(truth: TruthLog, t_s: FloatArray, amsl_m: FloatArray, datumed: FloatArray) -> float:
+    """altitude_amsl's RMSE against SIM_STATE alt over the armed segment, where the GNSS had set its
+    datum (HealthFlags.AMSL_FROM_GNSS): no offset removed, since taking it out is the datum's job."""
+    ok = np.isfinite(amsl_m) & datumed
+    if truth.armed_s is None or ok.sum() < 2:
+        return math.nan
+    sel = armed_mask(truth) & (truth.t_s >= t_s[ok][0]) & (truth.t_s <= t_s[ok][-1])
+    if not sel.any():
+        return math.nan
+    return _rms(np.interp(truth.t_s[sel], t_s[ok], amsl_m[ok]) - truth.alt_m[sel])
 
 
 def score_ekf(truth: TruthLog, log: str = "") -> TruthScore:

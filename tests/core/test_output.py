@@ -44,7 +44,8 @@ def test_every_output_field_is_what_its_name_says() -> None:
     assert out.quaternion_wxyz == x.quat_wxyz
     assert out.euler_rad == quat_to_euler(x.quat_wxyz)
     assert out.angular_rate_rad_s == s.last_rate_rad_s
-    assert out.altitude_amsl_m == x.height_m
+    assert out.altitude_amsl_m == x.height_m  # no GNSS in this flight: no datum (test_amsl_datum)
+    assert out.pressure_altitude_m == x.height_m
     assert out.altitude_relative_m == x.height_m - s.power_on_height_m
     assert out.climb_rate_m_s == -x.velocity_ned_m_s[2]
     assert out.velocity_ned_m_s == x.velocity_ned_m_s

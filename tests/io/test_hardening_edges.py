@@ -106,7 +106,7 @@ def _call_all(enc: OutputEncoder, out: Any, ints_: list[Any], fl: list[float]) -
     fl=st.lists(floats, min_size=15, max_size=15),
     quat=st.lists(floats, min_size=4, max_size=4),
     vec=st.lists(floats, min_size=6, max_size=6),
-    alt=st.lists(floats, min_size=3, max_size=3),
+    alt=st.lists(floats, min_size=4, max_size=4),
     ratio=floats,
     flag_bits=st.integers(min_value=0, max_value=2**20),
 )
@@ -124,6 +124,7 @@ def test_every_encoder_survives_extreme_values_and_puts_nothing_non_finite_on_th
         euler_rad=tuple(vec[:3]),
         angular_rate_rad_s=tuple(vec[3:]),
         altitude_amsl_m=alt[0],
+        pressure_altitude_m=alt[3],
         altitude_relative_m=alt[1],
         sigma_altitude_m=alt[2],
         flags=HealthFlags(flag_bits & sum(HealthFlags)),
@@ -138,7 +139,7 @@ def test_every_encoder_survives_extreme_values_and_puts_nothing_non_finite_on_th
     assert refused <= {"ATTITUDE_QUATERNION", "ATTITUDE", "ALTITUDE", "ESTIMATOR_STATUS", "MAG_CAL_REPORT"}
     if all(_finite32(v) for v in (*quat, *vec[3:])):
         assert "ATTITUDE_QUATERNION" not in refused
-    if all(_finite32(v) for v in alt[:2]):
+    if all(_finite32(v) for v in (*alt[:2], alt[3])):
         assert "ALTITUDE" not in refused
     # AND every frame sent decodes back with finite floats and integers in range
     for name, r in results:

@@ -83,10 +83,13 @@ def test_time_boot_ms_wraps_like_a_uint32() -> None:
 
 
 def test_altitude_uses_amsl_relative_and_the_specs_unknown_values_not_nan() -> None:
-    out = dataclasses.replace(ALIGNED, altitude_amsl_m=612.25, altitude_relative_m=28.5)
+    # The GNSS-datumed MSL altitude and the baro-inertial pressure altitude (64 m apart on log171's day)
+    out = dataclasses.replace(
+        ALIGNED, altitude_amsl_m=612.25, pressure_altitude_m=548.5, altitude_relative_m=28.5
+    )
     msg = parse(OutputEncoder(1).altitude(out, 5_000_000))
     assert msg.time_usec == 5_000_000
-    assert msg.altitude_monotonic == 612.25 and msg.altitude_amsl == 612.25
+    assert msg.altitude_monotonic == 548.5 and msg.altitude_amsl == 612.25
     assert msg.altitude_local == 28.5 and msg.altitude_relative == 28.5
     # Spec: terrain below -1000 means unknown; negative bottom clearance means no measurement.
     assert msg.altitude_terrain < -1000.0 and msg.bottom_clearance < 0.0
@@ -190,6 +193,7 @@ def test_estimator_status_while_aligning_sends_nothing_valid_and_no_infinity() -
         ({"angular_rate_rad_s": (0.0, math.inf, 0.0)}, "attitude_quaternion", "pitchspeed"),
         ({"euler_rad": (0.0, 0.0, -math.inf)}, "attitude", "yaw"),
         ({"altitude_amsl_m": math.nan}, "altitude", "altitude_amsl"),
+        ({"pressure_altitude_m": math.inf}, "altitude", "altitude_monotonic"),
         ({"altitude_relative_m": 1e39}, "altitude", "altitude_relative"),  # inf in float32
         ({"sigma_altitude_m": math.nan}, "estimator_status", "pos_vert_accuracy"),
     ],

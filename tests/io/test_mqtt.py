@@ -238,8 +238,13 @@ def test_messages_arrive_with_the_documented_schema(broker: Broker) -> None:
         assert att["valid"] is out.attitude_valid and att["heading_valid"] is out.heading_valid
 
         alt = sub.on("altitude")[0].body
-        assert set(alt) == {"t_s", "amsl_m", "relative_m", "climb_m_s", "sigma_m", "valid"}
+        assert set(alt) == {
+            "t_s", "amsl_m", "amsl_from_gnss", "pressure_altitude_m", "relative_m", "climb_m_s", "sigma_m",
+            "valid",
+        }  # fmt: skip
         assert alt["amsl_m"] == pytest.approx(out.altitude_amsl_m, abs=1e-3)
+        assert alt["pressure_altitude_m"] == pytest.approx(out.pressure_altitude_m, abs=1e-3)
+        assert alt["amsl_from_gnss"] is bool(out.flags & HealthFlags.AMSL_FROM_GNSS)
         assert alt["relative_m"] == pytest.approx(out.altitude_relative_m, abs=1e-3)
         assert alt["climb_m_s"] == pytest.approx(out.climb_rate_m_s, abs=1e-3)
         assert alt["sigma_m"] == pytest.approx(out.sigma_altitude_m, abs=1e-3)

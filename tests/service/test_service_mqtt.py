@@ -206,10 +206,14 @@ def test_mqtt_schema_and_a_broker_outage_never_touches_mavlink(
     altitude = [m.body for m in sub.on("altitude")]
     assert len(altitude) > 20
     for h in altitude:
-        assert set(h) == {"t_s", "amsl_m", "relative_m", "climb_m_s", "sigma_m", "valid"}
+        assert set(h) == {
+            "t_s", "amsl_m", "amsl_from_gnss", "pressure_altitude_m", "relative_m", "climb_m_s", "sigma_m",
+            "valid",
+        }  # fmt: skip
         mav = alt_by_t.get(int(h["t_s"] * 1000.0 + 0.5))
         if mav is not None:
             assert h["amsl_m"] == pytest.approx(mav.altitude_amsl, abs=2e-3)
+            assert h["pressure_altitude_m"] == pytest.approx(mav.altitude_monotonic, abs=2e-3)
             assert h["relative_m"] == pytest.approx(mav.altitude_relative, abs=2e-3)
         if h["t_s"] > 5.0:
             truth = float(np.interp(h["t_s"], run.truth.t_s, run.truth.alt_m))

@@ -303,8 +303,8 @@ class OutputEncoder:
             relative = _f("altitude_relative", out.altitude_relative_m)
             return self.mav.altitude_encode(
                 _time_usec(time_usec),
-                amsl,  # monotonic: the baro height, never reset while we run
-                amsl,
+                _f("altitude_monotonic", out.pressure_altitude_m),  # baro-inertial, never re-datumed
+                amsl,  # MSL once a GNSS altitude has set the datum (HealthFlags.AMSL_FROM_GNSS)
                 relative,  # local: our origin is the power-on height
                 relative,  # relative: no home, so the power-on height again
                 ALTITUDE_TERRAIN_UNKNOWN_M,
