@@ -180,6 +180,34 @@ def test_estimator_status_ratios_are_the_square_root_of_our_squared_test_ratio()
     assert msg.vel_ratio == pytest.approx(0.1) and msg.pos_horiz_ratio == pytest.approx(0.1)
 
 
+def test_estimator_status_says_when_gnss_aids_velocity_and_position_and_when_its_gate_rejects() -> None:
+    # GIVEN a solution with GNSS in use, its gate ratio 0.09, and the airspeed aid at 0.16
+    status = dict(ALIGNED.aid_status)
+    status["gnss"] = dataclasses.replace(status["gnss"], test_ratio=0.09, active=True, fused=True)
+    status["horizontal_constraint"] = dataclasses.replace(status["horizontal_constraint"], test_ratio=0.64)
+    status["airspeed"] = dataclasses.replace(status["airspeed"], test_ratio=0.16, active=True)
+    out = dataclasses.replace(ALIGNED, flags=ALIGNED.flags | F.GNSS_AIDING, aid_status=status)
+    msg = parse(OutputEncoder(1).estimator_status(out, 1))
+    # THEN horizontal velocity and position are flagged as aided, not constant-position mode
+    aided = mavlink2.ESTIMATOR_VELOCITY_HORIZ | mavlink2.ESTIMATOR_POS_HORIZ_REL
+    aided |= mavlink2.ESTIMATOR_POS_HORIZ_ABS
+    assert msg.flags & aided == aided and not msg.flags & mavlink2.ESTIMATOR_CONST_POS_MODE
+    assert not msg.flags & mavlink2.ESTIMATOR_GPS_GLITCH
+    # AND the ratios are the GNSS aid's, not the pseudo-measurement's; tas_ratio the airspeed aid's
+    assert msg.vel_ratio == pytest.approx(0.3) and msg.pos_horiz_ratio == pytest.approx(0.3)
+    assert msg.tas_ratio == pytest.approx(0.4)
+    # WHEN the gate rejects fixes: THEN GPS_GLITCH
+    status["gnss"] = dataclasses.replace(status["gnss"], rejected=True, reject_reason="innovation gate")
+    glitch = parse(OutputEncoder(1).estimator_status(dataclasses.replace(out, aid_status=status), 2))
+    assert glitch.flags & mavlink2.ESTIMATOR_GPS_GLITCH
+    # AND without GNSS: constant-position mode, the pseudo-measurement's ratio, no stale tas_ratio
+    status["airspeed"] = dataclasses.replace(status["airspeed"], active=False)
+    plain = parse(OutputEncoder(1).estimator_status(dataclasses.replace(ALIGNED, aid_status=status), 3))
+    assert plain.flags & mavlink2.ESTIMATOR_CONST_POS_MODE and not plain.flags & aided
+    assert not plain.flags & mavlink2.ESTIMATOR_GPS_GLITCH
+    assert plain.vel_ratio == pytest.approx(0.8) and plain.tas_ratio == 0.0
+
+
 def test_estimator_status_while_aligning_sends_nothing_valid_and_no_infinity() -> None:
     assert math.isinf(ALIGNING.sigma_altitude_m)
     msg = parse(OutputEncoder(1).estimator_status(ALIGNING, 1))

@@ -14,15 +14,19 @@ documented refusal:
 
 Spec decisions (common.xml):
 
-* ALTITUDE: monotonic = AMSL (baro-based, never reset while running); local and relative = height
-  over the power-on height, up positive (we have no home). ``altitude_terrain``: the spec says
-  values below -1000 mean unknown, so we send -1001. ``bottom_clearance``: negative means no
-  measurement, so we send -1.
+* ALTITUDE: monotonic = the baro-inertial height (ISA pressure altitude, never re-datumed); amsl =
+  the same on the GNSS's MSL datum once a fix has come (mav_ahrs.core.amsl_datum); local and
+  relative = height over the power-on height, up positive (we have no home). ``altitude_terrain``:
+  the spec says values below -1000 mean unknown, so we send -1001. ``bottom_clearance``: negative
+  means no measurement, so we send -1.
 * ESTIMATOR_STATUS: the spec's ratio is "magnitude of the innovation divided by the innovation check
   threshold", i.e. |innov| / (gate * sqrt(S)). Our test ratio is innov^2 / (gate^2 * S), so we send
-  its square root; 1.0 is the rejection limit in both. ``pos_horiz_accuracy`` = 0: horizontal
-  position is not estimated (constant-position mode, no POS_HORIZ flag). ``pos_vert_accuracy`` = 0
-  while aligning (no sigma yet; no vertical flag is set either).
+  its square root; 1.0 is the rejection limit in both. The flags say which aids are in use: with
+  GNSS, VELOCITY_HORIZ, POS_HORIZ_REL and POS_HORIZ_ABS, vel_ratio and pos_horiz_ratio are the GNSS
+  aid's, and GPS_GLITCH is set while its gate rejects fixes; without it, CONST_POS_MODE, and the
+  ratios are the zero-velocity / position-hold pseudo-measurement's. tas_ratio is the airspeed aid's.
+  ``pos_horiz_accuracy`` = 0: not reported (the output carries no horizontal-position sigma).
+  ``pos_vert_accuracy`` = 0 while aligning (no sigma yet; no vertical flag is set either).
 * SYS_STATUS: battery fields carry their "not sent" values (UINT16_MAX, -1, -1).
 """
 
@@ -54,9 +58,13 @@ SENSORS_OURS = SENSOR_3D_GYRO | SENSOR_3D_ACCEL | SENSOR_3D_MAG | SENSOR_ABSOLUT
 SENSORS_ALL = 0xFFFFFFFF  # every MAV_SYS_STATUS_SENSOR bit (the enum defines all 32)
 
 ESTIMATOR_ATTITUDE = 1
+ESTIMATOR_VELOCITY_HORIZ = 2
 ESTIMATOR_VELOCITY_VERT = 4
+ESTIMATOR_POS_HORIZ_REL = 8
+ESTIMATOR_POS_HORIZ_ABS = 16
 ESTIMATOR_POS_VERT_ABS = 32
 ESTIMATOR_CONST_POS_MODE = 128
+ESTIMATOR_GPS_GLITCH = 1024
 ESTIMATOR_ACCEL_ERROR = 2048
 
 ALTITUDE_TERRAIN_UNKNOWN_M = -1001.0  # spec: "values smaller than -1000 should be interpreted as unknown"
@@ -165,7 +173,9 @@ def estimator_flags(flags: HealthFlags) -> int:
     """ESTIMATOR_STATUS_FLAGS for our health flags.
 
     ACCEL_ERROR ("bad accelerometer data") is raised while gravity is rejected (ACCEL_DYNAMIC) or
-    the IMU clips; CONST_POS_MODE always after alignment, since we never have position aiding.
+    the IMU clips. With GNSS in use (GNSS_AIDING) the horizontal velocity and position are aided;
+    without it, after alignment, CONST_POS_MODE: the drag and airspeed aids give air velocity, not a
+    position. GPS_GLITCH needs the aid records (:meth:`OutputEncoder.estimator_status`).
     """
     bits = 0
     # "The attitude estimate is good": the quaternion on the wire has a yaw too, so both.
@@ -173,7 +183,9 @@ def estimator_flags(flags: HealthFlags) -> int:
         bits |= ESTIMATOR_ATTITUDE
     if flags & HealthFlags.ALTITUDE_VALID:
         bits |= ESTIMATOR_VELOCITY_VERT | ESTIMATOR_POS_VERT_ABS
-    if not flags & HealthFlags.ALIGNING:
+    if flags & HealthFlags.GNSS_AIDING:
+        bits |= ESTIMATOR_VELOCITY_HORIZ | ESTIMATOR_POS_HORIZ_REL | ESTIMATOR_POS_HORIZ_ABS
+    elif not flags & HealthFlags.ALIGNING:
         bits |= ESTIMATOR_CONST_POS_MODE
     if flags & (HealthFlags.ACCEL_DYNAMIC | HealthFlags.IMU_CLIPPING):
         bits |= ESTIMATOR_ACCEL_ERROR
@@ -354,18 +366,24 @@ class OutputEncoder:
         """``flags_set`` / ``flags_clear`` / ``mag_ratio_min``: the built-in test's active faults."""
 
         def build() -> object:
-            horizontal = _ratio(out, "horizontal_constraint", "vel_ratio")
+            gnss = bool(out.flags & HealthFlags.GNSS_AIDING)
+            # One gate for velocity and position in each: GNSS's, or the pseudo-measurement's without it.
+            horizontal = _ratio(out, "gnss" if gnss else "horizontal_constraint", "vel_ratio")
             aligning = bool(out.flags & HealthFlags.ALIGNING)
             mag = max(_ratio(out, "mag_heading", "mag_ratio"), _f("mag_ratio", mag_ratio_min))
+            bits = estimator_flags(out.flags)
+            fix, air = out.aid_status.get("gnss"), out.aid_status.get("airspeed")
+            if gnss and fix is not None and fix.rejected and fix.reject_reason == "innovation gate":
+                bits |= ESTIMATOR_GPS_GLITCH
             return self.mav.estimator_status_encode(
                 _time_usec(time_usec),
-                (estimator_flags(out.flags) | _clamp(flags_set, 0, 0xFFFF)) & ~_clamp(flags_clear, 0, 0xFFFF),
-                horizontal,  # vel_ratio: the zero-velocity / position-hold pseudo-measurement
-                horizontal,  # pos_horiz_ratio: the same record (one gate for both)
+                (bits | _clamp(flags_set, 0, 0xFFFF)) & ~_clamp(flags_clear, 0, 0xFFFF),
+                horizontal,  # vel_ratio
+                horizontal,  # pos_horiz_ratio
                 _ratio(out, "baro_height", "pos_vert_ratio"),
                 mag,
                 0.0,  # hagl_ratio: no range finder
-                0.0,  # tas_ratio: no airspeed
+                _ratio(out, "airspeed", "tas_ratio") if air is not None and air.active else 0.0,
                 0.0,  # pos_horiz_accuracy: not estimated
                 0.0 if aligning else _f("pos_vert_accuracy", out.sigma_altitude_m),
             )
