@@ -531,3 +531,73 @@ def test_a_nan_vfr_hud_airspeed_is_no_airspeed_not_a_sample() -> None:
     # WHEN it arrives THEN no sample, and it is counted as unavailable (not as a fault)
     assert ingest.feed(ap.wire(ap.mav.vfr_hud_encode(math.nan, 3.0, 90, 40, 10.0, 0.0))) == []
     assert ingest.counters["airspeed_unavailable"] == 1 and ingest.counters["airspeed"] == 0
+
+
+# ---------------------------------------------------------------------------- GNSS
+def _gps_input(ap: Autopilot, t_us: int = 123, ignore: int = 0, fix: int = 3, sats: int = 12) -> Any:
+    return ap.wire(
+        ap.mav.gps_input_encode(
+            t_us, 0, ignore, 0, 0, fix, int(-35.3632 * 1e7), int(149.1652 * 1e7), 590.25, 0.8, 1.1,
+            3.0, -4.0, 0.5, 0.2, 0.9, 1.4, sats,
+        )
+    )  # fmt: skip
+
+
+def test_a_companions_gps_input_is_a_gnss_fix_in_si_at_the_newest_imu_time() -> None:
+    # GIVEN an autopilot (1, 1) and a companion computer (1, 191) feeding it a receiver's GPS_INPUT
+    ingest = Ingest(IngestConfig())
+    ap, companion = Autopilot(), Autopilot(compid=191)
+    ingest.feed(ap.heartbeat())
+    # WHEN it comes before any IMU time THEN it is counted, not stamped
+    assert ingest.feed(_gps_input(companion)) == [] and ingest.counters["gnss_unstamped"] == 1
+    ingest.feed(ap.raw_imu(4_000_000))
+    (sample,) = ingest.feed(_gps_input(companion, t_us=987_654_321))  # the companion's own clock
+    # THEN a fix from another component of the autopilot's system, stamped at the IMU's 4.0 s
+    assert sample.source == "GPS_INPUT" and sample.t_s == pytest.approx(4.0)
+    f = sample.fix
+    assert (f.fix_type, f.satellites) == (3, 12)
+    assert (f.latitude_deg, f.longitude_deg, f.altitude_m) == pytest.approx((-35.3632, 149.1652, 590.25))
+    assert f.velocity_ned_m_s == pytest.approx((3.0, -4.0, 0.5))  # NED, vertical included
+    accuracies = (f.speed_accuracy_m_s, f.horizontal_accuracy_m, f.vertical_accuracy_m)
+    assert accuracies == pytest.approx((0.2, 0.9, 1.4))
+    assert ingest.counters["gnss"] == 1 and ingest.counters["wrong_component"] == 0
+    # AND another system's GPS_INPUT is not ours
+    assert ingest.feed(_gps_input(Autopilot(sysid=7, compid=191))) == []
+    assert ingest.counters["wrong_source"] == 1
+
+
+def test_gps_input_ignore_flags_leave_those_fields_unmeasured() -> None:
+    ingest = Ingest(IngestConfig())
+    ap = Autopilot()
+    ingest.feed(ap.raw_imu(1_000_000))
+    # GIVEN a fix that says: ignore altitude, vertical velocity, all accuracies; satellites unknown
+    ignore = 1 | 16 | 32 | 64 | 128
+    (sample,) = ingest.feed(_gps_input(ap, ignore=ignore, sats=255))
+    f = sample.fix
+    assert math.isnan(f.altitude_m) and f.velocity_ned_m_s[2] is None and f.satellites is None
+    assert f.speed_accuracy_m_s is None and f.horizontal_accuracy_m is None and f.vertical_accuracy_m is None
+    assert f.velocity_ned_m_s[:2] == pytest.approx((3.0, -4.0))
+    # AND without horizontal velocity the fix carries NaN, which the GNSS aid refuses
+    (no_vel,) = ingest.feed(_gps_input(ap, t_us=2, ignore=8))
+    assert all(math.isnan(v) for v in no_vel.fix.velocity_ned_m_s[:2])
+
+
+def test_the_first_gnss_message_with_a_fix_is_the_source_and_the_other_is_counted() -> None:
+    # GIVEN a companion's GPS_INPUT, and the autopilot's GPS_RAW_INT of the same receiver
+    ingest = Ingest(IngestConfig())
+    ap, companion = Autopilot(), Autopilot(compid=191)
+    ingest.feed(ap.heartbeat())
+    ingest.feed(ap.raw_imu(1_000_000))
+    raw = ap.wire(
+        ap.mav.gps_raw_int_encode(1_000_000, 3, int(-35.3632e7), int(149.1652e7), 590000, 80, 110, 500, 0, 12)
+    )
+    (first,) = ingest.feed(_gps_input(companion))
+    # WHEN GPS_RAW_INT comes as well THEN it is not a second fix of the same position
+    assert ingest.feed(raw) == [] and ingest.counters["gnss_other_source"] == 1
+    assert first.source == "GPS_INPUT" and ingest.gnss_source == "GPS_INPUT"
+    # AND the other way round on a fresh ingest
+    other = Ingest(IngestConfig())
+    other.feed(ap.heartbeat())
+    other.feed(ap.raw_imu(1_000_000))
+    assert [s.source for s in other.feed(raw)] == ["GPS_RAW_INT"]
+    assert other.feed(_gps_input(companion)) == [] and other.gnss_source == "GPS_RAW_INT"

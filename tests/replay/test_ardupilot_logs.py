@@ -329,3 +329,57 @@ def test_copter_without_gnss_lifts_off_into_the_wind() -> None:
 
     ours, _ = evaluate_ardupilot("vibe", overrides=("estimator.enable_gnss_aid=false",))
     assert ours.tilt_rmse_deg < 0.9 and ours.yaw_rmse_deg < 1.8
+
+
+# ---------------------------------------------------------------------------- GPS_INPUT
+def as_gps_input(src: Path, dst: Path, t_end_s: float) -> Path:
+    """The first ``t_end_s`` s of a tlog with each GPS_RAW_INT replaced by the same fix as GPS_INPUT
+    from a companion computer (component 191): NED velocity from speed and course, no vertical
+    velocity (ignore flag 16), the receiver's accuracies."""
+    codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    with open(dst, "wb") as out:
+        for wall_us, msg in TlogReader(src):
+            t = getattr(msg, "time_boot_ms", None)
+            if t is not None and t * 1e-3 > t_end_s:
+                break
+            if msg.get_type() != "GPS_RAW_INT":
+                out.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
+                continue
+            speed, cog = msg.vel * 0.01, math.radians(msg.cog * 0.01)
+            gi = mavlink2.MAVLink_gps_input_message(
+                msg.time_usec, 0, 16, 0, 0, msg.fix_type, msg.lat, msg.lon, msg.alt * 1e-3, msg.eph * 0.01,
+                msg.epv * 0.01, speed * math.cos(cog), speed * math.sin(cog), 0.0, msg.vel_acc * 1e-3,
+                msg.h_acc * 1e-3, msg.v_acc * 1e-3, msg.satellites_visible,
+            )  # fmt: skip
+            out.write(wall_us.to_bytes(8, "big") + bytes(gi.pack(codec)))
+    return dst
+
+
+def test_a_companions_gps_input_aids_as_the_autopilots_gps_raw_int_does(cache: Path) -> None:
+    from mav_ahrs.core.health import HealthFlags
+    from mav_ahrs.replay.truth import score_attitude
+
+    # GIVEN the cruise log's first 120 s (armed at 47 s), and the same with its fixes as GPS_INPUT
+    raw = cut_tlog(ardupilot_log("cruise"), cache / "gps_raw.tlog", 120.0)
+    companion = as_gps_input(ardupilot_log("cruise"), cache / "gps_input.tlog", 120.0)
+    scores, results = [], []
+    for log in (raw, companion):
+        col = TruthCollector()
+        res = replay_log(log, ReplayOptions(), on_message=col.on_message)
+        truth, sol = col.finish(), res.solution
+        scores.append(score_attitude(truth, sol.t_s, sol.quat_wxyz, sol.sigma_rpy_rad))
+        results.append(res)
+    via_raw, via_input = results
+    # THEN the companion's fixes are taken (another component of the autopilot's system), all of them
+    assert via_input.reader_counters["gnss"] == via_raw.reader_counters["gnss"] > 400
+    assert via_input.reader_counters["wrong_component"] == 0
+    armed = via_input.solution.t_s > 50.0
+    aiding = (via_input.solution.flags[armed] & int(HealthFlags.GNSS_AIDING)) != 0
+    assert aiding.mean() > 0.99
+    # AND the attitude is as good as with GPS_RAW_INT (stamped on arrival, the lag is learned)
+    # (measured: total 0.58 / tilt 0.15 deg with GPS_RAW_INT, 0.68 / 0.22 with GPS_INPUT, whose
+    # companion clock cannot be trusted, so its fixes are stamped on arrival, 0.08 s later)
+    raw_score, input_score = scores
+    assert input_score.total_rmse_deg < 1.0 and input_score.tilt_rmse_deg < 0.3
+    assert abs(input_score.total_rmse_deg - raw_score.total_rmse_deg) < 0.15
+    assert abs(input_score.tilt_rmse_deg - raw_score.tilt_rmse_deg) < 0.1

@@ -1,4 +1,4 @@
-"""GNSS aid: NED velocity and horizontal position from a GNSS receiver (GPS_RAW_INT and the like).
+"""GNSS aid: NED velocity and horizontal position from a GNSS receiver (GPS_RAW_INT, GPS_INPUT, a log's GPS).
 
 Fusion: the receiver's velocity and horizontal position describe the vehicle ``delay_s`` before the
 sample's stamp (measurement and transport latency). The nominal state is taken back to that time to

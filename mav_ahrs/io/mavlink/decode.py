@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from mav_ahrs.core.aid_sources.gnss import GnssFix
 from mav_ahrs.io.held import HeldTracker
 from mav_ahrs.io.mavlink.decode_clock import ClockCheck, StreamState
 from mav_ahrs.io.mavlink.decode_config import (
@@ -36,6 +35,7 @@ from mav_ahrs.io.mavlink.decode_config import (
     INSTANCED_MESSAGES,
     IngestConfig,
 )
+from mav_ahrs.io.mavlink.decode_gnss import gnss_fix_from_gps_input, gnss_fix_from_gps_raw_int
 from mav_ahrs.io.mavlink.decode_rotation import Matrix3, orientation_names, rotate, sensor_rotation_matrix
 from mav_ahrs.io.samples import (
     AirspeedSample,
@@ -77,6 +77,7 @@ COUNTER_NAMES = (
     "other_instance",
     "gnss",  # GNSS fixes emitted
     "gnss_unstamped",  # a GNSS fix before any IMU time to stamp it with
+    "gnss_other_source",  # GPS_INPUT beside GPS_RAW_INT (or the reverse): the first one seen is used
     "airspeed",  # VFR_HUD airspeeds emitted
     "airspeed_unstamped",  # a VFR_HUD before any IMU time to stamp it with
     "airspeed_unavailable",  # a VFR_HUD airspeed of NaN (PX4: no airspeed sensor)
@@ -112,6 +113,7 @@ class Ingest:
         self._candidate: tuple[int, int] | None = None  # another autopilot's heartbeats since...
         self._candidate_n = 0
         self._boot_ms: int | None = None
+        self.gnss_source: str | None = None  # GPS_RAW_INT or GPS_INPUT: the first that came with a fix
         self.require_signed = False  # set by the service when a key is configured and cfg asks for it
         self._streams = {s: StreamState() for s in STREAMS}
         # message type -> [(stream, instance or None)], in emit order imu, mag, baro
@@ -164,13 +166,21 @@ class Ingest:
             self._heartbeat(msg, now)
             return []
         roles = self._roles.get(mtype)
-        if roles is None and mtype not in ("SYSTEM_TIME", "GPS_RAW_INT", "VFR_HUD"):
+        if roles is None and mtype not in ("SYSTEM_TIME", "GPS_RAW_INT", "GPS_INPUT", "VFR_HUD"):
             self.counters["ignored_type"] += 1
             return []
         if self.require_signed and not signed:
             self.counters["unsigned_refused"] += 1  # before the lock: unsigned data cannot claim it
             return []
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype == "GPS_INPUT":  # a companion's receiver: the source's system, any component
+            if self._locked_system is None:
+                self.counters["gnss_unstamped"] += 1  # never a lock of its own: no source, no IMU time
+                return []
+            if sysid != self._locked_system:
+                self.counters["wrong_source"] += 1
+                return []
+            return self._gnss(msg)
         if self._locked_system is None:
             self._locked_system = sysid
         elif sysid != self._locked_system:
@@ -246,17 +256,28 @@ class Ingest:
         self._source_heard(now)
 
     def _gnss(self, msg: Any) -> list[Sample]:
-        """GPS_RAW_INT -> GnssSample. Its time_usec may be UNIX time (the spec allows either): a stamp
-        that is not on the IMU's boot clock (more than 10 s from it) takes the newest IMU time."""
+        """GPS_RAW_INT / GPS_INPUT -> GnssSample, from the first of the two to bring a fix (the
+        autopilot's GPS_RAW_INT of a GPS_INPUT receiver is the same fix again). GPS_RAW_INT's time_usec
+        may be UNIX time (the spec allows either): a stamp that is not on the IMU's boot clock (more
+        than 10 s from it) takes the newest IMU time. GPS_INPUT's is the companion's own clock, so it
+        always takes the newest IMU time (the GNSS aid learns the lag)."""
+        mtype = msg.get_type()
+        if self.gnss_source is not None and mtype != self.gnss_source:
+            self.counters["gnss_other_source"] += 1
+            return []
         imu_us = self._streams["imu"].last_t_us
         if imu_us is None:
             self.counters["gnss_unstamped"] += 1
             return []
-        t_us = int(msg.time_usec)
+        raw = mtype == "GPS_RAW_INT"
+        fix = gnss_fix_from_gps_raw_int(msg) if raw else gnss_fix_from_gps_input(msg)
+        if self.gnss_source is None and fix.fix_type >= 3:
+            self.gnss_source = mtype
+        t_us = int(msg.time_usec) if raw else imu_us
         if abs(t_us - imu_us) > 10_000_000:
             t_us = imu_us
         self.counters["gnss"] += 1
-        return [GnssSample(t_us * 1e-6, gnss_fix_from_gps_raw_int(msg), "GPS_RAW_INT")]
+        return [GnssSample(t_us * 1e-6, fix, mtype)]
 
     def _airspeed(self, msg: Any) -> list[Sample]:
         """VFR_HUD -> AirspeedSample at the newest IMU time; the estimator checks the value."""
@@ -389,28 +410,6 @@ class Ingest:
         return BaroSample(t_s, pressure_pa, temp_c, _label(mtype, msg), held, tracker.rate_hz)
 
 
-def gnss_fix_from_gps_raw_int(msg: Any) -> GnssFix:
-    """GPS_RAW_INT in SI: degE7, mm, cm/s and cdeg on the wire; UINT16_MAX / 0 mean "not sent"."""
-    speed = msg.vel * 0.01 if msg.vel != 65535 else math.nan
-    cog = math.radians(msg.cog * 0.01) if msg.cog != 65535 else 0.0
-    sats = msg.satellites_visible if msg.satellites_visible != 255 else None
-
-    def accuracy(value: int, scale: float) -> float | None:
-        return value * scale if value > 0 else None  # 0 on the wire: the receiver did not say
-
-    return GnssFix(
-        fix_type=int(msg.fix_type),
-        latitude_deg=msg.lat * 1e-7,
-        longitude_deg=msg.lon * 1e-7,
-        altitude_m=msg.alt * 1e-3,
-        velocity_ned_m_s=(speed * math.cos(cog), speed * math.sin(cog), None),
-        satellites=sats,
-        horizontal_accuracy_m=accuracy(getattr(msg, "h_acc", 0), 1e-3),
-        vertical_accuracy_m=accuracy(getattr(msg, "v_acc", 0), 1e-3),
-        speed_accuracy_m_s=accuracy(getattr(msg, "vel_acc", 0), 1e-3),
-    )
-
-
 def site_sample(msg: Any, t_s: float) -> SiteSample | None:
     """What a message says for the site (mav_ahrs.pipeline.site.SiteLearner), stamped ``t_s``:
     GLOBAL_POSITION_INT with a position (not 0, 0) and GPS_RAW_INT with a 3-D fix -> Position (degE7
@@ -439,6 +438,7 @@ __all__ = [
     "IMU_MESSAGES",
     "Ingest",
     "IngestConfig",
+    "gnss_fix_from_gps_input",
     "gnss_fix_from_gps_raw_int",
     "orientation_names",
     "sensor_rotation_matrix",
