@@ -294,7 +294,15 @@ class EstimatorParams:
     """'auto' (HEARTBEAT's MAV_TYPE), 'multirotor', 'fixed_wing', 'other' or 'handheld' (set, never
     detected): a body whose acceleration averages out in seconds (``gravity_lowpass_tau_s``)."""
     drag_linear_per_s: float = 0.25
-    """Rotor (momentum) drag: body-horizontal specific force per m/s of air speed along that axis."""
+    """Rotor (momentum) drag: body-horizontal specific force per m/s of air speed along that axis, at
+    hover thrust (scaled by ``drag_thrust_exponent`` away from it)."""
+    drag_thrust_exponent: float = 1.0
+    """The rotor drag grows with thrust as (T / T_hover) ** this, T from the accelerometer's body z
+    (the lumped blade-flapping and induced-drag term is -T D v: Mahony, Kumar & Corke, IEEE RAM
+    19(3), 2012; momentum theory alone gives 0.5). Measured without GNSS, tilt RMSE against
+    SIM_STATE at 0 / 0.5 / 1 / 2: ArduPilot cruise 0.46 / 0.38 / 0.32 / 0.33 deg, compass 0.39 /
+    0.38 / 0.37 / 0.36, vibe 0.71 / 0.70 / 0.71 / 0.75; log171 against EKF1 1.23 / 1.29 deg at 0,
+    1.22 / 1.28 at 1. 0: a constant coefficient (PX4 EKF2's EKF2_MCOEF)."""
     drag_quadratic_per_m: float = 0.035
     """Quadratic (bluff-body) drag: specific force per (m/s)^2 along each body-horizontal axis."""
     drag_noise_m_s2: float = 0.5

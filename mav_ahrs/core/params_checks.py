@@ -117,6 +117,8 @@ def _check_ranges(params: Any) -> None:
     for name in ("drag_linear_per_s", "drag_quadratic_per_m", "gravity_motion_inflation"):
         if not 0.0 <= getattr(params, name) <= 10.0:
             raise ValueError(f"{name}: {getattr(params, name)} is outside [0, 10]")
+    if not 0.0 <= params.drag_thrust_exponent <= 2.0:
+        raise ValueError(f"drag_thrust_exponent: {params.drag_thrust_exponent} is outside [0, 2]")
     if not 1.0 <= params.airspeed_min_m_s <= 100.0:
         raise ValueError(f"airspeed_min_m_s: {params.airspeed_min_m_s} is outside [1, 100]")
     if params.gyro_scale_z_initial_sigma > 0.1:

@@ -310,13 +310,13 @@ def test_plane_turns_with_the_learned_gnss_and_compass_lags() -> None:
 def test_copter_without_gnss_holds_tilt_by_rotor_drag() -> None:
     # GIVEN the cruise log's 40 m orbits at 10-12 m/s (20 deg of bank for a minute at a time) and
     # WHEN replayed with the GNSS aid off: THEN the rotor-drag aid keeps the tilt (measured: tilt
-    # 0.45, heading 1.00 deg, roll within 2 sigma 1.00; 5.5 and 4.7 deg without the drag aid, the
-    # gravity aid reading the orbit's centripetal acceleration as tilt; roll 2 sigma 0.88 while the
-    # drag offset was learned at speed too)
+    # 0.32, heading 1.09 deg, roll within 2 sigma 1.00; 0.46 with a drag that does not grow with the
+    # thrust, 5.5 and 4.7 deg without the drag aid, the gravity aid reading the orbit's centripetal
+    # acceleration as tilt; roll 2 sigma 0.88 while the drag offset was learned at speed too)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, _ = evaluate_ardupilot("cruise", overrides=("estimator.enable_gnss_aid=false",))
-    assert ours.tilt_rmse_deg < 0.6 and ours.yaw_rmse_deg < 2.0
+    assert ours.tilt_rmse_deg < 0.42 and ours.yaw_rmse_deg < 2.0
     assert min(ours.within_2sigma) > 0.92
 
 

@@ -18,7 +18,12 @@ ground's until then.
 
 Default coefficients: k1 = 0.25 1/s and k2 = 0.035 1/m, a least-squares fit to ArduPilot's SITL
 quad (body x and y alike, residual 0.015 m/s^2 in still air); a real airframe has its own
-(``drag_linear_per_s``, ``drag_quadratic_per_m``).
+(``drag_linear_per_s``, ``drag_quadratic_per_m``). The rotor term grows with thrust: k1 is taken
+at hover and scaled by (T / T_hover) ** ``drag_thrust_exponent``, with T / T_hover the interval's
+mean body-z specific force over g (clamped at 0.2). In a 20-deg-bank orbit that is 6 % more drag,
+in a 4 m/s climb more still; without it ArduPilot SITL's cruise orbits read the difference as tilt
+(no-GNSS tilt 0.46 -> 0.32 deg with it). The ratio is a measured input to this observation, not a
+state: its dependence on the z accelerometer bias (0.3 m/s^2 is 3 % of g) is left out of H.
 
 Jacobians, with C = Exp(phi) C_nom: v_b = C_nom^T v + C_nom^T [v x] phi, so
 d f_b / d v = D C_nom^T and d f_b / d phi = D C_nom^T [v x], with D = -diag(k1 + 2 k2 |v_b,i|);
@@ -58,6 +63,14 @@ from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
 LIFTOFF_HEIGHT_M = 1.0  # above the height where the aid started: airborne, in the wind
 
 
+MIN_THRUST_RATIO = 0.2  # a near-free-fall interval does not switch the rotor drag off
+
+
+def thrust_ratio(mean_accel_m_s2: Vec3, accel_bias_m_s2: Vec3, gravity_m_s2: float) -> float:
+    """T / T_hover: the interval's bias-corrected body-z specific force (thrust per mass) over g."""
+    return max(MIN_THRUST_RATIO, -(mean_accel_m_s2[2] - accel_bias_m_s2[2]) / gravity_m_s2)
+
+
 def observe(
     quat_wxyz: Quat,
     velocity_ned_m_s: Vec3,
@@ -68,6 +81,7 @@ def observe(
     noise_var: float,
     offset_m_s2: tuple[float, float] = (0.0, 0.0),
 ) -> Observation:
+    """``linear_per_s``: the rotor drag at this interval's thrust (see :func:`thrust_ratio`)."""
     c_bn = quat_to_dcm(quat_wxyz)
     v_n = np.asarray(velocity_ned_m_s)
     v_b = c_bn.T @ v_n
@@ -100,6 +114,7 @@ class DragControl:
     def __init__(self, params: EstimatorParams, vehicle: Vehicle | None = None) -> None:
         self.vehicle = vehicle if vehicle is not None else Vehicle(params.vehicle_model)
         self.linear_per_s = params.drag_linear_per_s
+        self.thrust_exponent = params.drag_thrust_exponent
         self.quadratic_per_m = params.drag_quadratic_per_m
         self.noise_var = params.drag_noise_m_s2**2
         self.wind_var = params.drag_wind_sigma_m_s**2
@@ -165,12 +180,13 @@ class DragControl:
         status.active = True
         self.watch_liftoff(ctx, from_gnss=self.off_reason == "GNSS in use")
         self.off_reason = ""
+        ratio = thrust_ratio(ctx.inputs.mean_accel_m_s2, x.accel_bias_m_s2, ctx.earth.gravity_m_s2)
         obs = observe(
             x.quat_wxyz,
             x.velocity_ned_m_s,
             x.accel_bias_m_s2,
             ctx.inputs.mean_accel_m_s2,
-            self.linear_per_s,
+            self.linear_per_s * ratio**self.thrust_exponent,
             self.quadratic_per_m,
             self.noise_var,
             self.offset_m_s2,

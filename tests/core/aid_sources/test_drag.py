@@ -82,6 +82,33 @@ def test_given_an_armed_multirotor_without_gnss_when_the_step_runs_then_it_fuses
     assert not learns_mag_bias(mask)
 
 
+def test_given_the_thrust_when_measured_then_its_ratio_to_hover_is_the_body_z_force_over_g() -> None:
+    g = 9.8
+    assert drag.thrust_ratio((0.0, 0.0, -g), (0.0, 0.0, 0.0), g) == pytest.approx(1.0)
+    assert drag.thrust_ratio((0.3, 0.0, -2.0 * g), (0.0, 0.0, 0.0), g) == pytest.approx(2.0)
+    # the z accelerometer bias is taken out; a near-free fall is clamped, not a drag of zero
+    assert drag.thrust_ratio((0.0, 0.0, -g - 0.3), (0.0, 0.0, -0.3), g) == pytest.approx(1.0)
+    assert drag.thrust_ratio((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), g) == drag.MIN_THRUST_RATIO
+
+
+@pytest.mark.parametrize(
+    ("exponent", "thrust", "k1_factor"), [(1.0, 2.0, 2.0), (0.5, 4.0, 2.0), (0.0, 3.0, 1.0)]
+)
+def test_given_more_thrust_when_the_step_runs_then_the_rotor_drag_grows_as_its_power(
+    exponent: float, thrust: float, k1_factor: float
+) -> None:
+    """GIVEN a level multirotor at 5 m/s north WHEN the interval's thrust is ``thrust`` x hover
+    THEN the drag's slope on the north velocity is -(k1 (T / T_hover) ** exponent + 2 k2 |v|)."""
+    h = _multirotor(drag_thrust_exponent=exponent)
+    assert h.s.drag is not None
+    h.s.nominal.velocity_ned_m_s = (5.0, 0.0, 0.0)
+    ctx = h.step(100.08, mean_accel_m_s2=(0.0, 0.0, -thrust * h.gravity))
+    h.s.drag.step(ctx)
+    (obs,) = h.gated[-1:]  # what the aid observed, fused or gated out
+    assert obs.jacobian[0, VEL.start] == pytest.approx(-(K1 * k1_factor + 2.0 * K2 * 5.0))
+    assert obs.residual[0] == pytest.approx((K1 * k1_factor + K2 * 5.0) * 5.0)  # none measured
+
+
 @pytest.mark.parametrize("turn_deg", [30.0, -75.0, 160.0])
 def test_given_a_flight_turned_about_the_down_axis_when_observed_then_drag_reads_the_same(
     turn_deg: float,
