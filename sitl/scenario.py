@@ -208,6 +208,7 @@ class Scenario:
     trim_pitch_deg: float = 0.0
     # Opt-in models (None / 0: off, and the scenario's output is what it was before they existed).
     drag_k_per_s: float = 0.0  # rotor drag: body-x/y specific force = -k v_air (multirotor)
+    drag_thrust_exponent: float = 0.0  # k grows as (T / T_hover) ** this (0: constant, as before)
     wind: WindConfig | None = None
     gnss: GnssConfig | None = None
     airspeed: AirspeedConfig | None = None
@@ -288,7 +289,7 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
     top = {
         "name", "description", "vehicle", "duration_s", "site", "segments", "events", "windows",
         "sensors", "temperature", "initial_heading_deg", "ground_tilt_deg", "trim_pitch_deg",
-        "drag_k_per_s", "wind", "gnss", "airspeed", "power", "gyro_drift", "rates",
+        "drag_k_per_s", "drag_thrust_exponent", "wind", "gnss", "airspeed", "power", "gyro_drift", "rates",
     }  # fmt: skip
     _check_keys(name, data, top)
     vehicle = data.get("vehicle", "multirotor")
@@ -365,6 +366,7 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
         ground_tilt_deg=float(data.get("ground_tilt_deg", 1.5)),
         trim_pitch_deg=float(data.get("trim_pitch_deg", 0.0)),
         drag_k_per_s=drag,
+        drag_thrust_exponent=float(data.get("drag_thrust_exponent", 0.0)),
         rates={k: float(v) for k, v in rates.items()},
         field_scale=float(s.get("field_scale", 1.0)),
         dip_offset_deg=float(s.get("dip_offset_deg", 0.0)),

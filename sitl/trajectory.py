@@ -30,6 +30,7 @@ from .smooth import s7, s7_d1, window
 Array = NDArray[np.float64]
 
 GROUND_BLEND_M = 0.3  # height over which the ground tilt blends into flight attitude
+_DRAG_THRUST_PASSES = 8  # thrust-dependent drag: fixed-point passes for the thrust axis
 
 
 @dataclass(frozen=True)
@@ -341,14 +342,20 @@ def build_trajectory(
         # f = -T z_b + D with D = -k (v_air - (v_air.z_b) z_b) (drag in body x/y only), so
         # f + k v_air is parallel to z_b: the thrust axis in closed form, no iteration.
         f_t = f_n
-        k_eff = sc.drag_k_per_s * (1.0 - gw)  # no rotor drag while standing on the ground
-        if sc.drag_k_per_s > 0.0:
-            v_air = vel - wind if wind is not None else vel
-            f_t = f_n + k_eff[:, None] * v_air
-        z_b = -f_t / np.linalg.norm(f_t, axis=1, keepdims=True)
-        thrust = np.linalg.norm(f_t, axis=1)
-        if sc.drag_k_per_s > 0.0:
-            thrust = thrust + k_eff * np.sum(v_air * z_b, axis=1)
+        k_hover = sc.drag_k_per_s * (1.0 - gw)  # no rotor drag while standing on the ground
+        k_eff = k_hover
+        v_air = vel - wind if wind is not None else vel
+        # With drag growing as (T / T_hover) ** e the thrust and its axis depend on each other: a few
+        # fixed-point passes (each a closed form at the last pass's k); 8 agree with 30 to 2e-8 in q.
+        for _ in range(_DRAG_THRUST_PASSES if sc.drag_thrust_exponent else 1):
+            if sc.drag_k_per_s > 0.0:
+                f_t = f_n + k_eff[:, None] * v_air
+            z_b = -f_t / np.linalg.norm(f_t, axis=1, keepdims=True)
+            thrust = np.linalg.norm(f_t, axis=1)
+            if sc.drag_k_per_s > 0.0:
+                thrust = thrust + k_eff * np.sum(v_air * z_b, axis=1)
+            if sc.drag_thrust_exponent:
+                k_eff = k_hover * (np.maximum(thrust, 0.0) / g_site) ** sc.drag_thrust_exponent
         c, s = np.cos(psi), np.sin(psi)
         d1 = c * z_b[:, 0] + s * z_b[:, 1]  # body-down axis in the heading frame
         d2 = -s * z_b[:, 0] + c * z_b[:, 1]

@@ -23,7 +23,13 @@ from mav_ahrs.pipeline.batch import BatchResult, run_batch
 
 # Targets from the foundation issue, for the default MEMS error levels.
 TARGETS = {
-    "roll_pitch_rmse_deg": {"maneuver": 0.5, "fixedwing": 1.5, "copter_wobble": 0.6, "copter_shear": 0.7},
+    "roll_pitch_rmse_deg": {
+        "maneuver": 0.5,
+        "fixedwing": 1.5,
+        "copter_wobble": 0.6,
+        "copter_shear": 0.7,
+        "copter_orbit_nognss": 0.6,
+    },
     "heading_rmse_deg": {"maneuver": 2.0},
     "heading_max_deg": {"magdisturb": 5.0},
     "altitude_rmse_m": 0.5,
@@ -51,6 +57,7 @@ SCENARIO_PARAMS: dict[str, dict[str, Any]] = {
     "declination_off": _DRAG_035,
     "motor_bias": _DRAG_035,
     "copter_qnh": _DRAG_035,
+    "copter_orbit_nognss": _DRAG_035,
     "copter_wobble": _DRAG_035,
     "copter_shear": _DRAG_035,
     "compass_off": _DRAG_030,

@@ -195,6 +195,24 @@ def test_a_gnss_outage_in_flight_hands_the_velocity_to_drag_with_the_wind_unknow
     assert np.sqrt(np.mean(err[outage] ** 2)) < 5.0 and err[outage].max() < 10.0
 
 
+def test_in_long_orbits_without_gnss_a_drag_that_follows_the_thrust_holds_the_tilt_better() -> None:
+    # GIVEN our SITL's orbits (20 deg of bank at 10 m/s, a minute each way) in a rotor drag that
+    # grows with the thrust, the airframe's coefficient configured
+    run = sim("copter_orbit_nognss")
+    kw = {"drag_linear_per_s": 0.35, "drag_quadratic_per_m": 0.0}
+
+    def tilt_rmse(result: BatchResult) -> float:
+        err = (result.euler_rad[:, :2] - run.truth.euler_rad[:, :2] + math.pi) % (2 * math.pi) - math.pi
+        flying = (result.t_s > 30.0) & (result.t_s < 170.0)
+        return float(np.degrees(np.sqrt(np.mean(err[flying] ** 2))))
+
+    # WHEN the drag aid scales with the thrust (the default) and when it does not
+    scaled = tilt_rmse(solve("copter_orbit_nognss", **kw))
+    constant = tilt_rmse(solve("copter_orbit_nognss", drag_thrust_exponent=0.0, **kw))
+    # THEN the scaled model holds the tilt closer (measured: 0.43 against 0.46 deg per axis, 30-170 s)
+    assert scaled < 0.5 and scaled < constant - 0.02, (scaled, constant)
+
+
 def test_without_gnss_in_gusts_the_drag_aided_tilt_sigma_covers_its_error() -> None:
     # GIVEN our SITL's copter_drag flight without GNSS (wind 3.6 m/s with 0.8 m/s gusts), the drag
     # coefficient configured as the airframe's

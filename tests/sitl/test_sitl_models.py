@@ -129,6 +129,25 @@ def test_rotor_drag_steady_cruise_has_only_drag_specific_force() -> None:
     assert np.all(tr.throttle[tr.t_s < 14.9] == 0.0) and 0.05 < tr.throttle[tr.t_s > 15.0][0] < 0.1
 
 
+def test_a_drag_growing_with_thrust_is_k_times_the_thrust_ratio_in_banked_orbits() -> None:
+    # GIVEN the orbit scenario, whose rotor drag grows as T / T_hover (drag_thrust_exponent 1)
+    sc = load_scenario("copter_orbit_nognss")
+    assert sc.drag_thrust_exponent == 1.0
+    run = simulate("copter_orbit_nognss", seed=1, imu_rate_hz=100.0, duration_s=180.0, ideal=True)
+    tr = run.truth
+    fly = (tr.t_s > 25.0) & (tr.t_s < 170.0)  # airborne: cruise, both 20-deg orbits, the stop
+    f = tr.accel_m_s2
+    v_air_b = rot.rotate_inverse(tr.quat_wxyz, tr.vel_ned_m_s - tr.wind_ned_m_s)
+    thrust_ratio = -f[:, 2] / 9.7966  # the site's gravity, near enough for this check
+    # (the drag's lift makes the thrust less than hover in cruise, the turns more: 0.92-1.06)
+    assert np.ptp(thrust_ratio[fly]) > 0.1
+    # THEN body x/y read -k (T / T_hover) v_air (measured: within 0.007 m/s^2) ...
+    expected = -sc.drag_k_per_s * thrust_ratio[fly, None] * v_air_b[fly, :2]
+    assert np.abs(f[fly, :2] - expected).max() < 0.02
+    # AND not the constant-coefficient drag (0.32 m/s^2 off)
+    assert np.abs(f[fly, :2] + sc.drag_k_per_s * v_air_b[fly, :2]).max() > 0.15
+
+
 @pytest.mark.parametrize("name", ["copter_drag", "handheld"])
 def test_new_dynamics_imu_reintegrates_to_truth(name: str) -> None:
     """The IMU truth of the drag and hand-held models is consistent rigid-body motion (independent
