@@ -44,17 +44,24 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def cut_tlog(
-    src: Path, dst: Path, t_end_s: float, extra: Callable[[Any, mavlink2.MAVLink], list[Any]] | None = None
+    src: Path,
+    dst: Path,
+    t_end_s: float,
+    extra: Callable[[Any, mavlink2.MAVLink], list[Any]] | None = None,
+    drop: frozenset[str] = frozenset(),
+    component: int = 1,
 ) -> Path:
-    """The first ``t_end_s`` seconds (autopilot time) of a tlog, records as they were; ``extra(msg)``
-    may add messages after each one (same wall stamp)."""
-    codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    """The first ``t_end_s`` seconds (autopilot time) of a tlog, records as they were but for the
+    ``drop`` types; ``extra(msg)`` may add messages after each one (same wall stamp), sent from
+    ``component`` of system 1."""
+    codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=component)
     with open(dst, "wb") as out:
         for wall_us, msg in TlogReader(src):
             t = getattr(msg, "time_boot_ms", None)
             if t is not None and t * 1e-3 > t_end_s:
                 break
-            out.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
+            if msg.get_type() not in drop:
+                out.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
             for m in extra(msg, codec) if extra else ():
                 out.write(wall_us.to_bytes(8, "big") + bytes(m.pack(codec)))
     return dst
@@ -332,27 +339,19 @@ def test_copter_without_gnss_lifts_off_into_the_wind() -> None:
 
 
 # ---------------------------------------------------------------------------- GPS_INPUT
-def as_gps_input(src: Path, dst: Path, t_end_s: float) -> Path:
-    """The first ``t_end_s`` s of a tlog with each GPS_RAW_INT replaced by the same fix as GPS_INPUT
-    from a companion computer (component 191): NED velocity from speed and course, no vertical
-    velocity (ignore flag 16), the receiver's accuracies."""
-    codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
-    with open(dst, "wb") as out:
-        for wall_us, msg in TlogReader(src):
-            t = getattr(msg, "time_boot_ms", None)
-            if t is not None and t * 1e-3 > t_end_s:
-                break
-            if msg.get_type() != "GPS_RAW_INT":
-                out.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
-                continue
-            speed, cog = msg.vel * 0.01, math.radians(msg.cog * 0.01)
-            gi = mavlink2.MAVLink_gps_input_message(
-                msg.time_usec, 0, 16, 0, 0, msg.fix_type, msg.lat, msg.lon, msg.alt * 1e-3, msg.eph * 0.01,
-                msg.epv * 0.01, speed * math.cos(cog), speed * math.sin(cog), 0.0, msg.vel_acc * 1e-3,
-                msg.h_acc * 1e-3, msg.v_acc * 1e-3, msg.satellites_visible,
-            )  # fmt: skip
-            out.write(wall_us.to_bytes(8, "big") + bytes(gi.pack(codec)))
-    return dst
+def as_gps_input(msg: Any, codec: mavlink2.MAVLink) -> list[Any]:
+    """A GPS_RAW_INT's fix as a companion computer's GPS_INPUT: NED velocity from speed and course,
+    no vertical velocity (ignore flag 16), the receiver's accuracies."""
+    if msg.get_type() != "GPS_RAW_INT":
+        return []
+    speed, cog = msg.vel * 0.01, math.radians(msg.cog * 0.01)
+    return [
+        mavlink2.MAVLink_gps_input_message(
+            msg.time_usec, 0, 16, 0, 0, msg.fix_type, msg.lat, msg.lon, msg.alt * 1e-3, msg.eph * 0.01,
+            msg.epv * 0.01, speed * math.cos(cog), speed * math.sin(cog), 0.0, msg.vel_acc * 1e-3,
+            msg.h_acc * 1e-3, msg.v_acc * 1e-3, msg.satellites_visible,
+        )
+    ]  # fmt: skip
 
 
 def test_a_companions_gps_input_aids_as_the_autopilots_gps_raw_int_does(cache: Path) -> None:
@@ -361,7 +360,10 @@ def test_a_companions_gps_input_aids_as_the_autopilots_gps_raw_int_does(cache: P
 
     # GIVEN the cruise log's first 120 s (armed at 47 s), and the same with its fixes as GPS_INPUT
     raw = cut_tlog(ardupilot_log("cruise"), cache / "gps_raw.tlog", 120.0)
-    companion = as_gps_input(ardupilot_log("cruise"), cache / "gps_input.tlog", 120.0)
+    companion = cut_tlog(
+        ardupilot_log("cruise"), cache / "gps_input.tlog", 120.0, as_gps_input, frozenset({"GPS_RAW_INT"}),
+        component=191,
+    )
     scores, results = [], []
     for log in (raw, companion):
         col = TruthCollector()
