@@ -20,9 +20,10 @@ Default coefficients: k1 = 0.25 1/s and k2 = 0.035 1/m, a least-squares fit to A
 quad (body x and y alike, residual 0.015 m/s^2 in still air); a real airframe has its own
 (``drag_linear_per_s``, ``drag_quadratic_per_m``). The rotor term grows with thrust: k1 is taken
 at hover and scaled by (T / T_hover) ** ``drag_thrust_exponent``, with T / T_hover the interval's
-mean body-z specific force over g (clamped at 0.2). In a 20-deg-bank orbit that is 6 % more drag,
-in a 4 m/s climb more still; without it ArduPilot SITL's cruise orbits read the difference as tilt
-(no-GNSS tilt 0.46 -> 0.32 deg with it). The ratio is a measured input to this observation, not a
+mean body-z specific force over g (clamped at 0.2): 1 / cos 20 deg = 1.064 in a level 20-deg-bank
+turn, less where the drag itself lifts a fast, nose-down vehicle (0.92-1.06 in our SITL's orbits).
+With a constant k1, ArduPilot SITL's cruise orbits read the difference as tilt (no-GNSS tilt RMSE
+0.46 -> 0.32 deg with the scaling). The ratio is a measured input to this observation, not a
 state: its dependence on the z accelerometer bias (0.3 m/s^2 is 3 % of g) is left out of H.
 
 Jacobians, with C = Exp(phi) C_nom: v_b = C_nom^T v + C_nom^T [v x] phi, so
@@ -61,8 +62,6 @@ from mav_ahrs.core.rotation import Quat, Vec3, quat_to_dcm, skew
 from mav_ahrs.core.state import ACCEL_BIAS, ATT, ERROR_STATE_SIZE, VEL
 
 LIFTOFF_HEIGHT_M = 1.0  # above the height where the aid started: airborne, in the wind
-
-
 MIN_THRUST_RATIO = 0.2  # a near-free-fall interval does not switch the rotor drag off
 
 
