@@ -84,9 +84,10 @@ class Metrics:
     duration_s: float
     cpu_s: float = 0.0
     isa_altitude_rmse_m: float = math.nan
-    amsl_rmse_m: float = math.nan  # altitude_amsl (the GNSS-datumed output) against the truth
     """The plain ISA conversion of the same pressures against truth, over the same span: what the
     simulated barometer's own drift and noise leave, the floor a baro-referenced height can reach."""
+    amsl_rmse_m: float = math.nan
+    """altitude_amsl (on the GNSS-learned datum) against the truth, where AMSL_FROM_GNSS is set."""
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

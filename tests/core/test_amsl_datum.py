@@ -37,7 +37,8 @@ def test_the_first_fix_sets_the_datum_and_later_fixes_average_their_noise() -> N
         assert d.update(0.2 * k, 526.0, 590.0 + rng.normal(0.0, 2.0), None) == "fused"
     assert abs(d.amsl_m(526.0) - 590.0) < 0.6, d.offset_m
     assert d.sigma_m < 0.5 and d.fused == 599 and d.starts == 1
-    assert first_error > 0.0  # a single fix's noise, which the average then took out
+    # the average beats the one fix it started from (measured: 0.007 m against 0.28 m)
+    assert abs(d.amsl_m(526.0) - 590.0) < first_error
 
 
 def test_the_receivers_vertical_accuracy_weighs_a_fix_when_it_is_worse_than_the_floor() -> None:
