@@ -28,6 +28,7 @@ REPORTED_INGEST = (
     "unsigned_refused",
     "source_changes",
     "boot_changes",
+    "gnss_source_switches",
 )
 
 
@@ -88,6 +89,8 @@ class FaultRouting:
                 self._texts.queue(3, f"AHRS: 2nd clock on {name.split('_')[0]} stream refused")
             elif name == "source_changes":
                 self._texts.queue(4, "AHRS: sensor source changed")
+            elif name == "gnss_source_switches":
+                self._texts.queue(4, "AHRS: GNSS source switched")
         sig = self._signing
         if sig is not None and now - self._signing_saved >= SIGNING_SAVE_S:
             self._signing_saved = now

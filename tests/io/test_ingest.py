@@ -10,6 +10,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # type: ignore[imp
 
 from mav_ahrs.io.mavlink.decode import (
     COUNTER_NAMES,
+    GNSS_SOURCE_TIMEOUT_US,
     Ingest,
     IngestConfig,
     orientation_names,
@@ -601,3 +602,35 @@ def test_the_first_gnss_message_with_a_fix_is_the_source_and_the_other_is_counte
     other.feed(ap.raw_imu(1_000_000))
     assert [s.source for s in other.feed(raw)] == ["GPS_RAW_INT"]
     assert other.feed(_gps_input(companion)) == [] and other.gnss_source == "GPS_RAW_INT"
+
+
+def test_the_other_gnss_message_takes_over_when_the_one_in_use_loses_its_fix() -> None:
+    # GIVEN a companion's GPS_INPUT in use, beside the autopilot's GPS_RAW_INT
+    ingest = Ingest(IngestConfig())
+    ap, companion = Autopilot(), Autopilot(compid=191)
+    ingest.feed(ap.heartbeat())
+
+    def raw(fix: int) -> Any:
+        lat, lon = int(-35.3632e7), int(149.1652e7)
+        return ap.wire(ap.mav.gps_raw_int_encode(1_000_000, fix, lat, lon, 590000, 80, 110, 500, 0, 12))
+
+    ingest.feed(ap.raw_imu(1_000_000))
+    assert [s.source for s in ingest.feed(_gps_input(companion))] == ["GPS_INPUT"]
+    # WHEN GPS_INPUT stops: within the timeout GPS_RAW_INT is still the same fix again, not used
+    ingest.feed(ap.raw_imu(1_000_000 + GNSS_SOURCE_TIMEOUT_US))
+    assert ingest.feed(raw(3)) == [] and ingest.gnss_source == "GPS_INPUT"
+    # AND past it, GPS_RAW_INT without a 3-D fix does not take over
+    ingest.feed(ap.raw_imu(1_000_000 + GNSS_SOURCE_TIMEOUT_US + 5_000))
+    assert ingest.feed(raw(2)) == [] and ingest.counters["gnss_source_switches"] == 0
+    # THEN its next 3-D fix does, and the switch is counted
+    assert [s.source for s in ingest.feed(raw(3))] == ["GPS_RAW_INT"]
+    assert ingest.gnss_source == "GPS_RAW_INT" and ingest.counters["gnss_source_switches"] == 1
+    # AND GPS_INPUT coming back does not take it back while GPS_RAW_INT keeps its fix
+    ingest.feed(ap.raw_imu(1_000_000 + GNSS_SOURCE_TIMEOUT_US + 10_000))
+    assert ingest.feed(_gps_input(companion)) == [] and ingest.gnss_source == "GPS_RAW_INT"
+    assert ingest.counters["gnss_other_source"] == 3
+    # AND a source whose messages keep coming without a fix loses it the same way
+    ingest.feed(ap.raw_imu(1_000_000 + 2 * GNSS_SOURCE_TIMEOUT_US + 20_000))
+    assert ingest.feed(raw(1))[0].fix.fix_type == 1  # still emitted: the GNSS aid refuses it itself
+    assert [s.source for s in ingest.feed(_gps_input(companion))] == ["GPS_INPUT"]
+    assert ingest.counters["gnss_source_switches"] == 2

@@ -50,17 +50,18 @@ def cut_tlog(
     extra: Callable[[Any, mavlink2.MAVLink], list[Any]] | None = None,
     drop: frozenset[str] = frozenset(),
     component: int = 1,
+    keep: Callable[[Any], bool] | None = None,
 ) -> Path:
     """The first ``t_end_s`` seconds (autopilot time) of a tlog, records as they were but for the
-    ``drop`` types; ``extra(msg)`` may add messages after each one (same wall stamp), sent from
-    ``component`` of system 1."""
+    ``drop`` types and those ``keep(msg)`` refuses; ``extra(msg)`` may add messages after each one
+    (same wall stamp), sent from ``component`` of system 1."""
     codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=component)
     with open(dst, "wb") as out:
         for wall_us, msg in TlogReader(src):
             t = getattr(msg, "time_boot_ms", None)
             if t is not None and t * 1e-3 > t_end_s:
                 break
-            if msg.get_type() not in drop:
+            if msg.get_type() not in drop and (keep is None or keep(msg)):
                 out.write(wall_us.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
             for m in extra(msg, codec) if extra else ():
                 out.write(wall_us.to_bytes(8, "big") + bytes(m.pack(codec)))
@@ -385,3 +386,29 @@ def test_a_companions_gps_input_aids_as_the_autopilots_gps_raw_int_does(cache: P
     assert input_score.total_rmse_deg < 1.0 and input_score.tilt_rmse_deg < 0.3
     assert abs(input_score.total_rmse_deg - raw_score.total_rmse_deg) < 0.15
     assert abs(input_score.tilt_rmse_deg - raw_score.tilt_rmse_deg) < 0.1
+
+
+def test_gps_input_takes_over_when_the_autopilots_gps_raw_int_stops(cache: Path) -> None:
+    from mav_ahrs.core.health import HealthFlags
+
+    # GIVEN the cruise log's first 120 s with a companion's GPS_INPUT beside each GPS_RAW_INT, and the
+    # GPS_RAW_INT gone after 80 s (armed at 48 s, in the air from about 55 s)
+    def raw_until_80_s(msg: Any) -> bool:
+        return msg.get_type() != "GPS_RAW_INT" or msg.time_usec < 80_000_000
+
+    log = cut_tlog(
+        ardupilot_log("cruise"), cache / "gps_switch.tlog", 120.0, as_gps_input, component=191,
+        keep=raw_until_80_s,
+    )
+    res = replay_log(log, ReplayOptions())
+    c = res.reader_counters
+    # THEN GPS_RAW_INT was used first, and GPS_INPUT once GPS_RAW_INT had been silent for the timeout
+    assert c["gnss_source_switches"] == 1
+    assert c["gnss_other_source"] > 100  # the GPS_INPUT copies while GPS_RAW_INT was in use
+    sol = res.solution
+    aiding = (sol.flags & int(HealthFlags.GNSS_AIDING)) != 0
+    # AND the GNSS aid went on: it lapsed 2 s after the last GPS_RAW_INT (gnss_timeout_s) and resumed
+    # within a second of the switch at 3 s (measured: off 82.0-83.06 s)
+    assert aiding[(sol.t_s > 60.0) & (sol.t_s < 80.0)].mean() > 0.99
+    assert not aiding[(sol.t_s > 82.2) & (sol.t_s < 82.9)].any()
+    assert aiding[sol.t_s > 84.0].mean() > 0.99

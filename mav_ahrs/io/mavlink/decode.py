@@ -57,6 +57,10 @@ _MAV_AUTOPILOT_INVALID = 8
 _MAV_TYPE_GCS = 6
 
 # HIGHRES_IMU fields_updated bits (HIGHRES_IMU_UPDATED_FLAGS).
+# The GNSS message in use may hand over to the other (GPS_RAW_INT <-> GPS_INPUT) after this long
+# without a 3-D fix: beyond the GNSS aid's own 2 s timeout (gnss_timeout_s), so one late fix is not a
+# switch, and well inside a flight without GNSS.
+GNSS_SOURCE_TIMEOUT_US = 3_000_000
 HR_ACCEL_GYRO = 0x003F
 HR_MAG = 0x01C0
 HR_ABS_PRESSURE = 0x0200
@@ -78,6 +82,7 @@ COUNTER_NAMES = (
     "gnss",  # GNSS fixes emitted
     "gnss_unstamped",  # a GNSS fix before any IMU time to stamp it with
     "gnss_other_source",  # GPS_INPUT beside GPS_RAW_INT (or the reverse): the first one seen is used
+    "gnss_source_switches",  # the used one had no 3-D fix for GNSS_SOURCE_TIMEOUT_S; the other took over
     "airspeed",  # VFR_HUD airspeeds emitted
     "airspeed_unstamped",  # a VFR_HUD before any IMU time to stamp it with
     "airspeed_unavailable",  # a VFR_HUD airspeed of NaN (PX4: no airspeed sensor)
@@ -114,6 +119,7 @@ class Ingest:
         self._candidate_n = 0
         self._boot_ms: int | None = None
         self.gnss_source: str | None = None  # GPS_RAW_INT or GPS_INPUT: the first that came with a fix
+        self._gnss_fix_us: int | None = None  # IMU time of the source's last 3-D fix
         self.require_signed = False  # set by the service when a key is configured and cfg asks for it
         self._streams = {s: StreamState() for s in STREAMS}
         # message type -> [(stream, instance or None)], in emit order imu, mag, baro
@@ -257,22 +263,31 @@ class Ingest:
 
     def _gnss(self, msg: Any) -> list[Sample]:
         """GPS_RAW_INT / GPS_INPUT -> GnssSample, from the first of the two to bring a fix (the
-        autopilot's GPS_RAW_INT of a GPS_INPUT receiver is the same fix again). GPS_RAW_INT's time_usec
-        may be UNIX time (the spec allows either): a stamp that is not on the IMU's boot clock (more
-        than 10 s from it) takes the newest IMU time. GPS_INPUT's is the companion's own clock, so it
-        always takes the newest IMU time (the GNSS aid learns the lag)."""
+        autopilot's GPS_RAW_INT of a GPS_INPUT receiver is the same fix again); the other takes over
+        when the one in use has brought no 3-D fix for GNSS_SOURCE_TIMEOUT_US of IMU time.
+        GPS_RAW_INT's time_usec may be UNIX time (the spec allows either): a stamp that is not on the
+        IMU's boot clock (more than 10 s from it) takes the newest IMU time. GPS_INPUT's is the
+        companion's own clock, so it always takes the newest IMU time (the GNSS aid learns the lag)."""
         mtype = msg.get_type()
-        if self.gnss_source is not None and mtype != self.gnss_source:
-            self.counters["gnss_other_source"] += 1
-            return []
         imu_us = self._streams["imu"].last_t_us
+        if self.gnss_source is not None and mtype != self.gnss_source:
+            fix_us = self._gnss_fix_us
+            lost = imu_us is not None and (fix_us is None or abs(imu_us - fix_us) > GNSS_SOURCE_TIMEOUT_US)
+            if not (lost and int(msg.fix_type) >= 3):
+                self.counters["gnss_other_source"] += 1
+                return []
+            # The source in use has had no 3-D fix for a while and this one has: it takes over.
+            self.counters["gnss_source_switches"] += 1
+            self.gnss_source = mtype
         if imu_us is None:
             self.counters["gnss_unstamped"] += 1
             return []
         raw = mtype == "GPS_RAW_INT"
         fix = gnss_fix_from_gps_raw_int(msg) if raw else gnss_fix_from_gps_input(msg)
-        if self.gnss_source is None and fix.fix_type >= 3:
-            self.gnss_source = mtype
+        if fix.fix_type >= 3:
+            if self.gnss_source is None:
+                self.gnss_source = mtype
+            self._gnss_fix_us = imu_us
         t_us = int(msg.time_usec) if raw else imu_us
         if abs(t_us - imu_us) > 10_000_000:
             t_us = imu_us
