@@ -55,8 +55,10 @@ def propagate(
     if f_ned is None:
         f_ned = (0.0, 0.0, -s.earth.gravity_m_s2)
     f = error_dynamics(s.nominal, s.earth, f_ned, coeffs, body_rate_z_rad_s)
+    wind_shear.track_ground(s)
     if s.air_relative_velocity:
-        wind_shear.add_dynamics(f, s.nominal, params)
+        wind_shear.update_factor(s, params)
+        wind_shear.add_dynamics(f, s, params)
     phi = transition_matrix(f, dt, coeffs)
     cov = phi @ s.filt.covariance @ phi.T
     cov[np.diag_indices(ERROR_STATE_SIZE)] += process_noise_diagonal(params, dt, mean_rate_sq)

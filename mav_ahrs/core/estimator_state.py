@@ -161,6 +161,7 @@ class EstimatorState:
     origin_lat_rad: float = 0.0
     origin_lon_rad: float = 0.0
     power_on_height_m: float = 0.0
+    ground_height_m: float | None = None  # while disarmed, the height; held from take-off (wind_shear)
     declination_rad: float = 0.0  # the WMM's (or the configured one): the prior
     declination_known: bool = False
     declination_correction_rad: float = 0.0  # learned in flight (the DECLINATION state's nominal)

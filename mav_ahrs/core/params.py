@@ -318,8 +318,15 @@ class EstimatorParams:
     air-relative (mav_ahrs.core.wind_shear): near the ground the wind grows roughly as log(h), and
     its gradient is 0.1-0.3 /s below 10 m in a moderate wind (ArduPilot SITL's 7 m/s at 60 m:
     0.2 at 5 m, 0.09 at 25 m)."""
-    wind_shear_height_scale_m: float = 20.0
-    """Over how many metres of climb or descent the wind shear decorrelates (its Gauss-Markov length)."""
+    wind_shear_height_scale_m: float = 100.0
+    """Over how many metres of climb or descent the wind shear decorrelates (its Gauss-Markov length).
+    The profile below carries the change with height near the ground, so what is left varies slowly:
+    on ArduPilot SITL's vibe log without GNSS, tilt RMSE 0.69 / 0.67 / 0.67 deg at 20 / 100 / 200 m."""
+    wind_shear_profile_exponent: float = 0.5
+    """How the shear grows toward the ground: dw/dh = S (10 m / h)^beta at h above the take-off point
+    (mav_ahrs.core.wind_shear), S the state. A power-law wind w ~ h^alpha has beta = 1 - alpha:
+    0.5 is ArduPilot SITL's sqrt(h / 60 m) (SIM_WIND_T = 0), about 0.86 the neutral surface layer's
+    1/7 law, 1 the logarithmic law. 0: a shear that does not depend on the height."""
     drag_wind_sigma_m_s: float = 4.0
     """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off, or when the
     drag aid takes over from GNSS: the velocity it carries is the air's, and until then it was the

@@ -156,6 +156,9 @@ def _check_ranges(params: Any) -> None:
             raise ValueError(f"{name}: must be >= 0")
     if not 1.0 <= params.motor_bias_shift_window_s <= 600.0:
         raise ValueError(f"motor_bias_shift_window_s: {params.motor_bias_shift_window_s} is outside [1, 600]")
+    if not 0.0 <= params.wind_shear_profile_exponent <= 1.0:
+        beta = params.wind_shear_profile_exponent
+        raise ValueError(f"wind_shear_profile_exponent: {beta} is outside [0, 1]")
     if params.alignment_timeout_s < params.alignment_duration_s:
         raise ValueError("alignment_timeout_s: must be >= alignment_duration_s")
 

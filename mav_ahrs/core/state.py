@@ -72,7 +72,10 @@ class NominalState:
     gyro_scale_z: float = 0.0
     """Fractional scale error of the z gyro: it reads (1 + s) w_z + b_z."""
     wind_shear_per_s: tuple[float, float] = (0.0, 0.0)
-    """d(wind)/d(height), north and east (m/s per m): nonzero only while the velocity is air-relative."""
+    """d(wind)/d(height) at the profile's reference height, north and east (m/s per m): nonzero only
+    while the velocity is air-relative."""
+    wind_shear_factor: float = 1.0
+    """The shear at the current height over that at the reference height (wind_shear.profile_factor)."""
 
 
 @dataclass(slots=True)

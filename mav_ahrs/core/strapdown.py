@@ -72,6 +72,8 @@ def propagate_nominal(
     )
     # An air-relative velocity also changes with the wind's height profile (mav_ahrs.core.wind_shear).
     shear_n, shear_e = x.wind_shear_per_s
+    shear_n *= x.wind_shear_factor
+    shear_e *= x.wind_shear_factor
     new_vn = vn + dvn - cor_n * dt_s + shear_n * vd * dt_s
     new_ve = ve + dve - cor_e * dt_s + shear_e * vd * dt_s
     new_vd = vd + dvd + (earth.gravity_m_s2 - cor_d) * dt_s

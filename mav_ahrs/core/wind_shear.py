@@ -23,31 +23,80 @@ them.
 While the velocity is the ground's (GNSS in use, or no velocity aid), S plays no part: the
 covariance propagation holds it at zero with its prior variance and no correlations
 (``covariance.reset_states``), ready for the next time the velocity becomes air-relative.
+
+The shear is not the same at every height: near the ground it grows as the height falls (a
+power-law wind w ~ h^alpha has dw/dh = alpha w / h). So S is the shear at REFERENCE_HEIGHT_M above
+the take-off point, and at the height h above it the velocity sees S k(h), with
+
+    k(h) = (REFERENCE_HEIGHT_M / max(h, MIN_HEIGHT_M)) ** beta,  beta = ``wind_shear_profile_exponent``.
+
+A constant S could not follow it: on ArduPilot SITL's vibe log (sqrt profile, beta 0.5) the learned
+S held 0.06-0.07 /s through the final 10 m of the LAND descent, where the true gradient grew from
+0.14 to 0.45 /s, and pitch stayed 0.6 deg off. The height above the take-off point is the height
+less that of the last filter step while disarmed (flat ground assumed); before any arming state, the
+height at the first step.
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mav_ahrs.core.params import EstimatorParams
 from mav_ahrs.core.rotation import FloatArray
-from mav_ahrs.core.state import VEL, WIND_SHEAR, NominalState
+from mav_ahrs.core.state import POS_D, VEL, WIND_SHEAR, NominalState
+
+if TYPE_CHECKING:
+    from mav_ahrs.core.estimator_state import EstimatorState
 
 # A wilder estimate is a filter fault, not weather: 3 m/s of wind change per metre.
 WIND_SHEAR_LIMIT_PER_S = 3.0
+REFERENCE_HEIGHT_M = 10.0  # the state is the shear at this height above the take-off point
+MIN_HEIGHT_M = 1.0  # below it k(h) stops growing (the profile's singularity at the ground)
 
 
-def add_dynamics(f: FloatArray, x: NominalState, params: EstimatorParams) -> None:
+def profile_factor(height_above_ground_m: float, exponent: float) -> float:
+    """k(h): the shear at ``height_above_ground_m`` over that at REFERENCE_HEIGHT_M."""
+    if exponent == 0.0:
+        return 1.0
+    return math.pow(REFERENCE_HEIGHT_M / max(height_above_ground_m, MIN_HEIGHT_M), exponent)
+
+
+def track_ground(s: EstimatorState) -> None:
+    """The take-off point's height: followed while the vehicle says it is disarmed, held in flight."""
+    if s.ground_height_m is None or (s.vehicle is not None and s.vehicle.armed is False):
+        s.ground_height_m = s.nominal.height_m
+
+
+def height_above_ground_m(s: EstimatorState) -> float:
+    return s.nominal.height_m - (s.nominal.height_m if s.ground_height_m is None else s.ground_height_m)
+
+
+def update_factor(s: EstimatorState, params: EstimatorParams) -> None:
+    """k(h) at the current height, for the propagation until the next filter step."""
+    s.nominal.wind_shear_factor = profile_factor(height_above_ground_m(s), params.wind_shear_profile_exponent)
+
+
+def add_dynamics(f: FloatArray, s: EstimatorState, params: EstimatorParams) -> None:
     """The shear's terms in the continuous F, for an air-relative velocity."""
+    x = s.nominal
     vd = x.velocity_ned_m_s[2]
     sn, se = x.wind_shear_per_s
+    k = x.wind_shear_factor
     v, w = VEL.start, WIND_SHEAR.start
-    f[v, w] = vd
-    f[v + 1, w + 1] = vd
-    f[v, v + 2] += sn
-    f[v + 1, v + 2] += se
+    f[v, w] = vd * k
+    f[v + 1, w + 1] = vd * k
+    f[v, v + 2] += sn * k
+    f[v + 1, v + 2] += se * k
+    h = height_above_ground_m(s)
+    beta = params.wind_shear_profile_exponent
+    if beta > 0.0 and h > MIN_HEIGHT_M:
+        # k grows as the height falls: d k / d(pos_d) = beta k / h (pos_d is down).
+        dk = beta * k / h
+        f[v, POS_D] += sn * vd * dk
+        f[v + 1, POS_D] += se * vd * dk
     inv_length = 1.0 / params.wind_shear_height_scale_m
     decay = abs(vd) * inv_length
     f[w, w] = -decay

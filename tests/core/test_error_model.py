@@ -20,11 +20,20 @@ from mav_ahrs.core.error_model import (
     process_noise_diagonal,
     transition_matrix,
 )
+from mav_ahrs.core.estimator_state import EstimatorState
 from mav_ahrs.core.params import Coefficients, EstimatorParams
-from mav_ahrs.core.state import ERROR_STATE_SIZE, SLICES, NominalState
+from mav_ahrs.core.state import ERROR_STATE_SIZE, POS_D, SLICES, VEL, NominalState
 
 PARAMS = EstimatorParams(latitude_deg=40.0, longitude_deg=-105.0, gyro_bias_tau_s=(150.0, 200.0, 250.0))
 COEFFS = Coefficients.from_params(PARAMS)
+# The take-off point's height (the wind shear's profile is in the height above it). Far below the
+# nominal 1600 m, so that the 100 m position steps of the finite differences stay on the profile.
+GROUND_M = 0.0
+
+
+def shear_factor(height_m: float) -> float:
+    """k(h) written out: the shear at h above the ground over that at 10 m, constant below 1 m."""
+    return (10.0 / max(height_m - GROUND_M, 1.0)) ** PARAMS.wind_shear_profile_exponent
 GYRO_MEAS = np.array([0.3, -0.2, 0.5])
 ACCEL_MEAS = np.array([1.2, -0.8, -9.6])
 
@@ -102,7 +111,7 @@ def derivative(x: dict[str, np.ndarray], air: bool = False) -> dict[str, np.ndar
     v_dot = c @ f_b - np.cross(2 * w_ie + w_en, x["v"]) + g
     ws_dot = np.zeros(2)
     if air:
-        v_dot[:2] += x["ws"] * vd
+        v_dot[:2] += x["ws"] * shear_factor(h) * vd
         ws_dot = -x["ws"] * abs(vd) / PARAMS.wind_shear_height_scale_m
     pos_dot = np.array([vn / (rm + h), ve / ((rn + h) * math.cos(lat)), -vd])
     q_dot = 0.5 * qmul(x["q"], np.array([0.0, *w_ib])) - 0.5 * qmul(np.array([0.0, *(w_ie + w_en)]), x["q"])
@@ -212,7 +221,9 @@ def test_error_dynamics_matches_finite_differences(air: bool) -> None:
     rate_z = (GYRO_MEAS[2] - xn["bg"][2]) / (1.0 + xn["sg"][0])
     f_analytic = error_dynamics(state, earth, tuple(f_ned), COEFFS, rate_z)
     if air:
-        wind_shear.add_dynamics(f_analytic, state, PARAMS)
+        es = EstimatorState(nominal=state, ground_height_m=GROUND_M)
+        wind_shear.update_factor(es, PARAMS)
+        wind_shear.add_dynamics(f_analytic, es, PARAMS)
     eps = np.array(
         [100.0] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-4] * 3 + [1e-4] * 2 + [1e-4] * 3 + [1e-4] * 2
     )
@@ -235,7 +246,8 @@ def test_error_dynamics_matches_finite_differences(air: bool) -> None:
     # and the wind shear moves an air-relative horizontal velocity in a climb, and nothing else
     ws = SLICES["wind_shear_per_s"]
     if air:
-        assert f_analytic[v.start, ws.start] == xn["v"][2] != 0.0
+        assert f_analytic[v.start, ws.start] == pytest.approx(xn["v"][2] * shear_factor(xn["pos"][2]))
+        assert f_analytic[v.start, ws.start] != 0.0
     else:
         assert not f_analytic[:, ws].any() and not f_analytic[ws, :].any()
 
@@ -350,3 +362,29 @@ def test_gauss_markov_discretisation_matches_closed_form() -> None:
             t = k * dt
             assert p[i, i] == pytest.approx(sigma**2 * (1 - math.exp(-2 * t / tau)), rel=1e-9)
     assert p[i, i] == pytest.approx(sigma**2, rel=1e-3)
+
+
+def test_the_wind_shear_grows_toward_the_ground_as_its_profile_says() -> None:
+    # GIVEN an air-relative velocity descending at 0.5 m/s with S = 0.1 /s north at 10 m
+    def f_at(height_above_ground_m: float, exponent: float) -> np.ndarray:
+        params = EstimatorParams(wind_shear_profile_exponent=exponent)
+        x = NominalState(height_m=500.0 + height_above_ground_m, velocity_ned_m_s=(0.0, 0.0, 0.5))
+        x.wind_shear_per_s = (0.1, 0.0)
+        es = EstimatorState(nominal=x, ground_height_m=500.0)
+        wind_shear.update_factor(es, params)
+        f = np.zeros((ERROR_STATE_SIZE, ERROR_STATE_SIZE))
+        wind_shear.add_dynamics(f, es, params)
+        return f
+
+    v, w = VEL.start, SLICES["wind_shear_per_s"].start
+    # THEN with the sqrt profile (exponent 0.5) the velocity sees 2 S at 2.5 m, S / 2 at 40 m
+    assert f_at(2.5, 0.5)[v, w] == pytest.approx(0.5 * 2.0)
+    assert f_at(40.0, 0.5)[v, w] == pytest.approx(0.5 * 0.5)
+    # AND below 1 m it stops growing, and an exponent of 0 is the height-independent shear
+    assert f_at(0.2, 0.5)[v, w] == f_at(1.0, 0.5)[v, w] == pytest.approx(0.5 * 10**0.5)
+    assert f_at(2.5, 0.0)[v, w] == f_at(40.0, 0.0)[v, w] == 0.5
+    # AND a height error moves the velocity as the profile's slope says (down is +pos_d)
+    h, dh = 5.0, 1e-4
+    slope = (0.1 * 0.5) * ((10.0 / (h - dh)) ** 0.5 - (10.0 / (h + dh)) ** 0.5) / (2 * dh)
+    assert f_at(h, 0.5)[v, POS_D] == pytest.approx(slope, rel=1e-6)
+    assert f_at(0.5, 0.5)[v, POS_D] == 0.0

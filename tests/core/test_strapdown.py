@@ -7,6 +7,7 @@ import itertools
 import math
 
 import numpy as np
+import pytest
 
 from mav_ahrs.core import earth as E
 from mav_ahrs.core.rotation import (
@@ -122,3 +123,21 @@ def test_coning_correction_reduces_error_and_converges_at_second_order() -> None
     assert corrected < plain / 10.0
     # Halving dt shrinks the corrected error at least 4x (second order or better).
     assert run_coning(0.005, coning=True) < corrected / 4.0
+
+
+def test_an_air_relative_velocity_descending_through_the_shear_changes_by_its_profile() -> None:
+    # GIVEN a level body descending at 2 m/s, sensing only what cancels gravity, with a shear of
+    # (0.1, -0.05) /s at the reference height and a profile factor of 2.5 at its height
+    lat, h = math.radians(47.0), 430.0
+    earth = E.local_earth(lat, h, False)
+    x = NominalState(latitude_rad=lat, height_m=h, velocity_ned_m_s=(0.0, 0.0, 2.0))
+    x.wind_shear_per_s, x.wind_shear_factor = (0.1, -0.05), 2.5
+    accel = (0.0, 0.0, -earth.gravity_m_s2)
+    # WHEN integrated over 1 s
+    prev_t, prev_v = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    for _ in range(200):
+        prev_t, prev_v, _ = propagate_nominal(x, earth, (0.0, 0.0, 0.0), accel, 0.005, prev_t, prev_v)
+    # THEN the horizontal velocity changed by S k v_D t (the transport rate's share is ~1e-6)
+    vn, ve, _ = x.velocity_ned_m_s
+    assert vn == pytest.approx(0.1 * 2.5 * 2.0, rel=1e-4)
+    assert ve == pytest.approx(-0.05 * 2.5 * 2.0, rel=1e-4)

@@ -20,14 +20,20 @@ OFF = {"wind_shear_sigma_per_s": 1e-9}  # the states there, but with no room to 
 
 @cache
 def _run(scenario: str, shear_on: bool) -> tuple[Any, Any, list[tuple[float, tuple[float, float]]]]:
-    """The scenario's run, its score, and the nominal shear at each output."""
+    """The scenario's run, its score, and the shear the velocity sees (at its height) at each output."""
     run = simulate(scenario, seed=1)
     params = params_for_site(run, **SCENARIO_PARAMS.get(scenario, {}), **({} if shear_on else OFF))
     est = Estimator(params)
     shear: list[tuple[float, tuple[float, float]]] = []
 
     def keep(_i: int, out: Any) -> None:
-        shear.append((out.time_s, est._s.nominal.wind_shear_per_s))
+        x = est._s.nominal
+        shear.append(
+            (
+                out.time_s,
+                (x.wind_shear_per_s[0] * x.wind_shear_factor, x.wind_shear_per_s[1] * x.wind_shear_factor),
+            )
+        )
 
     result = run_scenario(run, params, keep, est)
     return run, score(run, result), shear
@@ -38,7 +44,7 @@ def test_given_a_climb_through_a_growing_wind_then_the_shear_is_learned_and_tilt
     # from 300 deg that grows as sqrt(h / 60 m) (ArduPilot SITL's profile)
     _, with_shear, shear = _run("copter_shear", True)
     _, without, _ = _run("copter_shear", False)
-    # THEN tilt is markedly better with the shear states than without (on this seed 0.65 vs 0.86 deg)
+    # THEN tilt is markedly better with the shear states than without (on this seed 0.63 vs 0.86 deg)
     assert with_shear.roll_pitch_rmse_deg < 0.85 * without.roll_pitch_rmse_deg
     assert with_shear.roll_pitch_max_deg < without.roll_pitch_max_deg
     # AND after the first climb (hovering at 30 m) the learned dw/dh points along the wind, about
@@ -49,6 +55,11 @@ def test_given_a_climb_through_a_growing_wind_then_the_shear_is_learned_and_tilt
     north, east = sh[at_30m].mean(axis=0)
     assert north < 0.0 < east
     assert 0.02 < math.hypot(north, east) < 0.25
+    # AND hovering at 5.4 m after the descent, it is larger, as the profile's is (0.194 /s there,
+    # 2.4 times its 30 m value; measured 0.15 against 0.076 at 30 m, 0.105 against 0.083 with a
+    # shear that does not depend on the height)
+    at_5m = (t > 98.0) & (t < 110.0)
+    assert math.hypot(*sh[at_5m].mean(axis=0)) > 1.6 * math.hypot(north, east)
     # AND on the ground, before take-off, there is no shear at all
     assert not sh[t < 14.0].any()
 
@@ -78,3 +89,10 @@ def test_given_a_bad_shear_parameter_then_the_config_is_refused() -> None:
                 assert name in str(e)
             else:
                 raise AssertionError(f"{name}={bad} accepted")
+    for bad in (-0.1, 1.5, math.nan):
+        try:
+            EstimatorParams(wind_shear_profile_exponent=bad)
+        except ValueError as e:
+            assert "wind_shear_profile_exponent" in str(e)
+        else:
+            raise AssertionError(f"wind_shear_profile_exponent={bad} accepted")
