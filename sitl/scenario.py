@@ -133,6 +133,11 @@ class WindConfig:
     """0: the same wind at every height. > 0: the wind (mean and turbulence) grows as
     sqrt(h / profile_height_m) below that height above the ground, as ArduPilot's SITL has it
     (SIM_WIND_T = 0, SIM_WIND_T_ALT, 60 m by default): shear near the ground."""
+    profile_roughness_m: float = 0.0
+    """> 0 (with profile_height_m): the logarithmic law of the neutral surface layer instead,
+    ln(h / z0) / ln(profile_height_m / z0) with z0 this roughness length (0.03 m open grass,
+    0.1 m crops, 0.5-1 m suburbs; WMO guide), and no wind below z0. Its shear, proportional to 1 / h,
+    grows faster toward the ground than the sqrt profile's."""
 
 
 @dataclass(frozen=True)
@@ -343,6 +348,11 @@ def parse_scenario(data: dict[str, Any], name: str) -> Scenario:
             opt[key] = _parse_table(cls, data[key], f"{name}.{key}")
     rates = dict(data.get("rates", {}))
     _check_keys(name + ".rates", rates, {"imu_hz", "mag_hz", "baro_hz"})
+    wind = opt.get("wind")
+    if wind is not None and wind.profile_roughness_m != 0.0 and not (
+        0.0 < wind.profile_roughness_m < wind.profile_height_m
+    ):
+        raise ScenarioError(f"{name}.wind: profile_roughness_m must be > 0 and below profile_height_m")
     if opt.get("wind") is not None and vehicle == "fixedwing":
         raise ScenarioError(f"{name}: wind is modelled for multirotor and handheld vehicles only")
     drag = float(data.get("drag_k_per_s", 0.0))

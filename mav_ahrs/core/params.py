@@ -322,11 +322,15 @@ class EstimatorParams:
     """Over how many metres of climb or descent the wind shear decorrelates (its Gauss-Markov length).
     The profile below carries the change with height near the ground, so what is left varies slowly:
     on ArduPilot SITL's vibe log without GNSS, tilt RMSE 0.69 / 0.67 / 0.67 deg at 20 / 100 / 200 m."""
-    wind_shear_profile_exponent: float = 0.5
+    wind_shear_profile_exponent: float = 1.0
     """How the shear grows toward the ground: dw/dh = S (10 m / h)^beta at h above the take-off point
-    (mav_ahrs.core.wind_shear), S the state. A power-law wind w ~ h^alpha has beta = 1 - alpha:
-    0.5 is ArduPilot SITL's sqrt(h / 60 m) (SIM_WIND_T = 0), about 0.86 the neutral surface layer's
-    1/7 law, 1 the logarithmic law. 0: a shear that does not depend on the height."""
+    (mav_ahrs.core.wind_shear), S the state. 1 is the neutral surface layer's logarithmic law
+    (dw/dh ~ 1 / h); a power-law wind w ~ h^alpha has beta = 1 - alpha, so the 1/7 law 0.86 and
+    ArduPilot SITL's sqrt(h / 60 m) (SIM_WIND_T = 0) 0.5. 0: a shear that does not depend on the
+    height. Measured without GNSS (tilt RMSE at 0 / 0.5 / 1): ArduPilot SITL's vibe log 0.71 / 0.67 /
+    0.66 deg, cruise 0.32 / 0.31 / 0.31, compass 0.37 / 0.37 / 0.38, plane 0.44 / 0.44 / 0.45; our
+    SITL over seeds 1-4, copter_shear (sqrt) 0.529 / 0.514 / 0.519, copter_shear_log 0.671 / 0.632 /
+    0.589 (the first at the 20 m decorrelation length it had, the rest at 100 m)."""
     drag_wind_sigma_m_s: float = 4.0
     """1-sigma of the unknown wind, added to the horizontal velocity variance at lift-off, or when the
     drag aid takes over from GNSS: the velocity it carries is the air's, and until then it was the

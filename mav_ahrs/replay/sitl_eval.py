@@ -28,6 +28,7 @@ TARGETS = {
         "fixedwing": 1.5,
         "copter_wobble": 0.6,
         "copter_shear": 0.7,
+        "copter_shear_log": 0.7,
         "copter_orbit_nognss": 0.6,
     },
     "heading_rmse_deg": {"maneuver": 2.0},
@@ -60,6 +61,7 @@ SCENARIO_PARAMS: dict[str, dict[str, Any]] = {
     "copter_orbit_nognss": _DRAG_035,
     "copter_wobble": _DRAG_035,
     "copter_shear": _DRAG_035,
+    "copter_shear_log": _DRAG_035,
     "compass_off": _DRAG_030,
     "vibe_motor": _DRAG_030,
     "handheld": {"vehicle_model": "handheld"},  # a user of a hand-held device configures it

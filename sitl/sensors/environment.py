@@ -36,13 +36,24 @@ class Wind:
         # RMS of sum a_i sin = sqrt(sum a_i^2 / 2) = sig
         self.amp = sig[:, None] * math.sqrt(2.0) * wgt / np.linalg.norm(wgt, axis=1, keepdims=True)
         self.profile_height_m = cfg.profile_height_m
+        self.roughness_m = cfg.profile_roughness_m
 
     def __call__(self, t: Array, height_agl_m: Array | None = None) -> Array:
         arg = self.om[None] * np.asarray(t)[:, None, None] + self.ph[None]
         out: Array = self.mean + np.sum(self.amp * np.sin(arg), axis=2)
         if self.profile_height_m > 0.0 and height_agl_m is not None:
-            out = out * np.sqrt(np.clip(np.asarray(height_agl_m) / self.profile_height_m, 0.0, 1.0))[:, None]
+            out = out * self.profile(np.asarray(height_agl_m, dtype=float))[:, None]
         return out
+
+    def profile(self, height_agl_m: Array) -> Array:
+        """The wind at each height over that at profile_height_m (1 above it)."""
+        top = self.profile_height_m
+        if self.roughness_m > 0.0:
+            z0 = self.roughness_m
+            h = np.clip(height_agl_m, z0, top)
+            out: Array = np.log(h / z0) / math.log(top / z0)
+            return out
+        return np.sqrt(np.clip(height_agl_m / top, 0.0, 1.0))
 
 
 def throttle_and_current(

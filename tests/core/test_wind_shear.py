@@ -44,7 +44,7 @@ def test_given_a_climb_through_a_growing_wind_then_the_shear_is_learned_and_tilt
     # from 300 deg that grows as sqrt(h / 60 m) (ArduPilot SITL's profile)
     _, with_shear, shear = _run("copter_shear", True)
     _, without, _ = _run("copter_shear", False)
-    # THEN tilt is markedly better with the shear states than without (on this seed 0.63 vs 0.86 deg)
+    # THEN tilt is markedly better with the shear states than without (on this seed 0.67 vs 0.87 deg)
     assert with_shear.roll_pitch_rmse_deg < 0.85 * without.roll_pitch_rmse_deg
     assert with_shear.roll_pitch_max_deg < without.roll_pitch_max_deg
     # AND after the first climb (hovering at 30 m) the learned dw/dh points along the wind, about
@@ -56,8 +56,9 @@ def test_given_a_climb_through_a_growing_wind_then_the_shear_is_learned_and_tilt
     assert north < 0.0 < east
     assert 0.02 < math.hypot(north, east) < 0.25
     # AND hovering at 5.4 m after the descent, it is larger, as the profile's is (0.194 /s there,
-    # 2.4 times its 30 m value; measured 0.15 against 0.076 at 30 m, 0.105 against 0.083 with a
-    # shear that does not depend on the height)
+    # 2.4 times its 30 m value; measured 0.28 against 0.060 at 30 m with the estimator's default
+    # log-law shape, 0.15 against 0.076 with the sqrt shape, 0.105 against 0.083 with a shear that
+    # does not depend on the height)
     at_5m = (t > 98.0) & (t < 110.0)
     assert math.hypot(*sh[at_5m].mean(axis=0)) > 1.6 * math.hypot(north, east)
     # AND on the ground, before take-off, there is no shear at all

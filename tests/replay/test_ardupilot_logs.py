@@ -333,8 +333,8 @@ def test_copter_without_gnss_lifts_off_into_the_wind() -> None:
     # accelerometer. WHEN replayed with the GNSS aid off: THEN the take-off does not read the wind's
     # drag as tilt, because the wind's variance joins the velocity at lift-off (measured: tilt 0.75,
     # heading 1.29 deg; 0.97 and 2.12 without, pitch 3.8 deg off at sigma 0.6 deg in the climb), and
-    # the wind's growth with height is learned as a shear that grows toward the ground (tilt 0.67,
-    # heading 1.24 deg; 0.71 and 1.29 with a shear that does not depend on the height)
+    # the wind's growth with height is learned as a shear that grows toward the ground (tilt 0.66,
+    # heading 1.20 deg; 0.71 and 1.29 with a shear that does not depend on the height)
     from mav_ahrs.replay.ardupilot import evaluate_ardupilot
 
     ours, _ = evaluate_ardupilot("vibe", overrides=("estimator.enable_gnss_aid=false",))

@@ -132,7 +132,7 @@ def test_pixhawk_bin_without_gnss_agrees_with_the_autopilot_ekf() -> None:
     rows = summary_rows(r, INTERVAL_S, (0.0, 227.0))
     roll, pitch = (find_row(rows, "EKF1", q) for q in ("roll", "pitch"))
     assert roll and pitch
-    # THEN roll and pitch are within issue 11's 1.5 deg of EKF1 (measured: 1.23 max 4.6, 1.29 / 4.0;
+    # THEN roll and pitch are within issue 11's 1.5 deg of EKF1 (measured: 1.20 max 4.5, 1.29 / 3.9;
     # 1.94 and 1.30 before the accel-bias freeze), the drag and gravity aids carrying the tilt
     assert roll.rmse < 1.5 and roll.max_abs < 6.0
     assert pitch.rmse < 1.5 and pitch.max_abs < 6.0

@@ -31,7 +31,7 @@ from sitl.scenario import ScenarioError, load_scenario
 
 NEW_SCENARIOS = (
     "copter_drag", "copter_drag_nognss", "fw_turns", "handheld", "compass_off", "gyro_drift", "held_baro",
-    "vibe_motor", "motor_bias", "copter_wobble", "copter_shear",
+    "vibe_motor", "motor_bias", "copter_wobble", "copter_shear", "copter_shear_log",
 )  # fmt: skip
 OLD_SCENARIOS = (
     "static", "hover", "maneuver", "fixedwing", "magdisturb", "vibration", "thermal", "long", "magcal",
@@ -522,6 +522,11 @@ def test_new_keys_are_validated(tmp_path: Path) -> None:
             "drag_k_per_s",
         ),
         "w4": ('segments = [{ type = "hold", duration_s = 12 }]\n[rates]\ngps_hz = 5\n', "unknown key"),
+        "w5": (
+            ('segments = [{ type = "hold", duration_s = 12 }]\n[wind]\nmean_ned_m_s = [1.0, 0.0, 0.0]\n'
+            "profile_height_m = 10.0\nprofile_roughness_m = 20.0\n"),
+            "profile_roughness_m",
+        ),
     }
     for name, (body, match) in cases.items():
         p = tmp_path / f"{name}.toml"
@@ -593,6 +598,26 @@ def test_wind_grows_as_the_square_root_of_height_below_the_profile_height() -> N
     # without a profile (the default) the height does not matter
     flat = Wind(WindConfig(mean_ned_m_s=mean), np.random.default_rng(1))
     np.testing.assert_allclose(flat(np.zeros(5), h), np.tile(mean, (5, 1)), atol=1e-12)
+
+
+def test_a_roughness_length_makes_the_profile_the_logarithmic_law() -> None:
+    from sitl.scenario import WindConfig
+    from sitl.sensors.environment import Wind
+
+    mean = (-3.5, 6.06, 0.0)
+    cfg = WindConfig(mean_ned_m_s=mean, profile_height_m=60.0, profile_roughness_m=0.1)
+    wind = Wind(cfg, np.random.default_rng(1))
+    h = np.array([0.05, 1.0, 10.0, 60.0, 120.0])
+    expected = [0.0, math.log(10.0) / math.log(600.0), math.log(100.0) / math.log(600.0), 1.0, 1.0]
+    np.testing.assert_allclose(wind(np.zeros(5), h), np.outer(expected, mean), atol=1e-12)
+    # AND its shear grows toward the ground as 1 / h: dw/dh at 2 m is 10 times that at 20 m, against
+    # sqrt(10) for the sqrt profile
+    sq = Wind(WindConfig(mean_ned_m_s=mean, profile_height_m=60.0), np.random.default_rng(1))
+
+    def slope(w: Wind, at: float) -> float:
+        return float(np.diff(w.profile(np.array([at - 0.01, at + 0.01])))[0] / 0.02)
+    assert slope(wind, 2.0) / slope(wind, 20.0) == pytest.approx(10.0, rel=1e-3)
+    assert slope(sq, 2.0) / slope(sq, 20.0) == pytest.approx(math.sqrt(10.0), rel=1e-3)
 
 
 def test_copter_shear_flies_through_the_profile() -> None:
