@@ -321,7 +321,8 @@ class EstimatorParams:
     wind_shear_height_scale_m: float = 100.0
     """Over how many metres of climb or descent the wind shear decorrelates (its Gauss-Markov length).
     The profile below carries the change with height near the ground, so what is left varies slowly:
-    on ArduPilot SITL's vibe log without GNSS, tilt RMSE 0.69 / 0.67 / 0.67 deg at 20 / 100 / 200 m."""
+    on ArduPilot SITL's vibe log without GNSS, tilt RMSE 0.69 / 0.67 / 0.67 deg at 20 / 100 / 200 m
+    (profile exponent 0.5)."""
     wind_shear_profile_exponent: float = 1.0
     """How the shear grows toward the ground: dw/dh = S (10 m / h)^beta at h above the take-off point
     (mav_ahrs.core.wind_shear), S the state. 1 is the neutral surface layer's logarithmic law

@@ -30,7 +30,7 @@ the take-off point, and at the height h above it the velocity sees S k(h), with
 
     k(h) = (REFERENCE_HEIGHT_M / max(h, MIN_HEIGHT_M)) ** beta,  beta = ``wind_shear_profile_exponent``.
 
-A constant S could not follow it: on ArduPilot SITL's vibe log (sqrt profile, beta 0.5) the learned
+A constant S could not follow it: on ArduPilot SITL's vibe log (a sqrt profile: beta 0.5) the learned
 S held 0.06-0.07 /s through the final 10 m of the LAND descent, where the true gradient grew from
 0.14 to 0.45 /s, and pitch stayed 0.6 deg off. The height above the take-off point is the height
 less that of the last filter step while disarmed (flat ground assumed); before any arming state, the
