@@ -56,11 +56,12 @@ MAG_PLAUSIBLE_GAUSS = (0.05, 3.0)
 _MAV_AUTOPILOT_INVALID = 8
 _MAV_TYPE_GCS = 6
 
-# HIGHRES_IMU fields_updated bits (HIGHRES_IMU_UPDATED_FLAGS).
 # The GNSS message in use may hand over to the other (GPS_RAW_INT <-> GPS_INPUT) after this long
 # without a 3-D fix: beyond the GNSS aid's own 2 s timeout (gnss_timeout_s), so one late fix is not a
 # switch, and well inside a flight without GNSS.
 GNSS_SOURCE_TIMEOUT_US = 3_000_000
+
+# HIGHRES_IMU fields_updated bits (HIGHRES_IMU_UPDATED_FLAGS).
 HR_ACCEL_GYRO = 0x003F
 HR_MAG = 0x01C0
 HR_ABS_PRESSURE = 0x0200
@@ -82,7 +83,7 @@ COUNTER_NAMES = (
     "gnss",  # GNSS fixes emitted
     "gnss_unstamped",  # a GNSS fix before any IMU time to stamp it with
     "gnss_other_source",  # GPS_INPUT beside GPS_RAW_INT (or the reverse): the first one seen is used
-    "gnss_source_switches",  # the used one had no 3-D fix for GNSS_SOURCE_TIMEOUT_S; the other took over
+    "gnss_source_switches",  # the used one had no 3-D fix for GNSS_SOURCE_TIMEOUT_US; the other took over
     "airspeed",  # VFR_HUD airspeeds emitted
     "airspeed_unstamped",  # a VFR_HUD before any IMU time to stamp it with
     "airspeed_unavailable",  # a VFR_HUD airspeed of NaN (PX4: no airspeed sensor)
