@@ -71,7 +71,8 @@ def track_ground(s: EstimatorState) -> None:
 
 
 def height_above_ground_m(s: EstimatorState) -> float:
-    return s.nominal.height_m - (s.nominal.height_m if s.ground_height_m is None else s.ground_height_m)
+    ground = s.ground_height_m
+    return 0.0 if ground is None else s.nominal.height_m - ground
 
 
 def update_factor(s: EstimatorState, params: EstimatorParams) -> None:
